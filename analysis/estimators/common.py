@@ -1,0 +1,91 @@
+"""What every estimator returns, and the checks that make degenerate input a flag, not a crash."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from analysis.errors import InputError
+
+
+class Flag(IntEnum):
+    """Why an estimate is NaN (OK: it is not)."""
+
+    OK = 0
+    NAN = 1            # a NaN or infinite entry
+    NEGATIVE = 2       # a negative entry
+    NO_SIGNAL = 3      # every entry zero
+    SATURATED = 4      # every entry at the ADC ceiling
+    OUT_OF_MODEL = 5   # no distance of the amplitude model explains the intensity
+    NO_CONVERGENCE = 6  # an iterative estimator did not converge
+
+
+FLAG_NAMES = {f.value: f.name.lower() for f in Flag}
+
+
+@dataclass
+class Estimate:
+    """Per matrix: range (cm), bearing theta and heading phi (rad, (-pi, pi]), the (sensor,
+    emitter) pair the range came from (-1 if none), and a Flag code."""
+
+    range_cm: np.ndarray
+    bearing: np.ndarray
+    heading: np.ndarray
+    pair_sensor: np.ndarray
+    pair_emitter: np.ndarray
+    flag: np.ndarray
+
+    @property
+    def flag_names(self) -> np.ndarray:
+        return np.vectorize(FLAG_NAMES.get, otypes=[object])(self.flag)
+
+
+def as_matrices(L, n: int) -> np.ndarray:
+    """Check and return L as float (..., n, n)."""
+    L = np.asarray(L, dtype=float)
+    if L.ndim < 2 or L.shape[-2:] != (n, n):
+        raise InputError(f"brightness matrices must have shape (..., {n}, {n}), got {L.shape}")
+    return L
+
+
+def screen(L: np.ndarray, adc_ceiling=None) -> np.ndarray:
+    """Flag codes (batch shape) for degenerate matrices; Flag.OK where usable."""
+    flat = L.reshape(L.shape[:-2] + (-1,))
+    hi = flat.max(axis=-1)   # NaN propagates through max and min
+    lo = flat.min(axis=-1)
+    flag = np.full(hi.shape, Flag.OK, dtype=np.int8)
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(hi) & np.isfinite(lo)
+        flag[~finite] = Flag.NAN
+        flag[finite & (lo < 0)] = Flag.NEGATIVE
+        flag[(flag == Flag.OK) & (hi <= 0)] = Flag.NO_SIGNAL
+        if adc_ceiling is not None:
+            flag[(flag == Flag.OK) & (lo >= adc_ceiling)] = Flag.SATURATED
+    return flag
+
+
+def finite_or_zero(L: np.ndarray, flag: np.ndarray) -> np.ndarray:
+    """L with non-finite entries replaced by 0 (a copy only when there are any)."""
+    if np.any(flag == Flag.NAN):
+        return np.where(np.isfinite(L), L, 0.0)
+    return L
+
+
+def powers_for(power, batch_shape) -> np.ndarray:
+    """The emitter power byte of each matrix, broadcast to the batch shape."""
+    p = np.broadcast_to(np.asarray(power), batch_shape)
+    if not np.issubdtype(p.dtype, np.number) or np.any(~np.isfinite(p.astype(float))):
+        raise InputError("emitter power must be numeric")
+    return p.astype(int)
+
+
+def finish(R, theta, phi, pi_, pj, flag) -> Estimate:
+    """NaN out every flagged estimate, and flag every NaN one."""
+    bad_value = ~(np.isfinite(R) & np.isfinite(theta) & np.isfinite(phi))
+    flag = np.where((flag == Flag.OK) & bad_value, Flag.OUT_OF_MODEL, flag).astype(np.int8)
+    bad = flag != Flag.OK
+    nan = np.float64("nan")
+    return Estimate(np.where(bad, nan, R), np.where(bad, nan, theta), np.where(bad, nan, phi),
+                    np.where(bad, -1, pi_), np.where(bad, -1, pj), flag)

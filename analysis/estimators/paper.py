@@ -1,0 +1,90 @@
+"""The paper's estimator (eqs. 5-18, with DESIGN.md's corrections), vectorised over batches.
+
+1. Row sums S_i and column sums T_j of L (after dividing out per-unit gains).
+2. theta = arg(sum_i S_i i-hat).
+3. phi = theta + pi - arg(sum_j T_j j-hat)   (eq. 10 with the firmware's sign).
+4. Far field (eqs. 13-16) for the pair (i, j) of the largest entry:
+   r' = A^-1(lambda / (S(alpha) E(beta))), R0 = r' + 2 rho.
+5. Refinement (eqs. 11-12, 17-18 through the geometry of eqs. 1-3 at R0):
+   r = A^-1(lambda / (S E)), R = |r r-hat_ij + rho i-hat - rho j-hat|.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from analysis.estimators.common import Estimate, as_matrices, finish, finite_or_zero, powers_for, screen
+from analysis.forward import pair_geometry_of, sensor_directions
+from analysis.platform import wrap_angle
+
+
+def bearing_and_heading(L: np.ndarray, platform, sensor_offset_rad=None):
+    """Eqs. 5-10: (theta, phi) in rad from the row and column sums of L (..., n, n)."""
+    S = np.einsum("...ij->...i", L)   # einsum: ~3x faster than sum over the small axes
+    T = np.einsum("...ij->...j", L)
+    sdir = sensor_directions(platform, sensor_offset_rad)
+    psi = platform.angles
+    theta = np.arctan2(S @ np.sin(sdir), S @ np.cos(sdir))
+    arg_phi = np.arctan2(T @ np.sin(psi), T @ np.cos(psi))
+    phi = wrap_angle(theta + np.pi - arg_phi)
+    return wrap_angle(theta), phi
+
+
+def _inverse_by_power(models, lam, power):
+    out = np.full(lam.shape, np.nan)
+    for p in np.unique(power):
+        sel = power == p
+        out[sel] = models.inverse_amplitude(lam[sel], int(p))
+    return out
+
+
+def _calibrated(L, models):
+    sg, eg = getattr(models, "sensor_gain", None), getattr(models, "emitter_gain", None)
+    if sg is not None:
+        L = L / np.asarray(sg)[:, None]
+    if eg is not None:
+        L = L / np.asarray(eg)[None, :]
+    return L
+
+
+def estimate(L, models, power=255) -> Estimate:
+    """The paper's range, bearing and heading for brightness matrices L (..., n, n)."""
+    platform = models.platform
+    n = platform.n
+    L = as_matrices(L, n)
+    batch = L.shape[:-2]
+    flag = screen(L, getattr(models, "adc_ceiling", None))
+    power = powers_for(power, batch)
+    Lc = finite_or_zero(L, flag)
+    Lc = _calibrated(Lc, models)
+    offset = getattr(models, "sensor_offset_rad", None)
+
+    theta, phi = bearing_and_heading(Lc, platform, offset)
+
+    flat = Lc.reshape(batch + (n * n,))
+    k = flat.argmax(axis=-1)
+    pi_, pj = k // n, k % n
+    lam = np.take_along_axis(flat, k[..., None], axis=-1)[..., 0]
+
+    # far field (eqs. 13-16): r_ij parallel to R
+    sdir = sensor_directions(platform, offset)
+    alpha0 = wrap_angle(theta - sdir[pi_])
+    beta0 = wrap_angle(theta + np.pi - phi - platform.angles[pj])
+    se0 = np.real(models.sensor(alpha0) * models.emitter(beta0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r_far = _inverse_by_power(models, np.where(se0 > 0, lam / se0, np.nan), power)
+    R0 = r_far + 2 * platform.rho_cm
+
+    # refinement (eqs. 11-12, 17-18): the pair's geometry at R0
+    alpha, beta, _, rhat = pair_geometry_of(
+        platform, np.where(np.isfinite(R0), R0, 1.0), theta, phi, pi_, pj, offset)
+    se = np.real(models.sensor(alpha) * models.emitter(beta))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = _inverse_by_power(models, np.where(se > 0, lam / se, np.nan), power)
+    ihat = platform.unit_vectors[pi_]
+    jang = phi + platform.angles[pj]
+    jhat = np.stack([np.cos(jang), np.sin(jang)], axis=-1)
+    Rvec = r[..., None] * rhat + platform.rho_cm * (ihat - jhat)
+    R = np.hypot(Rvec[..., 0], Rvec[..., 1])
+    R = np.where(np.isfinite(R0), R, np.nan)
+    return finish(R, theta, phi, pi_, pj, flag)

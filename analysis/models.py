@@ -1,0 +1,434 @@
+"""Model families for the sensor S(alpha), emitter E(beta) and amplitude A(r), and the ModelSet.
+
+Every model is a small frozen value with named parameters and a ``__call__``
+that takes numpy arrays (real or complex: branch tests use the real part and no
+``abs``, so a complex-step derivative through any model is exact). Angles in
+rad, distances in cm, intensities in ADC counts.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from analysis.errors import InputError
+from analysis.platform import Platform
+
+
+def _re(x):
+    return np.real(x)
+
+
+def _smallest_positive_root(coeffs_high_first, what: str) -> float:
+    roots = np.roots(np.asarray(coeffs_high_first, dtype=float))
+    real = roots[(np.abs(roots.imag) < 1e-9) & (roots.real > 1e-12)].real
+    if real.size == 0:
+        raise InputError(f"{what}: the two branches never meet, so there is no breakpoint")
+    return float(real.min())
+
+
+class Model:
+    """Base: ``family`` names the form; the dataclass fields are the parameters."""
+
+    family: ClassVar[str]
+    kind: ClassVar[str]  # "angular" or "amplitude"
+
+    @property
+    def params(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+
+    def to_dict(self) -> dict:
+        return {"family": self.family, "params": self.params}
+
+    def with_params(self, values) -> "Model":
+        return type(self)(*[float(v) for v in values])
+
+
+# --- angular models: S(alpha), E(beta) -------------------------------------------------
+
+@dataclass(frozen=True)
+class PaperSensor(Model):
+    """Eq. 19 family: c0 - c4 a^4 for |a| < a_b, else k / a^4; a_b where the branches meet."""
+
+    c0: float = 1.0
+    c4: float = 1.0
+    k: float = 0.125
+    family: ClassVar[str] = "paper-sensor"
+    kind: ClassVar[str] = "angular"
+
+    @property
+    def breakpoint(self) -> float:
+        """|a| (rad) where c0 - c4 a^4 = k / a^4 (smallest positive solution)."""
+        # in u = a^4: c4 u^2 - c0 u + k = 0
+        u = _smallest_positive_root([self.c4, -self.c0, self.k], "sensor model")
+        return float(u ** 0.25)
+
+    def __call__(self, a):
+        a = np.asarray(a)
+        a4 = a * a * a * a
+        inside = _re(a) ** 2 < self.breakpoint ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            outer = self.k / np.where(inside, 1.0, a4)
+        return np.where(inside, self.c0 - self.c4 * a4, outer)
+
+
+@dataclass(frozen=True)
+class PaperEmitter(Model):
+    """Eq. 20 family: c0 + c2 b^2 - c4 b^4 for |b| < b_b, else k / b^4."""
+
+    c0: float = 0.9375
+    c2: float = 0.5
+    c4: float = 1.0
+    k: float = 0.25
+    family: ClassVar[str] = "paper-emitter"
+    kind: ClassVar[str] = "angular"
+
+    @property
+    def breakpoint(self) -> float:
+        """|b| (rad) where the branches meet (smallest positive solution)."""
+        # in v = b^2: -c4 v^4 + c2 v^3 + c0 v^2 - k = 0
+        v = _smallest_positive_root([-self.c4, self.c2, self.c0, 0.0, -self.k], "emitter model")
+        return float(v ** 0.5)
+
+    def __call__(self, b):
+        b = np.asarray(b)
+        b2 = b * b
+        inside = _re(b2) < self.breakpoint ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            outer = self.k / np.where(inside, 1.0, b2 * b2)
+        return np.where(inside, self.c0 + self.c2 * b2 - self.c4 * b2 * b2, outer)
+
+
+def _cos_lobe(x):
+    """cos(x) in the front half-plane, 0 behind (|x| >= pi/2)."""
+    x = np.asarray(x)
+    c = np.cos(x)
+    return np.where(_re(c) > 0, c, 0.0)
+
+
+@dataclass(frozen=True)
+class Cosine(Model):
+    """Stand-in: scale * cos(x), zero behind."""
+
+    scale: float = 1.0
+    family: ClassVar[str] = "cos"
+    kind: ClassVar[str] = "angular"
+
+    def __call__(self, x):
+        return self.scale * _cos_lobe(x)
+
+
+@dataclass(frozen=True)
+class SqrtCosine(Model):
+    """Stand-in: scale * sqrt(cos(x)), zero behind (the paper's Fig. 4 dashed line)."""
+
+    scale: float = 1.0
+    family: ClassVar[str] = "sqrt-cos"
+    kind: ClassVar[str] = "angular"
+
+    def __call__(self, x):
+        c = _cos_lobe(x)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return self.scale * np.where(_re(c) > 0, np.sqrt(np.where(_re(c) > 0, c, 1.0)), 0.0)
+
+
+@dataclass(frozen=True)
+class CosinePower(Model):
+    """Stand-in: scale * cos(x)^m, zero behind."""
+
+    scale: float = 1.0
+    m: float = 1.0
+    family: ClassVar[str] = "cos-power"
+    kind: ClassVar[str] = "angular"
+
+    def __call__(self, x):
+        c = _cos_lobe(x)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return self.scale * np.where(_re(c) > 0, np.where(_re(c) > 0, c, 1.0) ** self.m, 0.0)
+
+
+# --- amplitude models: A(r) and its inverse --------------------------------------------
+
+@dataclass(frozen=True)
+class OffsetInverseSquare(Model):
+    """Eq. 21 family: A(r) = a / (r - r0)^2 + c; inverse r0 + sqrt(a / (lam - c)).
+
+    The law holds only for r > r0: A is +inf at and inside r0 (no physical meaning there).
+    """
+
+    a: float = 14000.0
+    r0: float = 3.0
+    c: float = -1.0
+    family: ClassVar[str] = "offset-inverse-square"
+    kind: ClassVar[str] = "amplitude"
+
+    def __call__(self, r):
+        r = np.asarray(r)
+        outside = _re(r) > self.r0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            value = self.a / ((np.where(outside, r, self.r0 + 1.0) - self.r0) ** 2) + self.c
+        return np.where(outside, value, np.inf)
+
+    def inverse(self, lam):
+        """r (cm) for intensity lam; NaN where lam <= c (no distance gives it)."""
+        lam = np.asarray(lam, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = self.a / (lam - self.c)
+            return np.where((lam > self.c) & np.isfinite(x), self.r0 + np.sqrt(np.where(x > 0, x, np.nan)), np.nan)
+
+
+@dataclass(frozen=True)
+class InverseSquare(Model):
+    """Stand-in: A(r) = a / r^2."""
+
+    a: float = 14000.0
+    family: ClassVar[str] = "inverse-square"
+    kind: ClassVar[str] = "amplitude"
+
+    def __call__(self, r):
+        r = np.asarray(r)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return self.a / (r * r)
+
+    def inverse(self, lam):
+        lam = np.asarray(lam, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(lam > 0, np.sqrt(self.a / np.where(lam > 0, lam, 1.0)), np.nan)
+
+
+@dataclass(frozen=True)
+class Exponential(Model):
+    """Stand-in: A(r) = a * exp(-r / s)."""
+
+    a: float = 1000.0
+    s: float = 5.0
+    family: ClassVar[str] = "exp"
+    kind: ClassVar[str] = "amplitude"
+
+    def __call__(self, r):
+        return self.a * np.exp(-np.asarray(r) / self.s)
+
+    def inverse(self, lam):
+        lam = np.asarray(lam, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(lam > 0, -self.s * np.log(np.where(lam > 0, lam, 1.0) / self.a), np.nan)
+
+
+FAMILIES: dict[str, type[Model]] = {
+    cls.family: cls
+    for cls in (PaperSensor, PaperEmitter, Cosine, SqrtCosine, CosinePower,
+                OffsetInverseSquare, InverseSquare, Exponential)
+}
+
+
+def model_from_dict(d: dict, where: str = "model") -> Model:
+    """Build a model from ``{"family": ..., "params": {...}}``; errors name ``where``."""
+    if not isinstance(d, dict) or "family" not in d:
+        raise InputError(f"{where}: expected a table with 'family' and 'params'")
+    fam = d["family"]
+    if fam not in FAMILIES:
+        raise InputError(f"{where}: unknown family {fam!r} (known: {', '.join(sorted(FAMILIES))})")
+    cls = FAMILIES[fam]
+    params = d.get("params", {})
+    names = [f.name for f in fields(cls)]
+    unknown = set(params) - set(names)
+    if unknown:
+        raise InputError(f"{where}: unknown parameter(s) {sorted(unknown)} for {fam}")
+    vals = {}
+    for k, v in params.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise InputError(f"{where}: parameter {k} must be a finite number, got {v!r}")
+        vals[k] = float(v)
+    model = cls(**vals)
+    if hasattr(model, "breakpoint"):
+        model.breakpoint  # noqa: B018  (raises when the branches never meet)
+    return model
+
+
+# --- noise ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Per-entry noise sd (counts): sqrt(sigma^2 + shot * lam), shot = 0 for constant noise."""
+
+    sigma: float = 2.0
+    shot: float = 0.0
+
+    @property
+    def kind(self) -> str:
+        return "constant" if self.shot == 0 else "shot"
+
+    def __call__(self, lam):
+        lam = np.clip(np.asarray(lam, dtype=float), 0.0, None)
+        return np.sqrt(self.sigma ** 2 + self.shot * lam)
+
+    def to_dict(self) -> dict:
+        return {"model": self.kind, "sigma": self.sigma, "shot": self.shot}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NoiseModel":
+        try:
+            sigma, shot = float(d.get("sigma", 2.0)), float(d.get("shot", 0.0))
+        except (TypeError, ValueError, AttributeError):
+            raise InputError(f"noise: sigma and shot must be numbers, got {d!r}") from None
+        if not (np.isfinite(sigma) and sigma > 0 and np.isfinite(shot) and shot >= 0):
+            raise InputError(f"noise: need sigma > 0 and shot >= 0, got sigma={sigma}, shot={shot}")
+        return cls(sigma, shot)
+
+
+# --- the set of models an estimator uses -------------------------------------------------
+
+def _per_unit(values, n: int, what: str, default: float):
+    if values is None:
+        return None
+    arr = np.asarray(values, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise InputError(f"units: {what} must be {n} finite numbers, got {values!r}")
+    if np.allclose(arr, default):
+        return None
+    return arr
+
+
+@dataclass(frozen=True)
+class ModelSet:
+    """Sensor, emitter, amplitude (per emitter power byte) and noise models of one platform."""
+
+    platform: Platform
+    sensor_model: Model
+    emitter_model: Model
+    amplitude_models: dict[int, Model]
+    noise: NoiseModel = field(default_factory=NoiseModel)
+    adc_ceiling: float | None = None
+    sensor_gain: np.ndarray | None = None
+    emitter_gain: np.ndarray | None = None
+    sensor_offset_rad: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+
+    def sensor(self, alpha):
+        """S(alpha), alpha in rad."""
+        return self.sensor_model(alpha)
+
+    def emitter(self, beta):
+        """E(beta), beta in rad."""
+        return self.emitter_model(beta)
+
+    def _amp(self, power: int) -> Model:
+        try:
+            return self.amplitude_models[int(power)]
+        except KeyError:
+            raise InputError(f"no amplitude model for emitter power {power} "
+                             f"(have {sorted(self.amplitude_models)})") from None
+
+    def amplitude(self, r, power: int = 255):
+        """A(r) in counts, r in cm."""
+        return self._amp(power)(r)
+
+    def inverse_amplitude(self, lam, power: int = 255):
+        """A^-1(lam) in cm; NaN where no distance gives lam."""
+        return self._amp(power).inverse(lam)
+
+    def noise_sigma(self, lam):
+        """Noise sd (counts) of an entry of expected intensity lam."""
+        return self.noise(lam)
+
+    @property
+    def powers(self) -> list[int]:
+        return sorted(self.amplitude_models)
+
+    def to_dict(self) -> dict:
+        d = {
+            "format": "droplet-rig/models",
+            "version": 1,
+            "platform": self.platform.to_dict(),
+            "sensor": self.sensor_model.to_dict(),
+            "emitter": self.emitter_model.to_dict(),
+            "amplitude": {str(p): m.to_dict() for p, m in sorted(self.amplitude_models.items())},
+            "noise": self.noise.to_dict(),
+            "adc_ceiling": self.adc_ceiling,
+        }
+        units = {}
+        if self.sensor_gain is not None:
+            units["sensor_gain"] = [float(x) for x in self.sensor_gain]
+        if self.emitter_gain is not None:
+            units["emitter_gain"] = [float(x) for x in self.emitter_gain]
+        if self.sensor_offset_rad is not None:
+            units["sensor_offset_deg"] = [float(np.rad2deg(x)) for x in self.sensor_offset_rad]
+        if units:
+            d["units"] = units
+        d.update(self.extra)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "models") -> "ModelSet":
+        if not isinstance(d, dict):
+            raise InputError(f"{where}: expected a JSON object")
+        for key in ("sensor", "emitter", "amplitude"):
+            if key not in d:
+                raise InputError(f"{where}: missing '{key}'")
+        platform = Platform.from_dict(d["platform"]) if "platform" in d else Platform.droplet()
+        amp = d["amplitude"]
+        if not isinstance(amp, dict) or not amp:
+            raise InputError(f"{where}: 'amplitude' must map power bytes to models")
+        amps = {}
+        for p, m in amp.items():
+            try:
+                pw = int(p)
+            except ValueError:
+                raise InputError(f"{where}: amplitude power {p!r} is not an integer") from None
+            if not 0 <= pw <= 255:
+                raise InputError(f"{where}: amplitude power {pw} outside 0-255")
+            amps[pw] = model_from_dict(m, f"{where}: amplitude.{p}")
+        ceiling = d.get("adc_ceiling")
+        if ceiling is not None and (isinstance(ceiling, bool) or not isinstance(ceiling, (int, float))
+                                    or not np.isfinite(ceiling) or ceiling <= 0):
+            raise InputError(f"{where}: adc_ceiling must be a positive number or null, got {ceiling!r}")
+        units = d.get("units", {}) or {}
+        offs = units.get("sensor_offset_deg")
+        known = {"format", "version", "platform", "sensor", "emitter", "amplitude", "noise",
+                 "adc_ceiling", "units"}
+        return cls(
+            platform=platform,
+            sensor_model=model_from_dict(d["sensor"], f"{where}: sensor"),
+            emitter_model=model_from_dict(d["emitter"], f"{where}: emitter"),
+            amplitude_models=amps,
+            noise=NoiseModel.from_dict(d.get("noise", {})),
+            adc_ceiling=None if ceiling is None else float(ceiling),
+            sensor_gain=_per_unit(units.get("sensor_gain"), platform.n, "sensor_gain", 1.0),
+            emitter_gain=_per_unit(units.get("emitter_gain"), platform.n, "emitter_gain", 1.0),
+            sensor_offset_rad=None if offs is None else _per_unit(
+                np.deg2rad(np.asarray(offs, dtype=float)), platform.n, "sensor_offset_deg", 0.0),
+            extra={k: v for k, v in d.items() if k not in known},
+        )
+
+    @classmethod
+    def published(cls) -> "ModelSet":
+        """The Droplet's published constants (eqs. 19-22 and the low-power model)."""
+        ref = resources.files("droplet_data") / "models" / "droplet-2013.json"
+        return cls.from_dict(json.loads(ref.read_text()), "published models")
+
+    @classmethod
+    def load(cls, path: str | Path | None) -> "ModelSet":
+        """Read a models.json file (None: the published constants); clear errors for bad files."""
+        if path is None:
+            return cls.published()
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as exc:
+            raise InputError(f"cannot read models file {p}: {exc.strerror or exc}") from None
+        try:
+            d = json.loads(text, parse_constant=_reject_constant)
+        except ValueError as exc:
+            raise InputError(f"models file {p} is not valid JSON: {exc}") from None
+        return cls.from_dict(d, f"models file {p.name}")
+
+
+def _reject_constant(name):
+    raise ValueError(f"{name} is not allowed")

@@ -1,0 +1,82 @@
+"""The robot platform: how many sensor/emitter channels, where they sit, where they point."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from analysis.errors import InputError
+
+#: The Droplet's sensor/emitter directions (deg), numbered clockwise from -30 deg
+#: (the 2013 firmware's `basis` table).
+DROPLET_ANGLES_DEG = (-30.0, -90.0, -150.0, 150.0, 90.0, 30.0)
+
+
+def wrap_angle(a):
+    """Wrap angles (rad) to (-pi, pi]."""
+    a = np.asarray(a, dtype=float)
+    w = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
+    return np.where(w == -np.pi, np.pi, w)
+
+
+@dataclass(frozen=True)
+class Platform:
+    """n channels on a circle of radius ``rho_cm``; channel k points at ``angles_rad[k]``.
+
+    Sensor k and emitter k share the same position and direction (the paper's
+    assumption); ``body_diameter_cm`` bounds the centre distance from below.
+    """
+
+    n: int
+    rho_cm: float
+    angles_rad: tuple[float, ...]
+    body_diameter_cm: float
+
+    def __post_init__(self):
+        if self.n < 3:
+            raise InputError(f"platform: n must be >= 3, got {self.n}")
+        if len(self.angles_rad) != self.n:
+            raise InputError(f"platform: {len(self.angles_rad)} angles for n = {self.n}")
+        if not self.rho_cm > 0:
+            raise InputError(f"platform: rho_cm must be > 0, got {self.rho_cm}")
+        if not self.body_diameter_cm >= 2 * self.rho_cm:
+            raise InputError("platform: body_diameter_cm must be >= 2 * rho_cm")
+
+    @classmethod
+    def droplet(cls) -> "Platform":
+        """The Droplet: n = 6, rho = 2.0 cm, body 4.4 cm, angles -30, -90, ..., 30 deg."""
+        return cls(6, 2.0, tuple(np.deg2rad(DROPLET_ANGLES_DEG)), 4.4)
+
+    @classmethod
+    def regular(cls, n: int, rho_cm: float = 2.0, body_diameter_cm: float = 4.4,
+                first_deg: float = -180.0 / 6) -> "Platform":
+        """n evenly spaced channels numbered clockwise from ``first_deg`` (the Droplet's scheme)."""
+        step = 360.0 / n
+        angles = [float(wrap_angle(np.deg2rad(first_deg - k * step))) for k in range(n)]
+        return cls(n, rho_cm, tuple(angles), body_diameter_cm)
+
+    @property
+    def angles(self) -> np.ndarray:
+        """Channel directions psi_k (rad), shape (n,)."""
+        return np.asarray(self.angles_rad, dtype=float)
+
+    @property
+    def unit_vectors(self) -> np.ndarray:
+        """(cos psi_k, sin psi_k), shape (n, 2)."""
+        a = self.angles
+        return np.stack([np.cos(a), np.sin(a)], axis=-1)
+
+    def to_dict(self) -> dict:
+        return {"n": self.n, "rho_cm": self.rho_cm,
+                "angles_deg": [float(np.rad2deg(a)) for a in self.angles_rad],
+                "body_diameter_cm": self.body_diameter_cm}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Platform":
+        try:
+            return cls(int(d["n"]), float(d["rho_cm"]),
+                       tuple(float(np.deg2rad(a)) for a in d["angles_deg"]),
+                       float(d.get("body_diameter_cm", 4.4)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"platform: {exc}") from None

@@ -1,0 +1,87 @@
+"""Tables of brightness matrices on disk: the 36 columns l_s{i}_e{j}, CSV or Parquet."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from analysis.errors import InputError
+
+FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet"}
+
+
+def intensity_columns(n: int = 6) -> list[str]:
+    """Column names of L[i, j] in row-major order: l_s{i}_e{j}, i = RX sensor, j = TX emitter."""
+    return [f"l_s{i}_e{j}" for i in range(n) for j in range(n)]
+
+
+def table_format(path: str | Path) -> str:
+    suffix = Path(path).suffix.lower()
+    if suffix not in FORMATS:
+        raise InputError(f"{path}: unknown table format {suffix or '(none)'!r}; use .csv or .parquet")
+    return FORMATS[suffix]
+
+
+def read_table(path: str | Path) -> pd.DataFrame:
+    """Read a CSV or Parquet file; a missing, truncated or foreign file is an InputError."""
+    p = Path(path)
+    fmt = table_format(p)
+    if not p.is_file():
+        raise InputError(f"{p}: no such file")
+    try:
+        if fmt == "parquet":
+            return pd.read_parquet(p)
+        return pd.read_csv(p)
+    except (OSError, ValueError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"{p}: cannot read as {fmt}: {first}") from None
+    except Exception as exc:  # pyarrow raises its own types for foreign or truncated files
+        if type(exc).__module__.startswith("pyarrow"):
+            raise InputError(f"{p}: cannot read as {fmt}: {str(exc).splitlines()[0]}") from None
+        raise
+
+
+def matrices_from_frame(df: pd.DataFrame, n: int = 6) -> np.ndarray:
+    """The brightness matrices (rows, n, n) from the l_s{i}_e{j} columns; clear errors."""
+    cols = intensity_columns(n)
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        more = f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""
+        raise InputError(f"missing intensity column(s) {', '.join(missing[:3])}{more}")
+    block = df[cols]
+    bad = [c for c in cols if not pd.api.types.is_numeric_dtype(block[c])]
+    if bad:
+        col = bad[0]
+        values = pd.to_numeric(block[col], errors="coerce")
+        row = int(np.flatnonzero(values.isna() & block[col].notna())[0]) if len(values) else 0
+        raise InputError(f"column {col} is not numeric (row {row}: {block[col].iloc[row]!r})")
+    return block.to_numpy(dtype=float).reshape(len(df), n, n)
+
+
+def frame_from_matrices(L: np.ndarray) -> pd.DataFrame:
+    """A DataFrame with the l_s{i}_e{j} columns from matrices (rows, n, n)."""
+    L = np.asarray(L)
+    n = L.shape[-1]
+    return pd.DataFrame(L.reshape(len(L), n * n), columns=intensity_columns(n))
+
+
+def write_table(df: pd.DataFrame, path: str | Path) -> None:
+    """Write CSV or Parquet atomically: a temporary file beside it, then rename."""
+    p = Path(path)
+    fmt = table_format(p)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    os.close(fd)
+    try:
+        if fmt == "parquet":
+            df.to_parquet(tmp, index=False)
+        else:
+            df.to_csv(tmp, index=False)
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

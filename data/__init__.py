@@ -1,0 +1,1 @@
+"""Shipped data: the published Droplet models and the emulator's world profiles."""

@@ -1,0 +1,1 @@
+"""The host: serial drivers, kinematics, sweep plans, run engine, datasets, CLI."""

@@ -1,0 +1,1 @@
+"""One module per `droplet-rig` subcommand (NAME, HELP, add_arguments, run)."""

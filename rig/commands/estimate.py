@@ -1,0 +1,86 @@
+"""`droplet-rig estimate`: range, bearing and heading for every row of a table of matrices."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from analysis.errors import InputError
+from analysis.estimators import ESTIMATORS, FLAG_NAMES
+from analysis.models import ModelSet
+from analysis.table import matrices_from_frame, read_table, table_format, write_table
+
+NAME = "estimate"
+HELP = "estimate range, bearing and heading from brightness matrices (CSV or Parquet)"
+DESCRIPTION = (
+    "Read a table whose 36 columns l_s{i}_e{j} hold brightness matrices (i = RX sensor, "
+    "j = TX emitter, 0-based), estimate range, bearing and heading for every row, and write "
+    "the table back with est_range_cm, est_bearing_deg, est_heading_deg and est_flag "
+    "(ok, nan, negative, no_signal, saturated, out_of_model, no_convergence). Other "
+    "columns pass through unchanged. A 'power' column, when present, gives each row's "
+    "emitter power byte."
+)
+
+#: Extra output columns an estimator may add: method name -> function(args, L, models, power, df)
+EXTRA_COLUMNS: dict = {}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("input", metavar="INPUT", help="CSV or Parquet file with the l_s{i}_e{j} columns")
+    p.add_argument("-o", "--output", metavar="OUTPUT",
+                   help="output file (.csv or .parquet); default: CSV on stdout")
+    p.add_argument("--method", default="paper", metavar="METHOD",
+                   help=f"estimator: {', '.join(sorted(ESTIMATORS))} (default: paper)")
+    p.add_argument("--models", metavar="FILE",
+                   help="models.json from `droplet-rig fit` (default: the published constants)")
+    p.add_argument("--power", type=int, default=255,
+                   help="emitter power byte when the table has no 'power' column (default 255)")
+    for hook in _ARGUMENT_HOOKS:
+        hook(p)
+
+
+#: Functions that add estimator-specific options (registered by estimator modules).
+_ARGUMENT_HOOKS: list = []
+
+
+def run(args) -> int:
+    if args.method not in ESTIMATORS:
+        raise InputError(f"unknown method {args.method!r}; choose from {', '.join(sorted(ESTIMATORS))}")
+    if args.output is not None:
+        table_format(args.output)
+        if Path(args.output).resolve() == Path(args.input).resolve():
+            raise InputError("the output file must not be the input file")
+    models = ModelSet.load(args.models)
+    df = read_table(args.input)
+    L = matrices_from_frame(df, models.platform.n)
+    if "power" in df.columns:
+        power = df["power"].to_numpy()
+        if not np.issubdtype(power.dtype, np.number) or np.isnan(power.astype(float)).any():
+            raise InputError("column power must hold integer power bytes")
+        power = power.astype(int)
+    else:
+        power = args.power
+    unknown = sorted(set(np.unique(power).tolist()) - set(models.powers))
+    if unknown:
+        raise InputError(f"no amplitude model for power {unknown[0]} in the models "
+                         f"(have {models.powers})")
+    est = ESTIMATORS[args.method](L, models, power=power)
+    out = df.copy()
+    out["est_range_cm"] = est.range_cm
+    out["est_bearing_deg"] = np.rad2deg(est.bearing)
+    out["est_heading_deg"] = np.rad2deg(est.heading)
+    out["est_flag"] = [FLAG_NAMES[int(f)] for f in est.flag]
+    extra = EXTRA_COLUMNS.get(args.method)
+    if extra is not None:
+        out = extra(args, L, models, power, out)
+    if args.output is None:
+        out.to_csv(sys.stdout, index=False)
+    else:
+        write_table(out, args.output)
+        counts = out["est_flag"].value_counts()
+        print(f"wrote {len(out)} rows to {args.output} "
+              f"({int(counts.get('ok', 0))} ok, {len(out) - int(counts.get('ok', 0))} flagged)",
+              file=sys.stderr)
+    return 0

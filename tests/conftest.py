@@ -1,0 +1,26 @@
+"""Shared fixtures: the published models on the Droplet and on n = 8 and n = 12 platforms."""
+
+import dataclasses
+
+import pytest
+
+from analysis.models import ModelSet
+from analysis.platform import Platform
+
+
+def models_on(n: int) -> ModelSet:
+    """The published models on a regular n-channel platform (n = 6 is the Droplet)."""
+    m = ModelSet.published()
+    if n == 6:
+        return m
+    return dataclasses.replace(m, platform=Platform.regular(n))
+
+
+@pytest.fixture(params=[6, 8, 12], ids=lambda n: f"n{n}")
+def models_n(request):
+    return models_on(request.param)
+
+
+@pytest.fixture
+def published():
+    return ModelSet.published()

@@ -51,18 +51,24 @@ def as_matrices(L, n: int) -> np.ndarray:
 
 
 def screen(L: np.ndarray, adc_ceiling=None) -> np.ndarray:
-    """Flag codes (batch shape) for degenerate matrices; Flag.OK where usable."""
+    """Flag codes (batch shape) for degenerate matrices; Flag.OK where usable.
+
+    Whole-batch checks first, so a clean batch costs one pass and a row-sum.
+    """
     flat = L.reshape(L.shape[:-2] + (-1,))
-    hi = flat.max(axis=-1)   # NaN propagates through max and min
-    lo = flat.min(axis=-1)
-    flag = np.full(hi.shape, Flag.OK, dtype=np.int8)
-    with np.errstate(invalid="ignore"):
-        finite = np.isfinite(hi) & np.isfinite(lo)
-        flag[~finite] = Flag.NAN
-        flag[finite & (lo < 0)] = Flag.NEGATIVE
-        flag[(flag == Flag.OK) & (hi <= 0)] = Flag.NO_SIGNAL
-        if adc_ceiling is not None:
-            flag[(flag == Flag.OK) & (lo >= adc_ceiling)] = Flag.SATURATED
+    flag = np.full(flat.shape[:-1], Flag.OK, dtype=np.int8)
+    with np.errstate(invalid="ignore", over="ignore"):
+        total = np.einsum("...k->...", flat)
+        if not np.isfinite(total).all():
+            finite = np.isfinite(flat).all(axis=-1)
+            flag[~finite] = Flag.NAN
+            flat = np.where(np.isfinite(flat), flat, 0.0)
+        if flat.size and flat.min() < 0:
+            flag[(flag == Flag.OK) & (flat < 0).any(axis=-1)] = Flag.NEGATIVE
+        # with no negative entry, "every entry zero" is "the total is zero"
+        flag[(flag == Flag.OK) & (np.einsum("...k->...", flat) <= 0)] = Flag.NO_SIGNAL
+        if adc_ceiling is not None and flat.size and flat.max() >= adc_ceiling:
+            flag[(flag == Flag.OK) & (flat.min(axis=-1) >= adc_ceiling)] = Flag.SATURATED
     return flag
 
 
@@ -75,10 +81,22 @@ def finite_or_zero(L: np.ndarray, flag: np.ndarray) -> np.ndarray:
 
 def powers_for(power, batch_shape) -> np.ndarray:
     """The emitter power byte of each matrix, broadcast to the batch shape."""
-    p = np.broadcast_to(np.asarray(power), batch_shape)
+    p = np.asarray(power)
     if not np.issubdtype(p.dtype, np.number) or np.any(~np.isfinite(p.astype(float))):
         raise InputError("emitter power must be numeric")
-    return p.astype(int)
+    return np.broadcast_to(p.astype(int), batch_shape)
+
+
+def by_power(func, values: np.ndarray, power: np.ndarray) -> np.ndarray:
+    """Apply ``func(values, p)`` per distinct power byte p (one call when all rows share it)."""
+    first = power.flat[0] if power.size else 255
+    if power.size == 0 or (power == first).all():
+        return np.asarray(func(values, int(first)), dtype=float)
+    out = np.full(values.shape, np.nan)
+    for p in np.unique(power):
+        sel = power == p
+        out[sel] = func(values[sel], int(p))
+    return out
 
 
 def finish(R, theta, phi, pi_, pj, flag) -> Estimate:

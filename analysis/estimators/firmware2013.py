@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from analysis.estimators.common import Estimate, as_matrices, finish, finite_or_zero, powers_for, screen
+from analysis.estimators.common import (
+    Estimate, as_matrices, by_power, finish, finite_or_zero, powers_for, screen,
+)
 from analysis.models import PaperEmitter, PaperSensor
 from analysis.platform import wrap_angle
 
@@ -66,12 +68,9 @@ def estimate(L, models, power=255) -> Estimate:
     ec = _int_abs_branch(models.sensor_model, alpha) * _int_abs_branch(models.emitter_model, beta)
     lam_best = np.take_along_axis(
         B.reshape(batch + (n * n,)), (best_s * n + best_e)[..., None], -1)[..., 0].astype(float)
-    initial = np.full(batch, np.nan)
     with np.errstate(divide="ignore", invalid="ignore"):
         amp = np.where(ec > 0, lam_best / ec, np.nan)
-    for p in np.unique(power):
-        sel = power == p
-        initial[sel] = models.inverse_amplitude(amp[sel], int(p)) + 2 * rho
+    initial = by_power(models.inverse_amplitude, amp, power) + 2 * rho
 
     # the refinement pair: the first largest entry in the firmware's [emitter][sensor] order
     flat_es = np.swapaxes(B, -1, -2).reshape(batch + (n * n,))
@@ -84,12 +83,9 @@ def estimate(L, models, power=255) -> Estimate:
     a = wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - psi[s])
     b = wrap_angle(np.arctan2(-d[..., 1], -d[..., 0]) - psi[e] - heading)
     se = _int_abs_branch(models.sensor_model, a) * _int_abs_branch(models.emitter_model, b)
-    mag = np.full(batch, np.nan)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(se != 0, lam / se, np.nan)
-    for p in np.unique(power):
-        sel = power == p
-        mag[sel] = models.inverse_amplitude(ratio[sel], int(p))
+    mag = by_power(models.inverse_amplitude, ratio, power)
     calc = mag[..., None] * np.stack([np.cos(a), np.sin(a)], -1) + rho * (basis[s] - basis[e])
     R = np.hypot(calc[..., 0], calc[..., 1])
     R = np.where(lam > BASELINE_NOISE_THRESHOLD, R, 0.0)

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from analysis.estimators.common import Estimate, as_matrices, finish, finite_or_zero, powers_for, screen
+from analysis.estimators.common import (
+    Estimate, as_matrices, by_power, finish, finite_or_zero, powers_for, screen,
+)
 from analysis.forward import pair_geometry_of, sensor_directions
 from analysis.platform import wrap_angle
 
@@ -28,14 +30,6 @@ def bearing_and_heading(L: np.ndarray, platform, sensor_offset_rad=None):
     arg_phi = np.arctan2(T @ np.sin(psi), T @ np.cos(psi))
     phi = wrap_angle(theta + np.pi - arg_phi)
     return wrap_angle(theta), phi
-
-
-def _inverse_by_power(models, lam, power):
-    out = np.full(lam.shape, np.nan)
-    for p in np.unique(power):
-        sel = power == p
-        out[sel] = models.inverse_amplitude(lam[sel], int(p))
-    return out
 
 
 def _calibrated(L, models):
@@ -72,7 +66,7 @@ def estimate(L, models, power=255) -> Estimate:
     beta0 = wrap_angle(theta + np.pi - phi - platform.angles[pj])
     se0 = np.real(models.sensor(alpha0) * models.emitter(beta0))
     with np.errstate(divide="ignore", invalid="ignore"):
-        r_far = _inverse_by_power(models, np.where(se0 > 0, lam / se0, np.nan), power)
+        r_far = by_power(models.inverse_amplitude, np.where(se0 > 0, lam / se0, np.nan), power)
     R0 = r_far + 2 * platform.rho_cm
 
     # refinement (eqs. 11-12, 17-18): the pair's geometry at R0
@@ -80,7 +74,7 @@ def estimate(L, models, power=255) -> Estimate:
         platform, np.where(np.isfinite(R0), R0, 1.0), theta, phi, pi_, pj, offset)
     se = np.real(models.sensor(alpha) * models.emitter(beta))
     with np.errstate(divide="ignore", invalid="ignore"):
-        r = _inverse_by_power(models, np.where(se > 0, lam / se, np.nan), power)
+        r = by_power(models.inverse_amplitude, np.where(se > 0, lam / se, np.nan), power)
     ihat = platform.unit_vectors[pi_]
     jang = phi + platform.angles[pj]
     jhat = np.stack([np.cos(jang), np.sin(jang)], axis=-1)

@@ -12,7 +12,8 @@ from analysis.platform import Platform, wrap_angle
 
 from conftest import models_on
 
-poses = st.tuples(st.floats(6.0, 40.0), st.floats(-np.pi, np.pi), st.floats(-np.pi, np.pi))
+# R > 7 cm keeps every r_ij beyond the amplitude law's pole r0 = 3 cm (n = 12 faces channels at R - 4)
+poses = st.tuples(st.floats(7.5, 40.0), st.floats(-np.pi, np.pi), st.floats(-np.pi, np.pi))
 ns = st.sampled_from([6, 8, 12])
 
 

@@ -1,0 +1,1 @@
+"""Throughput and scaling benchmarks (python -m benchmarks.run)."""

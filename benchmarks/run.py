@@ -1,0 +1,42 @@
+"""Run every benchmark, print a table of figures, and write them to a JSON file.
+
+    .venv/bin/python -m benchmarks.run [--quick] [--only NAME ...] [-o FILE]
+
+Each figure is measured in the same run as its baseline (a Python loop beside the
+vectorised code, one measurement a command beside N a command), so ratios hold on a
+noisy machine. Not part of the test suite.
+"""
+
+from __future__ import annotations
+
+import benchmarks.common  # noqa: F401  (pins one BLAS thread before numpy loads)
+
+import argparse
+import sys
+
+from benchmarks import sections
+from benchmarks.common import Results
+
+
+def main(argv=None) -> int:
+    names = list(sections.SECTIONS)
+    p = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run, figures not final)")
+    p.add_argument("--only", nargs="+", choices=names, metavar="NAME",
+                   help=f"run only these sections ({', '.join(names)})")
+    p.add_argument("-o", "--output", default="benchmarks/results.json", help="JSON output file")
+    args = p.parse_args(argv)
+    results = Results()
+    print(f"machine: {results.machine}")
+    print(f"{'':5}{'figure':<58} {'value':>14} {'unit':<14} {'target':<16} note")
+    for name in args.only or names:
+        print(f"--- {name}", flush=True)
+        sections.SECTIONS[name](results, quick=args.quick)
+    results.write(args.output)
+    missed = [f.name for f in results.figures if f.passed is False]
+    print(f"wrote {args.output}; {len(results.figures)} figures, {len(missed)} below target")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

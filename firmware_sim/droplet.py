@@ -1,0 +1,364 @@
+"""The Droplet pair: RX on the serial console, TX answering its IR requests.
+
+A pure state machine (docs/architecture.md, "Emulator"): `feed(bytes)` takes
+console input and returns what the device sends at once (the echo, instant
+replies); `advance(dt)` lets `dt` virtual seconds pass and returns what was
+sent meanwhile; `next_event()` says how long until the device next has
+something to do. No I/O, no wall clock, no threads; all randomness comes from
+the `numpy.random.Generator` it is given.
+
+docs/protocol.md ("Droplet console") is the byte-for-byte reference.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable, Generator, Iterator
+
+import numpy as np
+
+from . import physics, rnb2013, sensing
+from .world import UntabulatedPowerError, World
+
+__all__ = [
+    "DropletPair", "Measurement", "PoseFn",
+    "BUFFER_SIZE", "MAX_PENDING_LINES", "MAX_TRIES", "RNB_N_MAX",
+    "POST_BROADCAST_DELAY_S", "TIME_FOR_SET_IR_POWERS_S", "TIME_FOR_GET_IR_VALS_S",
+    "DELAY_BETWEEN_RB_MEASUREMENTS_S", "DELAY_BETWEEN_RB_TRANSMISSIONS_S", "RETRY_DELAY_S",
+    "baseline_time_s", "try_time_s", "matrix_time_s", "failure_time_s",
+]
+
+PoseFn = Callable[[], tuple[float, float, float]]
+
+# 2013 firmware timing (Range_Algorithms.h, Range_Algorithms.c), seconds
+POST_BROADCAST_DELAY_S = 0.015            # after the IR request
+TIME_FOR_SET_IR_POWERS_S = 0.002          # TX sets its digipots, RX waits the same
+TIME_FOR_GET_IR_VALS_S = 0.002            # one reading of all sensors
+DELAY_BETWEEN_RB_MEASUREMENTS_S = 0.005   # after each reading
+DELAY_BETWEEN_RB_TRANSMISSIONS_S = 0.035  # after each emitter
+RETRY_DELAY_S = 1.0                       # before each retry
+MAX_TRIES = 5
+
+BUFFER_SIZE = 32          # console input buffer; 31 characters plus the terminating NUL
+MAX_PENDING_LINES = 16    # complete lines kept while a command runs; more are dropped
+RNB_N_MAX = 1000          # rnb_n count is capped here
+_EPS = 1e-9               # virtual-time tolerance (s)
+
+
+def baseline_time_s() -> float:
+    """Virtual seconds for the baseline reading taken once per rnb_c."""
+    return TIME_FOR_GET_IR_VALS_S
+
+
+def try_time_s(n: int = 6) -> float:
+    """Virtual seconds for one request + sampling of n emitters (0.521 s for n = 6)."""
+    per_emitter = ((sensing.NUMBER_OF_RB_MEASUREMENTS - 1)
+                   * (TIME_FOR_GET_IR_VALS_S + DELAY_BETWEEN_RB_MEASUREMENTS_S)
+                   + DELAY_BETWEEN_RB_TRANSMISSIONS_S)
+    return POST_BROADCAST_DELAY_S + TIME_FOR_SET_IR_POWERS_S + n * per_emitter
+
+
+def matrix_time_s(n: int = 6) -> float:
+    """Virtual seconds from `rnb_c` to its result line when the first try is heard (0.523 s)."""
+    return baseline_time_s() + try_time_s(n)
+
+
+def failure_time_s(n: int = 6) -> float:
+    """Virtual seconds from `rnb_c` to the give-up error: baseline, 5 tries, 4 pauses of 1 s."""
+    return baseline_time_s() + MAX_TRIES * try_time_s(n) + (MAX_TRIES - 1) * RETRY_DELAY_S
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """The last rnb_c outcome, for the emulator's own bookkeeping and tests.
+
+    pose: the true (R cm, theta rad, phi rad) at the last try; truth: the
+    noise-free L[i, j] of that try (None if TX did not blast); matrix: the
+    measured M[i, j] (row = RX sensor); attempts: tries used; ok: a line was
+    printed; spurious: that line came from an unheard request.
+    """
+
+    pose: tuple[float, float, float]
+    power: int
+    truth: np.ndarray | None
+    matrix: np.ndarray
+    attempts: int
+    ok: bool
+    spurious: bool
+    clock: float
+
+
+_Job = Generator[float, None, None]
+
+
+class DropletPair:
+    """RX (console) + TX (over emulated IR), 2013 firmware plus documented extensions.
+
+    world: the World; rng: seeded numpy Generator; pose: callable returning
+    the true (R_cm, theta_rad, phi_rad) at the moment of measurement.
+    """
+
+    def __init__(self, world: World, rng: np.random.Generator, pose: PoseFn):
+        self.world = world
+        self.rng = rng
+        self.pose = pose
+        self.reset()
+
+    # -- state ---------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Power-on state: empty buffers, clock 0, power 255, target [ir] tx_id, checksum off."""
+        self._now = 0.0
+        self._line = bytearray()
+        self._pending: deque[bytes] = deque()
+        self._job: _Job | None = None
+        self._due = 0.0
+        self._out = bytearray()
+        self.power = 255 if 255 in self.world.powers else self.world.powers[-1]
+        self.target_id = self.world.ir.tx_id
+        self.checksum = False
+        self.last: Measurement | None = None
+
+    @property
+    def clock(self) -> float:
+        """Virtual seconds this device has spent since reset."""
+        return self._now
+
+    @property
+    def busy(self) -> bool:
+        """A command is running (its reply is not complete yet)."""
+        return self._job is not None
+
+    # -- the Emulator interface ----------------------------------------------
+
+    def feed(self, data: bytes) -> bytes:
+        """Console input; returns the echo and any reply produced at once."""
+        for byte in bytes(data):
+            self._out.append(byte)                 # every received character is echoed
+            if byte in (0x0D, 0x0A):
+                if self._line:
+                    line = bytes(self._line)
+                    self._line.clear()
+                    if self._job is None:
+                        self._start(line)
+                    elif len(self._pending) < MAX_PENDING_LINES:
+                        self._pending.append(line)
+            elif len(self._line) < BUFFER_SIZE - 1:
+                self._line.append(byte)
+        return self._take()
+
+    def advance(self, dt: float) -> bytes:
+        """Let dt virtual seconds pass (dt >= 0); returns the output produced meanwhile."""
+        if dt < 0:
+            raise ValueError(f"dt must be >= 0, got {dt}")
+        target = self._now + dt
+        while self._job is not None and self._due <= target + _EPS:
+            self._now = max(self._now, self._due)
+            self._step()
+        self._now = max(self._now, target)
+        return self._take()
+
+    def next_event(self) -> float | None:
+        """Virtual seconds until the running command's next step; None when idle."""
+        if self._job is None:
+            return None
+        return max(0.0, self._due - self._now)
+
+    # -- job machinery -------------------------------------------------------
+
+    def _take(self) -> bytes:
+        out = bytes(self._out)
+        self._out.clear()
+        return out
+
+    def _start(self, line: bytes) -> None:
+        self._job = self._command(line)
+        self._step()
+
+    def _step(self) -> None:
+        while self._job is not None:
+            try:
+                delay = next(self._job)
+            except StopIteration:
+                self._job = None
+                if self._pending:
+                    self._job = self._command(self._pending.popleft())
+                    continue
+                return
+            self._due = self._now + delay
+            if delay > _EPS:
+                return
+
+    def _write(self, text: str, *, checked: bool = False) -> None:
+        data = text.encode("latin-1")
+        if checked and self.checksum:
+            data += b" *%08X" % (zlib.crc32(data) & 0xFFFFFFFF)
+        self._out += data + b"\r\n"
+
+    def _error(self, text: str) -> None:
+        self._write("ERROR: " + text, checked=True)
+
+    # -- commands ------------------------------------------------------------
+
+    def _command(self, line: bytes) -> _Job:
+        text = line.decode("latin-1")
+        word, _, args = text.partition(" ")
+        handler = self._HANDLERS.get(word)
+        if handler is None:
+            self._write(f"\tCommand ( {word} ) not recognized.")
+            return _done()
+        return handler(self, args)
+
+    def _bad(self, args: str) -> _Job:
+        self._error(f"bad argument ( {args} )")
+        return _done()
+
+    def _parse_power(self, token: str) -> int | None:
+        """A power byte 0-255 in decimal, or None."""
+        if not token.isdigit() or not token.isascii() or len(token) > 3:
+            return None
+        p = int(token)
+        return p if p <= 255 else None
+
+    def _check_power(self, power: int) -> bool:
+        try:
+            self.world.amplitude_model(power)
+        except UntabulatedPowerError:
+            self._error(f"no amplitude table for power {power}")
+            return False
+        return True
+
+    def _cmd_get_id(self, args: str) -> _Job:
+        self._write(f"My ID is: {self.world.ir.rx_id:04X}")
+        return _done()
+
+    def _cmd_sim_clock(self, args: str) -> _Job:
+        self._write(f"Clock: {self._now:.3f} s")
+        return _done()
+
+    def _cmd_rnb_tx(self, args: str) -> _Job:
+        tok = args.split()
+        if len(tok) != 1:
+            return self._bad(args)
+        t = tok[0][2:] if tok[0][:2].lower() == "0x" else tok[0]
+        if not (1 <= len(t) <= 4) or any(c not in "0123456789abcdefABCDEF" for c in t):
+            return self._bad(args)
+        self.target_id = int(t, 16)
+        self._write(f"TX ID: {self.target_id:04X}")
+        return _done()
+
+    def _cmd_rnb_pw(self, args: str) -> _Job:
+        tok = args.split()
+        p = self._parse_power(tok[0]) if len(tok) == 1 else None
+        if p is None:
+            return self._bad(args)
+        if self._check_power(p):
+            self.power = p
+            self._write(f"TX power: {p}")
+        return _done()
+
+    def _cmd_rnb_ck(self, args: str) -> _Job:
+        tok = args.split()
+        if tok not in (["0"], ["1"]):
+            return self._bad(args)
+        self.checksum = tok == ["1"]
+        self._write("Checksum: on" if self.checksum else "Checksum: off")
+        return _done()
+
+    def _cmd_rnb_c(self, args: str) -> _Job:
+        tok = args.split()
+        if len(tok) > 1:
+            return self._bad(args)
+        p = self.power if not tok else self._parse_power(tok[0])
+        if p is None:
+            return self._bad(args)
+        if not self._check_power(p):
+            return _done()
+        return self._collect_job(p)
+
+    def _collect_job(self, power: int) -> _Job:
+        yield from self._collect(power)
+
+    def _cmd_rnb_n(self, args: str) -> _Job:
+        tok = args.split()
+        if not 1 <= len(tok) <= 2 or not tok[0].isdigit() or not tok[0].isascii():
+            return self._bad(args)
+        count = min(int(tok[0]), RNB_N_MAX)
+        p = self.power if len(tok) == 1 else self._parse_power(tok[1])
+        if p is None:
+            return self._bad(args)
+        if not self._check_power(p):
+            return _done()
+        return self._rnb_n_job(count, p)
+
+    def _rnb_n_job(self, count: int, power: int) -> _Job:
+        ok = 0
+        for _ in range(count):
+            ok += yield from self._collect(power)
+        self._write(f"RNB done: {ok}/{count}")
+
+    def _cmd_rnb_b(self, args: str) -> _Job:
+        yield try_time_s(self.world.platform.n)   # broadcast "rnb_r", then blast: no reply
+
+    def _cmd_ir_read(self, args: str) -> _Job:
+        v = sensing.sensor_sample(self.world, self.rng)
+        yield TIME_FOR_GET_IR_VALS_S
+        self._write("IR: " + " ".join(str(int(x)) for x in v))
+
+    _HANDLERS = {
+        "get_id": _cmd_get_id,
+        "rnb_c": _cmd_rnb_c,
+        "rnb_b": _cmd_rnb_b,
+        "rnb_tx": _cmd_rnb_tx,
+        "rnb_pw": _cmd_rnb_pw,
+        "rnb_n": _cmd_rnb_n,
+        "ir_read": _cmd_ir_read,
+        "rnb_ck": _cmd_rnb_ck,
+        "sim_clock": _cmd_sim_clock,
+    }
+
+    # -- the measurement -----------------------------------------------------
+
+    def _collect(self, power: int) -> Generator[float, None, bool]:
+        """One rnb_c: baseline, up to 5 tries 1 s apart, then the result or error line."""
+        w = self.world
+        n = w.platform.n
+        baseline = None                     # taken with the first try's readings
+        yield baseline_time_s()
+        for attempt in range(1, MAX_TRIES + 1):
+            if attempt > 1:
+                yield RETRY_DELAY_S
+            lost = self.rng.random() < w.ir.loss
+            unheard = lost or self.target_id != w.ir.tx_id
+            yield POST_BROADCAST_DELAY_S + TIME_FOR_SET_IR_POWERS_S
+            pose = tuple(float(x) for x in self.pose())
+            truth = None if unheard else physics.brightness_matrix(w, *pose, power=power)
+            m, baseline = sensing.measure_matrix(w, self.rng, truth, baseline)
+            yield try_time_s(n) - POST_BROADCAST_DELAY_S - TIME_FOR_SET_IR_POWERS_S
+            if sensing.heard(m):
+                self.last = Measurement(pose, power, truth, m, attempt, True, unheard, self._now)
+                self._write(self._result_line(m, power), checked=True)
+                return True
+        self.last = Measurement(pose, power, truth, m, MAX_TRIES, False, False, self._now)
+        self._error("Gave up hearing from other droplet.")
+        return False
+
+    def _result_line(self, m: np.ndarray, power: int) -> str:
+        """The Mathematica-style result line; the matrix printed [emitter][sensor]."""
+        p = self.world.platform
+        rng_cm, bearing, heading = rnb2013.estimate(m, power, p.angles_rad, p.sensor_radius_cm)
+        lam = ",".join("{" + ",".join(str(int(v)) for v in row) + "}" for row in m.T)
+        return ("{Range-> %f,Bearing-> %f,Heading-> %f,ID-> %u,\\[Lambda]->{%s}}"
+                % (rng_cm, _deg(bearing), _deg(heading), self.world.ir.tx_id, lam))
+
+
+def _deg(rad: float) -> float:
+    """The firmware's rad_to_deg: pretty_angle, then degrees."""
+    return rnb2013.pretty_angle(rad) / np.pi * 180.0 if np.isfinite(rad) else rad
+
+
+def _done() -> Iterator[float]:
+    """A job that has already finished (its reply was written at once)."""
+    return iter(())

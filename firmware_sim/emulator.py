@@ -1,0 +1,209 @@
+"""The rig: one world, one virtual clock, the gantry and the Droplet pair.
+
+`Rig` drives both device state machines forward in time consistently and owns
+each device's serial fault injection, so both transports (ptys and ``sim://``)
+behave alike. Transports only move bytes: ``feed(device, data)`` and
+``read(device)``, and ask the rig how far to let time run:
+
+- virtual mode (default): ``step()`` jumps to the next event whenever the host
+  is waiting, so the rig runs as fast as the host asks;
+- paced mode (``speedup=X``; ``realtime`` = 1): ``sync()`` runs the clock to
+  X times the wall seconds elapsed, ``wall_wait()`` says how long to sleep.
+
+The Droplet's truth pose comes from the gantry's *actual* axes through the
+world's ``[gantry]`` mount (docs/architecture.md, "Gantry kinematics").
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from .clock import Pacer, VirtualClock
+from .droplet import DropletPair
+from .faults import DEVICES, SerialFaults, parse_fault_overrides
+from .gantry import Gantry
+from .world import World, load_world
+
+_TWO_PI = 2.0 * math.pi
+
+
+def wrap_angle(a: float) -> float:
+    """Wrap radians to (-pi, pi]."""
+    return math.pi - ((math.pi - a) % _TWO_PI)
+
+
+def mount_pose(mount, x_mm: float, y_deg: float, z_deg: float) -> tuple[float, float, float]:
+    """Gantry axes -> (R_cm, theta_rad, phi_rad) through a [gantry] mount."""
+    a_rx = math.radians(y_deg - mount.rx_zero_deg)
+    a_tx = math.radians(z_deg - mount.tx_zero_deg)
+    return (mount.r_at_home_cm + x_mm / 10.0, wrap_angle(-a_rx), wrap_angle(a_tx - a_rx))
+
+
+def resolve_world(world=None, faults=None) -> World:
+    """A World from a World, a path or None (the shipped default), with
+    ``faults`` overrides (``["gantry.limit_hit=0.1"]`` or a mapping) applied."""
+    if not isinstance(world, World):
+        world = load_world(None if world is None else Path(world))
+    overrides = parse_fault_overrides(faults)
+    return world.with_overrides(overrides) if overrides else world
+
+
+class Rig:
+    """World + clock + gantry + Droplet pair (+ serial faults per device).
+
+    world: World, TOML path or None (default world); seed: int or None (the
+    world's ``seed``; if that is unset too, fresh entropy, kept in
+    ``self.seed``); speedup: None = virtual time, X = X times real time;
+    realtime: speedup 1; faults: fault overrides as for ``--fault``.
+    All methods are safe to call from several threads (``self.lock``).
+    """
+
+    def __init__(self, world=None, seed: int | None = None, *, speedup: float | None = None,
+                 realtime: bool = False, faults=None):
+        self.world = resolve_world(world, faults)
+        if seed is None:
+            seed = self.world.seed
+        ss = np.random.SeedSequence(seed)
+        self.seed = int(ss.entropy) if seed is None else int(seed)
+        rg, rd, fg, fd = (np.random.default_rng(s) for s in ss.spawn(4))
+        if realtime and speedup is None:
+            speedup = 1.0
+        self.pacer = Pacer(speedup) if speedup is not None else None
+        self.lock = threading.RLock()
+        self.clock = VirtualClock()
+        gf = self.world.faults.gantry
+        self.gantry = Gantry(rg, settings=self.world.gantry.settings_map,
+                             encoder_resolution_mm=self.world.gantry.encoder_resolution_mm,
+                             missed_steps=gf.missed_steps, missed_steps_mm=gf.missed_steps_mm,
+                             limit_hit=gf.limit_hit)
+        self.droplet = DropletPair(self.world, rd, self.pose)
+        self.faults = {"gantry": SerialFaults(gf, fg),
+                       "droplet": SerialFaults(self.world.faults.droplet, fd)}
+        self._devices = {"gantry": self.gantry, "droplet": self.droplet}
+        self._connected = {d: True for d in DEVICES}
+        for name, dev in self._devices.items():
+            self._emit(name, dev.advance(0.0))
+
+    @property
+    def virtual(self) -> bool:
+        """True in pure virtual time (no pacing)."""
+        return self.pacer is None
+
+    @property
+    def now(self) -> float:
+        """Virtual seconds since the rig was built."""
+        return self.clock.now
+
+    def pose(self) -> tuple[float, float, float]:
+        """The true (R_cm, theta_rad, phi_rad) from the gantry's actual axes."""
+        return mount_pose(self.world.gantry, *self.gantry.actual_position())
+
+    # -- bytes
+    def feed(self, device: str, data: bytes) -> bool:
+        """Host bytes for ``device``; True if the port vanishes now (the
+        transport must then close it and call ``disconnect``)."""
+        with self.lock:
+            if not self._connected[device]:
+                return False
+            data, vanish = self.faults[device].inbound(bytes(data))
+            if data:
+                self._emit(device, self._devices[device].feed(data))
+            return vanish
+
+    def read(self, device: str) -> bytes:
+        """The bytes ``device`` has put on the wire so far (drains them)."""
+        with self.lock:
+            return self.faults[device].release(self.clock.now)
+
+    def has_output(self, device: str) -> bool:
+        with self.lock:
+            return self.faults[device].has_ready(self.clock.now)
+
+    def disconnect(self, device: str) -> None:
+        """The port went away: in-flight bytes are lost, output is discarded."""
+        with self.lock:
+            self._connected[device] = False
+            self.faults[device].clear()
+
+    def reconnect(self, device: str) -> None:
+        """The port is back. The gantry's Arduino resets (banner, Alarm, step
+        counters lost); the Droplet keeps its state."""
+        with self.lock:
+            self._connected[device] = True
+            self.faults[device].clear()
+            if device == "gantry":
+                self._emit(device, self.gantry.power_cycle())
+
+    def greet(self, device: str) -> None:
+        """A host has just opened the port: drop stale output; the gantry shows
+        its banner (as an Arduino does after the auto-reset on open)."""
+        with self.lock:
+            self.faults[device].clear()
+            if device == "gantry":
+                self._emit(device, self.gantry.greeting())
+
+    def connected(self, device: str) -> bool:
+        return self._connected[device]
+
+    def _emit(self, device: str, out: bytes) -> None:
+        if out and self._connected[device]:
+            self.faults[device].outbound(out, self.clock.now)
+
+    # -- time
+    def next_event(self) -> float | None:
+        """Virtual seconds until any device (or held-back output) is due."""
+        with self.lock:
+            best = None
+            now = self.clock.now
+            for name, dev in self._devices.items():
+                for t in (dev.next_event(), self.faults[name].next_release(now)):
+                    if t is not None and (best is None or t < best):
+                        best = t
+            return best
+
+    def advance(self, dt: float) -> None:
+        """Run both devices ``dt`` virtual seconds, stopping at every event."""
+        with self.lock:
+            left = max(float(dt), 0.0)
+            idle_steps = 0
+            while True:
+                ne = self.next_event()
+                step = left if ne is None or ne > left else ne
+                self.clock.advance(step)
+                for name, dev in self._devices.items():   # gantry first: pose() is current
+                    self._emit(name, dev.advance(step))
+                left -= step
+                idle_steps = idle_steps + 1 if step <= 1e-12 else 0
+                if left <= 1e-12 and (ne is None or ne > 1e-12 or idle_steps > 100):
+                    return
+
+    def step(self) -> bool:
+        """Virtual mode: jump to the next event. False if nothing is pending."""
+        with self.lock:
+            ne = self.next_event()
+            if ne is None:
+                return False
+            self.advance(ne)
+            return True
+
+    def sync(self) -> None:
+        """Paced mode: run the clock up to the pacer's target."""
+        if self.pacer is None:
+            return
+        with self.lock:
+            target = self.pacer.target(self.clock.now)
+            if target > self.clock.now:
+                self.advance(target - self.clock.now)
+
+    def wall_wait(self) -> float | None:
+        """Paced mode: wall seconds until the next event (None: nothing pending)."""
+        ne = self.next_event()
+        if ne is None:
+            return None
+        if self.pacer is None:
+            return 0.0
+        return self.pacer.wall_seconds(ne)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from analysis.crlb import bound
 from analysis.errors import InputError
 from analysis.estimators import ESTIMATORS, FLAG_NAMES
 from analysis.models import ModelSet
@@ -20,7 +21,9 @@ DESCRIPTION = (
     "the table back with est_range_cm, est_bearing_deg, est_heading_deg and est_flag "
     "(ok, nan, negative, no_signal, saturated, out_of_model, no_convergence). Other "
     "columns pass through unchanged. A 'power' column, when present, gives each row's "
-    "emitter power byte."
+    "emitter power byte. --method ml is the maximum-likelihood estimate under the models "
+    "and their noise model; --crlb adds the Cramer-Rao bound at the estimated pose "
+    "(crlb_range_cm, crlb_bearing_deg, crlb_heading_deg)."
 )
 
 #: Extra output columns an estimator may add: method name -> function(args, L, models, power, df)
@@ -37,6 +40,9 @@ def add_arguments(p) -> None:
                    help="models.json from `droplet-rig fit` (default: the published constants)")
     p.add_argument("--power", type=int, default=255,
                    help="emitter power byte when the table has no 'power' column (default 255)")
+    p.add_argument("--crlb", action="store_true",
+                   help="add the Cramer-Rao bound on the standard deviations at the estimated "
+                   "pose: crlb_range_cm, crlb_bearing_deg, crlb_heading_deg")
     for hook in _ARGUMENT_HOOKS:
         hook(p)
 
@@ -72,6 +78,13 @@ def run(args) -> int:
     out["est_bearing_deg"] = np.rad2deg(est.bearing)
     out["est_heading_deg"] = np.rad2deg(est.heading)
     out["est_flag"] = [FLAG_NAMES[int(f)] for f in est.flag]
+    if args.crlb:
+        ok = np.isfinite(est.range_cm)
+        b = bound(models, np.where(ok, est.range_cm, 10.0), np.where(ok, est.bearing, 0.0),
+                  np.where(ok, est.heading, 0.0), power)
+        out["crlb_range_cm"] = np.where(ok, b.range_cm, np.nan)
+        out["crlb_bearing_deg"] = np.where(ok, np.rad2deg(b.bearing), np.nan)
+        out["crlb_heading_deg"] = np.where(ok, np.rad2deg(b.heading), np.nan)
     extra = EXTRA_COLUMNS.get(args.method)
     if extra is not None:
         out = extra(args, L, models, power, out)

@@ -1,0 +1,312 @@
+"""A GRBL 1.1 client for the gantry: send-and-wait streaming, status, homing, alarms.
+
+One command a line; each is answered ``ok`` or ``error:N`` (streaming waits for
+that answer before the next line). ``ok`` means accepted, not finished: a move
+is complete when the status report says ``Idle`` at the commanded machine
+position. Moves are absolute in machine coordinates, ``G53 G0 X.. Y.. Z..``
+(G53 ignores every work offset, so nothing depends on G54 being zero).
+
+Status reports look like ``<Idle|MPos:-10.000,-360.000,-180.000|FS:0,0|Enc:-10.012>``;
+fields may come in any order and unknown fields are kept. ``Enc`` is this rig's
+extension: the linear actuator's encoder in mm.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from dataclasses import dataclass, field
+
+from rig.link import Link, LinkTimeout
+
+BANNER_RE = re.compile(r"^Grbl (\S+) \['\$' for help\]$")
+
+#: GRBL 1.1 error codes (the ones a rig meets; others print as "error:N").
+ERROR_CODES = {
+    1: "G-code words consist of a letter and a value. Letter was not found",
+    2: "Numeric value format is not valid or missing an expected value",
+    3: "Grbl '$' system command was not recognized or supported",
+    4: "Negative value received for an expected positive value",
+    5: "Homing cycle is not enabled via settings",
+    6: "Minimum step pulse time must be greater than 3usec",
+    7: "EEPROM read failed. Reset and restored to default values",
+    8: "Grbl '$' command cannot be used unless Grbl is IDLE",
+    9: "G-code locked out during alarm or jog state",
+    10: "Soft limits cannot be enabled without homing also enabled",
+    11: "Max characters per line exceeded. Line was not processed and executed",
+    12: "Grbl '$' setting value exceeds the maximum step rate supported",
+    13: "Safety door detected as opened and door state initiated",
+    14: "Build info or startup line exceeded EEPROM line length limit",
+    15: "Jog target exceeds machine travel. Command ignored",
+    16: "Jog command with no '=' or contains prohibited g-code",
+    17: "Laser mode requires PWM output",
+    20: "Unsupported or invalid g-code command found in block",
+    21: "More than one g-code command from same modal group found in block",
+    22: "Feed rate has not yet been set or is undefined",
+    23: "G-code command in block requires an integer value",
+    24: "Two G-code commands that both require the use of the XYZ axis words were detected in the block",
+    25: "A G-code word was repeated in the block",
+    26: "A G-code command implicitly or explicitly requires XYZ axis words in the block, but none were detected",
+    27: "N line number value is not within the valid range of 1 - 9,999,999",
+    28: "A G-code command was sent, but is missing some required P or L value words in the line",
+    29: "Grbl supports six work coordinate systems G54-G59. G59.1, G59.2, and G59.3 are not supported",
+    30: "The G53 G-code command requires either a G0 seek or G1 feed motion mode to be active",
+    31: "There are unused axis words in the block and G80 motion mode cancel is active",
+    32: "A G2 or G3 arc was commanded but there are no XYZ axis words in the selected plane to trace the arc",
+    33: "The motion command has an invalid target",
+    34: "A G2 or G3 arc, traced with the radius definition, had a mathematical error",
+    35: "A G2 or G3 arc, traced with the offset definition, is missing the IJK offset word",
+    36: "There are unused, leftover G-code words that aren't used by any command in the block",
+    37: "The G43.1 dynamic tool length offset command cannot apply an offset to an axis other than its configured axis",
+    38: "Tool number greater than max supported value",
+}
+
+#: GRBL 1.1 alarm codes.
+ALARM_CODES = {
+    1: "Hard limit triggered. Machine position is likely lost due to sudden and immediate halt",
+    2: "G-code motion target exceeds machine travel. Machine position safely retained",
+    3: "Reset while in motion. Grbl cannot guarantee position. Lost steps are likely",
+    4: "Probe fail. The probe is not in the expected initial state",
+    5: "Probe fail. Probe did not contact the workpiece",
+    6: "Homing fail. Reset during active homing cycle",
+    7: "Homing fail. Safety door was opened during active homing cycle",
+    8: "Homing fail. Cycle failed to clear limit switch when pulling off",
+    9: "Homing fail. Could not find limit switch within search distance",
+}
+
+
+class GrblError(RuntimeError):
+    """GRBL answered ``error:N`` (``code`` is N)."""
+
+    def __init__(self, code: int, command: str):
+        self.code = code
+        self.command = command
+        super().__init__(f"GRBL error:{code} ({ERROR_CODES.get(code, 'unknown error')}) for {command!r}")
+
+
+class GrblAlarm(RuntimeError):
+    """GRBL is in alarm (``ALARM:N`` or state Alarm); motion is locked until $H or $X."""
+
+    def __init__(self, code: int | None, context: str = ""):
+        self.code = code
+        what = f"ALARM:{code} ({ALARM_CODES.get(code, 'unknown alarm')})" if code else "Alarm state"
+        super().__init__(f"GRBL {what}" + (f" during {context}" if context else ""))
+
+
+class GrblProtocolError(RuntimeError):
+    """A reply that is not GRBL (a garbled status report or an unexpected line)."""
+
+
+@dataclass(frozen=True)
+class Status:
+    """One status report: state (``Idle``, ``Run``, ``Hold``, ``Alarm``, ...), positions in mm/deg."""
+
+    state: str
+    substate: str | None
+    mpos: tuple[float, ...]
+    enc_x_mm: float | None
+    fields: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def idle(self) -> bool:
+        return self.state == "Idle"
+
+
+def _floats(text: str, key: str, raw: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise GrblProtocolError(f"bad {key} in status report {raw!r}") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise GrblProtocolError(f"non-finite {key} in status report {raw!r}")
+    return vals
+
+
+def parse_status(line: str, wco: tuple[float, ...] | None = None) -> Status:
+    """Parse ``<State[:sub]|MPos:x,y,z|...|Enc:x>``; WPos is turned into MPos with `wco`."""
+    if not (line.startswith("<") and line.endswith(">")) or len(line) < 3:
+        raise GrblProtocolError(f"not a status report: {line!r}")
+    parts = line[1:-1].split("|")
+    state, _, sub = parts[0].partition(":")
+    if not state or not state.isalpha():
+        raise GrblProtocolError(f"bad state in status report {line!r}")
+    fields: dict[str, str] = {}
+    for p in parts[1:]:
+        key, sep, val = p.partition(":")
+        if not sep or not key:
+            raise GrblProtocolError(f"bad field {p!r} in status report {line!r}")
+        fields[key] = val
+    if "WCO" in fields:
+        wco = _floats(fields["WCO"], "WCO", line)
+    if "MPos" in fields:
+        mpos = _floats(fields["MPos"], "MPos", line)
+    elif "WPos" in fields and wco is not None:
+        wpos = _floats(fields["WPos"], "WPos", line)
+        if len(wpos) != len(wco):
+            raise GrblProtocolError(f"WPos and WCO differ in length in {line!r}")
+        mpos = tuple(w + o for w, o in zip(wpos, wco))
+    else:
+        raise GrblProtocolError(f"no machine position in status report {line!r}")
+    if len(mpos) < 3:
+        raise GrblProtocolError(f"status report has {len(mpos)} axes, need 3: {line!r}")
+    enc = None
+    if "Enc" in fields:
+        (enc,) = _floats(fields["Enc"], "Enc", line)[:1]
+    return Status(state=state, substate=sub or None, mpos=mpos, enc_x_mm=enc, fields=fields)
+
+
+class GrblClient:
+    """Talks GRBL over a Link. Every wait has a timeout (wall seconds)."""
+
+    def __init__(self, link: Link, line_timeout: float = 2.0, reset_timeout: float = 5.0,
+                 poll_s: float = 0.02):
+        self.link = link
+        self.line_timeout = line_timeout
+        self.reset_timeout = reset_timeout
+        self.poll_s = poll_s
+        self.messages: list[str] = []   # [MSG:...] and other informational lines seen
+        self.banner: str | None = None
+        self._wco: tuple[float, ...] | None = None
+
+    # -- lines -----------------------------------------------------------------
+    def _readline(self, timeout: float) -> str:
+        return self.link.readline(timeout).decode("ascii", errors="replace").strip()
+
+    def command(self, line: str, timeout: float | None = None) -> list[str]:
+        """Send one line and wait for ``ok``; return the lines before it.
+
+        Raises GrblError for ``error:N``, GrblAlarm for ``ALARM:N``, LinkTimeout.
+        """
+        self.link.write(line.encode("ascii") + b"\n")
+        return self._wait_ok(line, self.line_timeout if timeout is None else timeout)
+
+    def _wait_ok(self, line: str, timeout: float) -> list[str]:
+        deadline = time.monotonic() + timeout
+        lines: list[str] = []
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise LinkTimeout(f"{self.link.name}: no 'ok' for {line!r} within {timeout:g} s")
+            reply = self._readline(left)
+            if reply == "ok":
+                return lines
+            if reply.startswith("error:"):
+                raise GrblError(_code(reply), line)
+            if reply.startswith("ALARM:"):
+                raise GrblAlarm(_code(reply), line)
+            if BANNER_RE.match(reply):
+                self.banner = reply
+                raise GrblAlarm(None, f"{line!r} (the controller reset)")
+            if reply.startswith("<"):
+                continue  # a late status report
+            if reply.startswith("[MSG:"):
+                self.messages.append(reply)
+                continue
+            lines.append(reply)
+
+    # -- real-time commands ----------------------------------------------------
+    def status(self, timeout: float | None = None) -> Status:
+        """Send ``?`` and parse the report (ALARM lines seen meanwhile raise GrblAlarm)."""
+        timeout = self.line_timeout if timeout is None else timeout
+        self.link.write(b"?")
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise LinkTimeout(f"{self.link.name}: no status report within {timeout:g} s")
+            reply = self._readline(left)
+            if reply.startswith("<"):
+                st = parse_status(reply, self._wco)
+                if "WCO" in st.fields:
+                    self._wco = _floats(st.fields["WCO"], "WCO", reply)
+                return st
+            if reply.startswith("ALARM:"):
+                raise GrblAlarm(_code(reply), "status")
+            if BANNER_RE.match(reply):
+                self.banner = reply
+            elif reply.startswith("[MSG:"):
+                self.messages.append(reply)
+
+    def feed_hold(self) -> None:
+        """``!``: decelerate to a stop (state Hold), keeping position."""
+        self.link.write(b"!")
+
+    def resume(self) -> None:
+        """``~``: resume after a feed hold."""
+        self.link.write(b"~")
+
+    def soft_reset(self) -> str:
+        """0x18: reset GRBL and wait for the banner; return it."""
+        self.link.write(b"\x18")
+        return self.wait_banner()
+
+    def wait_banner(self, timeout: float | None = None) -> str:
+        """Wait for ``Grbl 1.1h ['$' for help]`` (after a reset or a reconnect)."""
+        timeout = self.reset_timeout if timeout is None else timeout
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise LinkTimeout(f"{self.link.name}: no GRBL banner within {timeout:g} s")
+            reply = self._readline(left)
+            if BANNER_RE.match(reply):
+                self.banner = reply
+                self._wco = None
+                return reply
+            if reply.startswith("[MSG:"):
+                self.messages.append(reply)
+
+    # -- system commands -------------------------------------------------------
+    def home(self, timeout: float = 180.0) -> None:
+        """``$H``: run the homing cycle (GRBL answers ``ok`` when it is done)."""
+        self.command("$H", timeout=timeout)
+
+    def unlock(self) -> None:
+        """``$X``: clear an alarm lock without homing."""
+        self.command("$X")
+
+    def settings(self) -> dict[int, float]:
+        """``$$``: the settings as {n: value}."""
+        out: dict[int, float] = {}
+        for line in self.command("$$"):
+            m = re.match(r"^\$(\d+)=(-?[0-9.]+)", line)
+            if m:
+                out[int(m.group(1))] = float(m.group(2))
+        if not out:
+            raise GrblProtocolError(f"{self.link.name}: '$$' returned no settings")
+        return out
+
+    def build_info(self) -> str:
+        """``$I``: the build info lines joined (``[VER:1.1h.20190825:]...``)."""
+        return " ".join(self.command("$I"))
+
+    # -- motion ----------------------------------------------------------------
+    def move_to(self, x_mm: float, y_deg: float, z_deg: float) -> None:
+        """Queue an absolute rapid move in machine coordinates (returns on ``ok``)."""
+        self.command(f"G53 G0 X{x_mm:.3f} Y{y_deg:.3f} Z{z_deg:.3f}")
+
+    def wait_idle(self, target: tuple[float, float, float] | None = None,
+                  timeout: float = 60.0, tol: tuple[float, ...] = (1e-3, 1e-3, 1e-3)) -> Status:
+        """Poll ``?`` until Idle (and within `tol` of `target` when given); GrblAlarm on Alarm.
+
+        `tol` should be about half a step: GRBL reports steps / its own steps-per-unit."""
+        deadline = time.monotonic() + timeout
+        while True:
+            st = self.status()
+            if st.state == "Alarm":
+                raise GrblAlarm(None, "move")
+            if st.idle and (target is None or all(
+                    abs(a - b) <= t for a, b, t in zip(st.mpos, target, tol))):
+                return st
+            if time.monotonic() >= deadline:
+                raise LinkTimeout(f"{self.link.name}: not Idle at {target} within {timeout:g} s "
+                                  f"(last: {st.state} {st.mpos})")
+            time.sleep(self.poll_s)
+
+
+def _code(reply: str) -> int | None:
+    try:
+        return int(reply.split(":", 1)[1])
+    except (IndexError, ValueError):
+        return None

@@ -1,0 +1,169 @@
+"""Rig kinematics: machine positions (X mm, Y deg, Z deg, encoder mm) <-> pose (R cm, theta, phi).
+
+From architecture.md ("Gantry kinematics") and DESIGN.md 6::
+
+    R_cm     = r_at_home_cm + X_mm / 10       (or the encoder instead of X)
+    a_rx_deg = Y - rx_zero_deg                a_tx_deg = Z - tx_zero_deg
+    theta    = -a_rx                          phi      = a_tx - a_rx
+
+Machine travel after homing: X in [-$130, 0], Y in [-$131, 0], Z in [-$132, 0].
+A requested pose lands on the nearest whole step ($100 steps/mm, $101/$102
+steps/deg: 0.9 deg a step); a rotation is taken modulo 360 deg and placed
+nearest the middle of its travel, so any angle fits when the travel spans at
+least 360 deg. Angles are radians in Pose, wrapped to (-pi, pi].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from analysis.errors import InputError
+from rig.config import DEFAULT_SETTINGS, Mount
+
+
+class LimitError(InputError):
+    """A pose the rig cannot reach (outside the travel limits)."""
+
+
+def wrap_deg(d: float) -> float:
+    """Wrap degrees to (-180, 180]."""
+    return -((-d + 180.0) % 360.0 - 180.0)
+
+
+def wrap_rad(a: float) -> float:
+    """Wrap radians to (-pi, pi]."""
+    return -((-a + math.pi) % (2 * math.pi) - math.pi)
+
+
+@dataclass(frozen=True)
+class Pose:
+    """TX relative to RX: centre distance R (cm), bearing theta and heading phi (rad)."""
+
+    range_cm: float
+    theta: float
+    phi: float
+
+    @classmethod
+    def from_deg(cls, range_cm: float, theta_deg: float, phi_deg: float) -> "Pose":
+        return cls(float(range_cm), wrap_rad(math.radians(theta_deg)), wrap_rad(math.radians(phi_deg)))
+
+    @property
+    def theta_deg(self) -> float:
+        return math.degrees(self.theta)
+
+    @property
+    def phi_deg(self) -> float:
+        return math.degrees(self.phi)
+
+
+@dataclass(frozen=True)
+class MachinePos:
+    """GRBL machine coordinates: X (mm), Y = RX motor (deg), Z = TX motor (deg)."""
+
+    x_mm: float
+    y_deg: float
+    z_deg: float
+
+    def as_tuple(self) -> tuple[float, float, float]:
+        return (self.x_mm, self.y_deg, self.z_deg)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where a requested pose lands: the commanded machine position and the real (quantised) pose."""
+
+    requested: Pose
+    real: Pose
+    machine: MachinePos
+    steps: tuple[int, int, int]
+
+
+class Kinematics:
+    """Mount offsets plus GRBL settings ($100-$102 steps per unit, $130-$132 travel)."""
+
+    def __init__(self, mount: Mount | None = None, settings: dict[int, float] | None = None):
+        self.mount = mount or Mount()
+        s = dict(DEFAULT_SETTINGS)
+        s.update(settings or {})
+        self.settings = s
+        self.steps_per_unit = (s[100], _whole_steps_per_rev(s[101]), _whole_steps_per_rev(s[102]))
+        self.travel = (s[130], s[131], s[132])
+
+    # -- forward -----------------------------------------------------------------
+    def pose_of(self, x_mm: float, y_deg: float, z_deg: float,
+                enc_x_mm: float | None = None) -> Pose:
+        """The pose at machine position (X, Y, Z); R from the encoder when given."""
+        x = x_mm if enc_x_mm is None else enc_x_mm
+        a_rx = y_deg - self.mount.rx_zero_deg
+        a_tx = z_deg - self.mount.tx_zero_deg
+        return Pose(self.mount.r_at_home_cm + x / 10.0,
+                    wrap_rad(math.radians(-a_rx)), wrap_rad(math.radians(a_tx - a_rx)))
+
+    # -- inverse -----------------------------------------------------------------
+    def _rotary(self, axis: int, raw_deg: float, what: str) -> tuple[int, float]:
+        spu, travel = self.steps_per_unit[axis], self.travel[axis]
+        centre = -travel / 2.0
+        base = centre + wrap_deg(raw_deg - centre)
+        best = None
+        for k in (0, -1, 1, -2, 2):
+            steps = round((base + 360.0 * k) * spu)
+            pos = steps / spu
+            if -travel - 1e-9 <= pos <= 1e-9:
+                if best is None or abs(pos - centre) < abs(best[1] - centre):
+                    best = (steps, pos)
+        if best is None:
+            raise LimitError(f"{what} = {wrap_deg(raw_deg):.3f} deg: no position of the "
+                             f"{'YZ'[axis - 1]} axis within its travel [-{travel:g}, 0] deg")
+        return best
+
+    def place(self, pose: Pose) -> Placement:
+        """The nearest whole-step machine position for `pose` (LimitError if out of travel)."""
+        spu_x, travel_x = self.steps_per_unit[0], self.travel[0]
+        x_raw = (pose.range_cm - self.mount.r_at_home_cm) * 10.0
+        sx = round(x_raw * spu_x)
+        x = sx / spu_x
+        if not (-travel_x - 1e-9 <= x <= 1e-9):
+            lo = self.mount.r_at_home_cm - travel_x / 10.0
+            raise LimitError(f"R = {pose.range_cm:g} cm is outside the travel "
+                             f"({lo:g} to {self.mount.r_at_home_cm:g} cm)")
+        a_rx = -math.degrees(pose.theta)
+        a_tx = math.degrees(pose.phi) + a_rx
+        sy, y = self._rotary(1, self.mount.rx_zero_deg + a_rx, "RX turn (-theta)")
+        sz, z = self._rotary(2, self.mount.tx_zero_deg + a_tx, "TX turn (phi - theta)")
+        machine = MachinePos(x, y, z)
+        return Placement(requested=pose, real=self.pose_of(x, y, z), machine=machine,
+                         steps=(sx, sy, sz))
+
+    # -- timing ------------------------------------------------------------------
+    def move_time(self, a: MachinePos, b: MachinePos) -> float:
+        """Seconds for a rapid from `a` to `b`: trapezoidal profile ($110-$112 per min, $120-$122 per s^2),
+        the slowest axis sets the time."""
+        s = self.settings
+        t = 0.0
+        for i, d in enumerate((b.x_mm - a.x_mm, b.y_deg - a.y_deg, b.z_deg - a.z_deg)):
+            t = max(t, trapezoid_time(abs(d), s[110 + i] / 60.0, s[120 + i]))
+        return t
+
+
+def _whole_steps_per_rev(steps_per_deg: float) -> float:
+    """A rotary axis has a whole number of (micro)steps a turn; `$$` prints 3 decimals
+    (400/360 shows as 1.111), so snap to n/360 when n is within 0.5 of a whole number."""
+    n = steps_per_deg * 360.0
+    return round(n) / 360.0 if abs(n - round(n)) < 0.5 else steps_per_deg
+
+
+def step_size(steps_per_unit: float) -> float:
+    """Units (mm or deg) per step."""
+    return 1.0 / steps_per_unit
+
+
+def trapezoid_time(distance: float, vmax: float, accel: float) -> float:
+    """Time (s) to travel `distance` from rest to rest with speed limit `vmax` and acceleration `accel`."""
+    if distance <= 0:
+        return 0.0
+    if vmax <= 0 or accel <= 0:
+        return math.inf
+    if distance <= vmax * vmax / accel:
+        return 2.0 * math.sqrt(distance / accel)
+    return distance / vmax + vmax / accel

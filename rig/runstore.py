@@ -1,0 +1,321 @@
+"""Run directories (DESIGN.md 8): start.json, parts/part-NNNNN.parquet, stop.json, events.jsonl.
+
+A part is written to a hidden temporary name in ``parts/``, fsynced, then
+renamed (os.replace) and the directory fsynced, so a crash never leaves a
+broken part; a leftover temporary file is ignored by readers and removed when
+the run is resumed. Parts are never rewritten. ``done_pairs`` is the set of
+(point, repeat) already on disk, which a resumed run skips.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import time
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from analysis.errors import InputError
+
+N = 6
+INTENSITY_COLUMNS = [f"l_s{i}_e{j}" for i in range(N) for j in range(N)]
+PART_RE = re.compile(r"^part-(\d{5,})\.parquet$")
+
+#: The fixed columns and their types; plan metadata columns follow them.
+BASE_SCHEMA: list[tuple[str, pa.DataType]] = [
+    ("point", pa.int64()), ("repeat", pa.int32()), ("attempts", pa.int32()),
+    ("status", pa.string()), ("spurious", pa.bool_()),
+    *[(c, pa.uint8()) for c in INTENSITY_COLUMNS],
+    ("req_range_cm", pa.float64()), ("req_theta_deg", pa.float64()), ("req_phi_deg", pa.float64()),
+    ("range_cm", pa.float64()), ("theta_deg", pa.float64()), ("phi_deg", pa.float64()),
+    ("cmd_x_mm", pa.float64()), ("cmd_y_deg", pa.float64()), ("cmd_z_deg", pa.float64()),
+    ("cmd_x_steps", pa.int64()), ("cmd_y_steps", pa.int64()), ("cmd_z_steps", pa.int64()),
+    ("enc_x_mm", pa.float64()), ("power", pa.int32()),
+    ("fw_range_cm", pa.float64()), ("fw_bearing_deg", pa.float64()),
+    ("fw_heading_deg", pa.float64()), ("fw_id", pa.int64()),
+    ("t_virtual_s", pa.float64()), ("t_wall_s", pa.float64()),
+]
+BASE_COLUMNS = [name for name, _ in BASE_SCHEMA]
+
+
+def _meta_type(v: Any) -> pa.DataType:
+    if isinstance(v, bool):
+        return pa.bool_()
+    if isinstance(v, int):
+        return pa.int64()
+    if isinstance(v, float):
+        return pa.float64()
+    return pa.string()
+
+
+def rows_to_table(rows: list[dict[str, Any]]) -> pa.Table:
+    """Rows (dicts with BASE_COLUMNS plus metadata) as a typed Arrow table."""
+    fields = [pa.field(n, t) for n, t in BASE_SCHEMA]
+    extra: dict[str, pa.DataType] = {}
+    for row in rows:
+        for k, v in row.items():
+            if k not in extra and k not in BASE_COLUMNS and v is not None:
+                extra[k] = _meta_type(v)
+    fields += [pa.field(k, t) for k, t in extra.items()]
+    missing = [c for c in BASE_COLUMNS if c not in rows[0]] if rows else []
+    if missing:
+        raise ValueError(f"row lacks columns {missing[:5]}")
+    return pa.Table.from_pylist(rows, schema=pa.schema(fields))
+
+
+def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(data, fh, indent=2, sort_keys=True, default=_json_default)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _json_default(o: Any) -> Any:
+    if hasattr(o, "item"):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except FileNotFoundError:
+        raise InputError(f"{path}: missing") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: expected a JSON object")
+    return data
+
+
+def part_files(run_dir: str | Path) -> list[Path]:
+    """The finished parts of a run, in order (temporary leftovers excluded)."""
+    parts = Path(run_dir) / "parts"
+    if not parts.is_dir():
+        return []
+    found = []
+    for p in parts.iterdir():
+        m = PART_RE.match(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    return [p for _, p in sorted(found)]
+
+
+def _check_run_dir(path: Path) -> None:
+    if not path.is_dir():
+        raise InputError(f"{path}: no such run directory")
+    if not (path / "start.json").is_file():
+        raise InputError(f"{path}: not a run directory (no start.json)")
+
+
+def _read_part(p: Path, columns: list[str] | None = None) -> pa.Table:
+    try:
+        return pq.read_table(p, columns=columns)
+    except (pa.ArrowException, OSError) as exc:
+        raise InputError(f"{p}: unreadable part: {exc}") from None
+
+
+def load_run(path: str | Path) -> pd.DataFrame:
+    """All rows of a run directory as a DataFrame, sorted by (point, repeat)."""
+    path = Path(path)
+    _check_run_dir(path)
+    tables = [_read_part(p) for p in part_files(path)]
+    if not tables:
+        schema = pa.schema([pa.field(n, t) for n, t in BASE_SCHEMA])
+        return schema.empty_table().to_pandas()
+    table = pa.concat_tables(tables, promote_options="default")
+    df = table.to_pandas()
+    return df.sort_values(["point", "repeat"], kind="stable").reset_index(drop=True)
+
+
+class RunStore:
+    """Writes one run directory: buffered rows flushed into atomic parts."""
+
+    def __init__(self, path: Path, start: dict[str, Any]):
+        self.path = path
+        self.start = start
+        self.parts_dir = path / "parts"
+        self._rows: list[dict[str, Any]] = []
+        self._last_flush = time.monotonic()
+        existing = part_files(path)
+        self._next = (int(PART_RE.match(existing[-1].name).group(1)) + 1) if existing else 0
+        self.rows_written = 0
+
+    # -- creation ------------------------------------------------------------
+    @classmethod
+    def create(cls, path: str | Path, start: dict[str, Any]) -> "RunStore":
+        """Make a new run directory with start.json (refuses an existing path)."""
+        path = Path(path)
+        if path.exists():
+            raise InputError(f"{path}: already exists (use --resume {path} to continue a run)")
+        if not path.parent.is_dir():
+            raise InputError(f"{path.parent}: no such directory")
+        path.mkdir()
+        (path / "parts").mkdir()
+        _write_json_atomic(path / "start.json", start)
+        return cls(path, start)
+
+    @classmethod
+    def open(cls, path: str | Path) -> "RunStore":
+        """Reopen a run directory to resume it: removes leftover temporary files and stop.json."""
+        path = Path(path)
+        _check_run_dir(path)
+        start = _read_json(path / "start.json")
+        parts = path / "parts"
+        parts.mkdir(exist_ok=True)
+        for p in list(parts.iterdir()) + list(path.iterdir()):
+            if p.name.startswith(".") and ".tmp" in p.name and p.is_file():
+                p.unlink()
+        store = cls(path, start)
+        stop = path / "stop.json"
+        if stop.exists():
+            stop.unlink()
+        return store
+
+    # -- reading -------------------------------------------------------------
+    def done_pairs(self) -> set[tuple[int, int]]:
+        """(point, repeat) pairs already on disk or buffered."""
+        done: set[tuple[int, int]] = set()
+        for p in part_files(self.path):
+            t = _read_part(p, columns=["point", "repeat"])
+            done.update(zip(t.column("point").to_pylist(), t.column("repeat").to_pylist()))
+        done.update((r["point"], r["repeat"]) for r in self._rows)
+        return done
+
+    # -- writing -------------------------------------------------------------
+    def add(self, row: dict[str, Any]) -> None:
+        self._rows.append(row)
+
+    def maybe_flush(self, every_rows: int, every_s: float) -> bool:
+        """Flush when `every_rows` rows are buffered or `every_s` seconds passed since the last."""
+        if self._rows and (len(self._rows) >= every_rows
+                           or time.monotonic() - self._last_flush >= every_s):
+            self.flush()
+            return True
+        return False
+
+    def flush(self) -> Path | None:
+        """Write the buffered rows as the next part (atomic); None when nothing is buffered."""
+        self._last_flush = time.monotonic()
+        if not self._rows:
+            return None
+        table = rows_to_table(self._rows)
+        final = self.parts_dir / f"part-{self._next:05d}.parquet"
+        tmp = self.parts_dir / f".{final.name}.tmp-{os.getpid()}"
+        with open(tmp, "wb") as fh:
+            pq.write_table(table, fh, compression="zstd")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, final)
+        _fsync_dir(self.parts_dir)
+        self._next += 1
+        self.rows_written += len(self._rows)
+        self._rows.clear()
+        return final
+
+    def event(self, kind: str, **info: Any) -> None:
+        """Append one line to events.jsonl (homing, missed steps, alarms, reconnects, resumes)."""
+        rec = {"t_wall_s": time.time(), "event": kind, **info}
+        with open(self.path / "events.jsonl", "a", encoding="utf-8") as fh:
+            fh.write(json.dumps(rec, default=_json_default) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    def finish(self, status: str, counts: dict[str, Any]) -> None:
+        """Flush and write stop.json (status: complete, interrupted or error)."""
+        self.flush()
+        _write_json_atomic(self.path / "stop.json", {"status": status, **counts})
+
+
+def read_start(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    _check_run_dir(path)
+    return _read_json(path / "start.json")
+
+
+def read_stop(path: str | Path) -> dict[str, Any] | None:
+    p = Path(path) / "stop.json"
+    return _read_json(p) if p.exists() else None
+
+
+def read_events(path: str | Path) -> list[dict[str, Any]]:
+    p = Path(path) / "events.jsonl"
+    if not p.exists():
+        return []
+    out = []
+    for line in p.read_text(encoding="utf-8").splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a line cut by a crash
+    return out
+
+
+def nan_to_none(v: float | None) -> float | None:
+    return None if v is None or (isinstance(v, float) and math.isnan(v)) else v
+
+
+def summarize(path: str | Path) -> dict[str, Any]:
+    """A run's summary: plan, positions, ok/failed/spurious, retries, rig and wall time, state."""
+    from rig.plans import plan_from_params  # plans do not depend on the store
+
+    path = Path(path)
+    start = read_start(path)
+    stop = read_stop(path)
+    df = load_run(path)
+    events = read_events(path)
+    try:
+        plan = plan_from_params(start["plan"]["name"], start["plan"]["params"])
+        planned = {(pt.index, r) for pt in plan.points() for r in range(pt.repeats)}
+        n_positions = len({i for i, _ in planned})
+    except (KeyError, TypeError, InputError):
+        planned, n_positions = set(), None
+    done = set(zip(df["point"].tolist(), df["repeat"].tolist())) if len(df) else set()
+    ended = [e for e in events if e.get("event") == "session_end"]
+    sessions = sum(1 for e in events if e.get("event") == "session_start")
+    ok = df["status"] == "ok" if len(df) else None
+    complete = stop is not None and stop.get("status") == "complete" and not (planned - done)
+    return {
+        "run_dir": str(path),
+        "plan": start.get("plan", {}).get("name"),
+        "positions_planned": n_positions,
+        "positions_measured": int(df["point"].nunique()) if len(df) else 0,
+        "measurements_planned": len(planned) if planned else None,
+        "ok": int(ok.sum()) if ok is not None else 0,
+        "failed": int((~ok).sum()) if ok is not None else 0,
+        "spurious": int(df["spurious"].sum()) if len(df) else 0,
+        "retries": int((df["attempts"] - 1).sum()) if len(df) else 0,
+        "missing": len(planned - done) if planned else None,
+        "rig_time_s": sum(float(e.get("rig_time_s") or 0.0) for e in ended),
+        "wall_s": sum(float(e.get("wall_s") or 0.0) for e in ended),
+        "sessions": sessions,
+        "sessions_killed": max(0, sessions - len(ended)),
+        "state": "complete" if complete else "resumable",
+        "stop_status": stop.get("status") if stop else None,
+    }

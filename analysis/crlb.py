@@ -1,0 +1,100 @@
+"""The Cramer-Rao bound on range, bearing and heading for any pose under a forward model.
+
+Fisher information of the n*n intensities about p = (R, theta, phi):
+
+    F = J^T W J,   J_ij = d lambda_ij / dp,   W = diag(w_ij),   w_ij = 1 / sigma_ij^2
+
+with sigma_ij = noise_sigma(lambda_ij) at the predicted intensity. With an ADC ceiling c in the
+models (and ``censored=True``) an entry is a normal censored at c, whose information is
+
+    w_ij = [Phi(z) - z phi(z) + phi(z)^2 / (1 - Phi(z))] / sigma_ij^2,   z = (c - lambda_ij) / sigma_ij
+
+(1 / sigma^2 far below the ceiling, 0 far above). Any unbiased estimator has cov >= F^-1; the
+bound on each standard deviation is sqrt(diag F^-1): cm for R, rad for theta and phi. A
+parameter that the intensities cannot determine (F singular along it) has an infinite bound.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import log_ndtr, ndtr
+
+from analysis.jacobian import brightness_and_jacobian
+
+#: Eigenvalues of the scaled information below this fraction of the largest count as zero.
+SINGULAR_RTOL = 1e-12
+_LOG_2PI = np.log(2 * np.pi)
+
+
+@dataclass
+class CRLB:
+    """Lower bounds on the standard deviations of range (cm), bearing and heading (rad)."""
+
+    range_cm: np.ndarray
+    bearing: np.ndarray
+    heading: np.ndarray
+
+
+def entry_information(lam, sigma, ceiling=None) -> np.ndarray:
+    """Fisher information per unit of d lambda^2 (1/counts^2) of each entry: 1/sigma^2, or the
+    censored normal's when a ceiling (counts) is given."""
+    lam = np.asarray(lam, dtype=float)
+    sigma = np.asarray(sigma, dtype=float)
+    w = 1.0 / (sigma * sigma)
+    if ceiling is None:
+        return np.broadcast_to(w, lam.shape)
+    with np.errstate(invalid="ignore", over="ignore", under="ignore"):
+        z = (ceiling - lam) / sigma
+        log_pdf = -0.5 * z * z - 0.5 * _LOG_2PI
+        pdf = np.exp(log_pdf)
+        tail = np.exp(2 * log_pdf - log_ndtr(-z))      # phi^2 / (1 - Phi), safe in both tails
+        factor = ndtr(z) - z * pdf + tail
+    return np.where(np.isfinite(z), factor, np.where(z > 0, 1.0, 0.0)) * w
+
+
+def fisher_information(models, R, theta, phi, power=255, censored: bool = True) -> np.ndarray:
+    """F (..., 3, 3) for poses (R cm, theta, phi rad; broadcast together), in the order
+    (R, theta, phi); ``censored``: honour the models' ADC ceiling, if any."""
+    lam, J = brightness_and_jacobian(models, R, theta, phi, power)
+    batch = lam.shape[:-2]
+    K = lam.shape[-1] * lam.shape[-2]
+    with np.errstate(invalid="ignore"):
+        sigma = np.asarray(models.noise_sigma(np.where(np.isfinite(lam), lam, 0.0)), dtype=float)
+        ceiling = getattr(models, "adc_ceiling", None) if censored else None
+        w = np.broadcast_to(entry_information(lam, sigma, ceiling), lam.shape).reshape(batch + (K,))
+        w = np.where(np.isfinite(lam.reshape(batch + (K,))), w, np.nan)
+        J = J.reshape(batch + (K, 3))
+        return np.einsum("...ka,...k,...kb->...ab", J, w, J)
+
+
+def bound_from_information(F) -> CRLB:
+    """sqrt(diag F^-1) for information matrices F (..., 3, 3): inf along any direction F cannot
+    see, NaN where F is not finite."""
+    F = np.asarray(F, dtype=float)
+    batch = F.shape[:-2]
+    Ff = F.reshape(-1, 3, 3)
+    out = np.full((Ff.shape[0], 3), np.nan)
+    finite = np.all(np.isfinite(Ff), axis=(-2, -1))
+    if np.any(finite):
+        G = Ff[finite]
+        d = np.diagonal(G, axis1=-2, axis2=-1)
+        seen = d > 0
+        s = np.where(seen, 1.0 / np.sqrt(np.where(seen, d, 1.0)), 0.0)
+        B = G * s[:, :, None] * s[:, None, :]             # unit diagonal where seen
+        B = 0.5 * (B + np.swapaxes(B, -1, -2))
+        ev, V = np.linalg.eigh(B)
+        null = ev <= SINGULAR_RTOL * np.maximum(ev[:, -1:], 0.0)
+        inv_ev = np.where(null, 0.0, 1.0 / np.where(null, 1.0, ev))
+        var = np.einsum("mkj,mj->mk", V * V, inv_ev) * s * s
+        blind = np.einsum("mkj,mj->mk", V * V, null.astype(float)) > 1e-9
+        out[finite] = np.where(blind | ~seen, np.inf, np.sqrt(var))
+    out = out.reshape(batch + (3,))
+    return CRLB(out[..., 0], out[..., 1], out[..., 2])
+
+
+def bound(models, R, theta, phi, power=255, censored: bool = True) -> CRLB:
+    """The Cramer-Rao bound on the standard deviations of range (cm), bearing and heading (rad)
+    at poses (R cm, theta, phi rad; any broadcast shape) under ``models``."""
+    return bound_from_information(fisher_information(models, R, theta, phi, power, censored))

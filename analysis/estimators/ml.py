@@ -1,0 +1,470 @@
+"""Maximum-likelihood range, bearing and heading: weighted nonlinear least squares over all n*n
+intensities under a forward model (a ModelSet) and its Gaussian noise model.
+
+The objective (the negative log-likelihood times two, up to a constant) is
+
+    C(R, theta, phi) = sum_ij e_ij^2,   e_ij = (L_ij - lambda_ij) / sigma_ij
+
+with sigma_ij = noise_sigma(lambda_ij) at the predicted intensity. Censored entries contribute
+Tobit terms instead: one at or above the ADC ceiling c (``models.adc_ceiling``) says only that
+the truth is >= c, e_ij^2 = -2 log Phi((lambda_ij - c) / sigma_ij); one at or below the reading
+floor f (0 counts: readings cannot go negative) says the truth is <= f,
+e_ij^2 = -2 log Phi((f - lambda_ij) / sigma_ij).
+
+The minimiser is a batched Levenberg-Marquardt in numpy: every matrix iterates at once with its
+own damping, and converged ones drop out. It starts from the paper's estimate and from the
+n - 1 other rotations phi0 + 2 pi k / n of its heading (the matrix is nearly n-fold symmetric):
+all n are scored, the best (and a close runner-up) take a few steps, then each matrix keeps its
+best and runs to convergence. R is kept >= the body diameter. A matrix stuck on a crease of a
+piecewise model (one-sided slopes give no descent) is moved off it with central differences;
+a fit whose chi-square is improbable is refitted from a grid of starts (docs/estimators.md). With a signal-dependent sigma the weights are refreshed every step
+(iteratively reweighted least squares): the fixed point is the quasi-likelihood estimate whose
+covariance is the inverse of ``analysis.crlb.fisher_information``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import chdtri, log_ndtr
+
+from analysis.estimators import paper
+from analysis.estimators.common import Estimate, Flag, as_matrices, finish, powers_for, screen
+from analysis.jacobian import PoseJacobian
+from analysis.platform import wrap_angle
+
+#: Defaults of ``estimate``.
+MAX_ITERATIONS = 50
+TOLERANCE = 1e-3          # converged: a step shorter than this many standard deviations
+STARTS_CLOSE = 3.0        # a second rotation also starts when its cost is within 3x the best
+RETRY_P = 1e-3            # a fit whose chi-square tail probability is below this is retried
+#: the retry's starts: range factors and bearing, heading offsets (rad) about the paper's estimate
+RETRY_GRID = np.array([(f, np.deg2rad(a), np.deg2rad(b)) for f in (0.6, 0.8, 1.0, 1.25)
+                       for a in (-20, -10, 0, 10, 20) for b in (-30, -15, 0, 15, 30)])
+RETRY_KEPT = 4            # of those, how many take a head start
+STEPS_BEFORE_PRUNING = 2  # iterations both take before each matrix keeps its best
+FLOOR = 0.0               # counts: an entry at or below it is censored below
+CHUNK = 2048              # matrices per batch (keeps the working set in cache)
+
+CONVERGED, STUCK = 1, 2    # row status of _minimise
+UNSTICK_STEP = 0.1         # standard deviations: the difference step across a kink
+UNSTICK_ITERATIONS = 10
+_MU0 = 1e-3               # initial damping (relative to the diagonal of J^T W J)
+_MU_MAX = 1e10            # damping past which no step can lower the cost: a minimum
+_LOG_2PI = np.log(2 * np.pi)
+
+
+@dataclass
+class MLEstimate(Estimate):
+    """An Estimate plus, per matrix, the objective C at the estimate (NaN when flagged) and the
+    Levenberg-Marquardt iterations spent on the kept start."""
+
+    cost: np.ndarray
+    iterations: np.ndarray
+
+
+# --- the objective ---------------------------------------------------------------------------
+
+def _censoring(L, ceiling, floor):
+    """(mask, level, sign) of the censored entries of L (M, K), or None: +1 at or above the
+    ceiling (the truth is >= it), -1 at or below the floor (the truth is <= it)."""
+    hi = (L >= ceiling) if ceiling is not None else np.zeros(L.shape, bool)
+    lo = (L <= floor) & ~hi if floor is not None else np.zeros(L.shape, bool)
+    mask = hi | lo
+    if not mask.any():
+        return None
+    level = np.where(hi, np.inf if ceiling is None else ceiling, -np.inf if floor is None else floor)
+    return mask, level, np.where(hi, 1.0, -1.0)
+
+
+def _take_censoring(cens, idx):
+    if cens is None:
+        return None
+    mask = cens[0][idx]
+    return (mask, cens[1][idx], cens[2][idx]) if mask.any() else None
+
+
+def _residuals(L, cens, lam, sigma):
+    """e (M, K) and w = -de/d lambda (M, K) per entry; censored entries as Tobit terms."""
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        inv = 1.0 / sigma
+        e = (L - lam) * inv
+        w = inv
+        if cens is not None:
+            mask, level, sign = cens
+            invc = np.broadcast_to(inv, e.shape)[mask]
+            sg = sign[mask]
+            z = sg * (lam[mask] - level[mask]) * invc
+            logcdf = log_ndtr(z)
+            ec = np.sqrt(np.maximum(-2.0 * logcdf, 0.0))
+            # d e / d lambda = -sign phi(z) / (Phi(z) sigma e); zero where e vanished (z >> 0)
+            ratio = np.exp(-0.5 * z * z - 0.5 * _LOG_2PI - logcdf)
+            wc = np.where(ec > 1e-150, sg * ratio * invc / np.where(ec > 1e-150, ec, 1.0), 0.0)
+            e = e.copy()
+            w = np.broadcast_to(w, e.shape).copy()
+            e[mask] = ec
+            w[mask] = wc
+    return e, w
+
+
+def _cost_of(e):
+    c = np.einsum("mk,mk->m", e, e)
+    return np.where(np.isfinite(c), c, np.inf)
+
+
+# --- batched Levenberg-Marquardt ---------------------------------------------------------------
+
+class _Problem:
+    """Flat data of a batch: L (M, K) counts, its censoring (see ``_censoring``) or None,
+    power (M,) or a scalar, the least range r_min (cm)."""
+
+    def __init__(self, fwd: PoseJacobian, models, L, cens, power, r_min, sigma0=None):
+        self.fwd, self.models = fwd, models
+        self.L, self.cens, self.power = L, cens, power
+        self.r_min = r_min
+        if sigma0 is None:   # a constant noise model needs its sigma only once
+            s = np.asarray(models.noise_sigma(np.array([0.0, 1.0, 1e4])), dtype=float)
+            sigma0 = float(s[0]) if s.ndim == 1 and np.all(s == s[0]) else False
+        self.sigma0 = sigma0
+
+    def take(self, idx):
+        pw = self.power if np.ndim(self.power) == 0 else self.power[idx]
+        return _Problem(self.fwd, self.models, self.L[idx], _take_censoring(self.cens, idx), pw,
+                        self.r_min, self.sigma0)
+
+    def predict(self, p):
+        """lambda (M, K) and its derivatives (3 x (M, K)) at poses p (M, 3)."""
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            return self.fwd.evaluate(p[:, 0], p[:, 1], p[:, 2], self.power)
+
+    def sigma(self, lam):
+        """noise_sigma at the prediction: (1,) for a constant model, else (M, K)."""
+        if self.sigma0 is not False:
+            return np.full(1, self.sigma0)
+        s = self.models.noise_sigma(np.where(np.isfinite(lam), lam, 0.0))
+        return np.array(np.broadcast_to(np.asarray(s, dtype=float), lam.shape))
+
+    def cost_at(self, p):
+        """The objective at poses p (M, 3), without the Jacobian."""
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            lam = self.fwd.evaluate(p[:, 0], p[:, 1], p[:, 2], self.power, jacobian=False)
+        return _cost_of(_residuals(self.L, self.cens, lam, self.sigma(lam))[0])
+
+    def weigh(self, lam, d, sigma):
+        """Residuals e, weighted Jacobian columns J = -de/dp and the cost, for weights sigma."""
+        e, w = _residuals(self.L, self.cens, lam, sigma)
+        with np.errstate(invalid="ignore", over="ignore"):
+            J = [w * dk for dk in d]
+        return e, J, _cost_of(e)
+
+
+def _solve3(J, e, mu):
+    """The damped Gauss-Newton step (A + mu diag A) delta = g, A = J^T J, g = J^T e, batched.
+
+    Returns delta (M, 3), delta . g and delta^T A delta (the step's squared length in standard
+    deviations of the Fisher metric)."""
+    a = [[None] * 3 for _ in range(3)]
+    for i in range(3):
+        for k in range(i, 3):
+            a[i][k] = a[k][i] = np.einsum("mk,mk->m", J[i], J[k])
+    g = [np.einsum("mk,mk->m", J[i], e) for i in range(3)]
+    # scale to a unit diagonal so that the Cholesky factorisation below is well conditioned
+    s = [1.0 / np.sqrt(np.maximum(a[i][i], 1e-300)) for i in range(3)]
+    b = [[a[i][k] * s[i] * s[k] for k in range(3)] for i in range(3)]
+    g = [g[i] * s[i] for i in range(3)]
+    d = [b[i][i] * (1.0 + mu) + 1e-12 for i in range(3)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        l00 = np.sqrt(d[0])
+        l10 = b[1][0] / l00
+        l20 = b[2][0] / l00
+        l11 = np.sqrt(d[1] - l10 * l10)
+        l21 = (b[2][1] - l20 * l10) / l11
+        l22 = np.sqrt(d[2] - l20 * l20 - l21 * l21)
+        y0 = g[0] / l00
+        y1 = (g[1] - l10 * y0) / l11
+        y2 = (g[2] - l20 * y0 - l21 * y1) / l22
+        x2 = y2 / l22
+        x1 = (y1 - l21 * x2) / l11
+        x0 = (y0 - l10 * x1 - l20 * x2) / l00
+        x = (x0, x1, x2)
+        dg = x0 * g[0] + x1 * g[1] + x2 * g[2]
+        dAd = sum(b[i][k] * x[i] * x[k] for i in range(3) for k in range(3))
+    return np.stack([x0 * s[0], x1 * s[1], x2 * s[2]], axis=-1), dg, dAd
+
+
+def _minimise(prob: _Problem, p0, max_iterations: int, tol: float, group=None, prune_at=0):
+    """Levenberg-Marquardt (Nielsen's damping update) from p0 (M, 3), all rows at once.
+
+    A row has converged (status CONVERGED) when its step is shorter than ``tol`` standard
+    deviations (Fisher metric); it is STUCK when no damping lowers its cost (a kink of a
+    piecewise model). ``group`` (M,) sorted: rows that are starts of the same matrix; after
+    ``prune_at`` iterations only the best row of each group goes on.
+    Returns p, cost, status, iterations (per row)."""
+    M = p0.shape[0]
+    p = p0.copy()
+    p[:, 0] = np.maximum(p[:, 0], prob.r_min)
+    cost = np.full(M, np.inf)
+    status = np.zeros(M, np.int8)
+    iters = np.zeros(M, np.int32)
+    if M == 0:
+        return p, cost, status, iters
+    lam, d = prob.predict(p)
+    sigma = prob.sigma(lam)
+    e, J, c = prob.weigh(lam, d, sigma)
+    cost[:] = c
+    live = np.flatnonzero(np.isfinite(c))     # rows still iterating
+    sub = prob.take(live)
+    e, J = e[live], [j[live] for j in J]
+    if sigma.shape[0] > 1:
+        sigma = sigma[live]
+    pl, cl = p[live], c[live]
+    mul = np.full(live.size, _MU0)
+    nul = np.full(live.size, 2.0)
+    tol2 = tol * tol
+    for it in range(max_iterations):
+        if live.size == 0:
+            break
+        delta, dg, dAd = _solve3(J, e, mul)
+        near_gn = mul < 1.0          # damping small enough that delta is close to Gauss-Newton's
+        trial = pl + delta
+        trial[:, 0] = np.maximum(trial[:, 0], prob.r_min)
+        lt, dt = sub.predict(trial)
+        et, Jt, ct = sub.weigh(lt, dt, sigma)           # weights frozen for the comparison
+        ok = ct < cl
+        iters[live] += 1
+        if ok.any():
+            acc = np.flatnonzero(ok)
+            if sigma.shape[0] > 1:   # refresh the weights at the new prediction
+                sa = sub.take(acc).sigma(lt[acc])
+                ea, Ja, ca = sub.take(acc).weigh(lt[acc], [x[acc] for x in dt], sa)
+                sigma[acc] = sa
+            else:
+                ea, Ja, ca = et[acc], [j[acc] for j in Jt], ct[acc]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rho = (cl[acc] - ct[acc]) / (2 * dg[acc] - dAd[acc])
+            mul[acc] *= np.clip(1 - (2 * rho - 1) ** 3, 1 / 3, None)
+            nul[acc] = 2.0
+            pl[acc], cl[acc], e[acc] = trial[acc], ca, ea
+            for j, ja in zip(J, Ja):
+                j[acc] = ja
+        rej = ~ok
+        mul[rej] *= nul[rej]
+        nul[rej] *= 2.0
+        small = ok & (dAd < tol2)
+        converged = small & near_gn
+        # a short step only because of heavy damping, or no step at all: a kink, not a minimum
+        stuck = ~converged & (small | (mul > _MU_MAX)) & np.isfinite(dAd)
+        stop = converged | stuck | ~np.isfinite(dAd)
+        p[live], cost[live] = pl, cl
+        status[live[converged]] = CONVERGED
+        status[live[stuck]] = STUCK
+        if group is not None and it + 1 == prune_at:
+            # each matrix keeps its best start: drop every row but the group's least cost
+            order = np.lexsort((cost, group))
+            first = np.r_[True, group[order][1:] != group[order][:-1]]
+            loser = np.ones(M, bool)
+            loser[order[first]] = False
+            stop |= loser[live]
+        if stop.any():
+            keep = ~stop
+            live, pl, cl, mul, nul = live[keep], pl[keep], cl[keep], mul[keep], nul[keep]
+            e = e[keep]
+            if sigma.shape[0] > 1:
+                sigma = sigma[keep]
+            J = [j[keep] for j in J]
+            sub = sub.take(np.flatnonzero(keep))
+    return p, cost, status, iters
+
+
+def _unstick(prob: _Problem, p0, tol: float, iterations: int):
+    """Levenberg-Marquardt with a central-difference Jacobian whose steps (UNSTICK_STEP standard
+    deviations) straddle a kink, for rows stuck on one: the one-sided derivatives there give
+    no descent direction, the differences across the kink do. Returns p, cost."""
+    M = p0.shape[0]
+    p = p0.copy()
+    lam, d = prob.predict(p)
+    sigma = prob.sigma(lam)
+    _, J, cost = prob.weigh(lam, d, sigma)
+    h = UNSTICK_STEP / np.sqrt(np.maximum(np.stack([np.einsum("mk,mk->m", j, j) for j in J], -1),
+                                          1e-300))
+    mu = np.full(M, _MU0)
+    nu = np.full(M, 2.0)
+
+    def residuals(q):
+        lq = prob.fwd.evaluate(q[:, 0], q[:, 1], q[:, 2], prob.power, jacobian=False)
+        return _residuals(prob.L, prob.cens, lq, sigma)[0]
+
+    e = residuals(p)
+    for _ in range(iterations):
+        J = []
+        for k in range(3):
+            step = np.zeros_like(p)
+            step[:, k] = h[:, k]
+            J.append((residuals(p - step) - residuals(p + step)) / (2 * h[:, k:k + 1]))
+        delta, dg, dAd = _solve3(J, e, mu)
+        trial = p + delta
+        trial[:, 0] = np.maximum(trial[:, 0], prob.r_min)
+        et = residuals(trial)
+        ct = _cost_of(et)
+        ok = ct < cost
+        p[ok], cost[ok], e[ok] = trial[ok], ct[ok], et[ok]
+        mu = np.where(ok, mu / 3, mu * nu)
+        nu = np.where(ok, 2.0, nu * 2)
+        if np.all(~ok & (mu > _MU_MAX) | ok & (dAd < tol * tol)):
+            break
+    return p, cost
+
+
+# --- the estimator -----------------------------------------------------------------------------
+
+def _starts(models, L, power):
+    """The paper's estimate on L and a finite range to start from."""
+    est = paper.estimate(L, models, power)
+    R0 = est.range_cm
+    bad = ~np.isfinite(R0)
+    if np.any(bad):   # the paper's range is undefined: invert the largest entry instead
+        flat = L.reshape(L.shape[0], -1).max(axis=-1)
+        pw = np.broadcast_to(power, R0.shape)
+        guess = np.full(R0.shape, np.nan)
+        for p in np.unique(pw[bad]):
+            sel = bad & (pw == p)
+            guess[sel] = np.asarray(models.inverse_amplitude(flat[sel], int(p)), dtype=float) \
+                + 2 * models.platform.rho_cm
+        R0 = np.where(bad, np.where(np.isfinite(guess), guess, 3 * models.platform.body_diameter_cm), R0)
+    return R0, est
+
+
+def estimate(L, models, power=255, *, max_iterations: int = MAX_ITERATIONS,
+             tolerance: float = TOLERANCE, rotations: bool = True, retry: bool = True,
+             floor: float | None = FLOOR, chunk: int = CHUNK) -> MLEstimate:
+    """Maximum-likelihood range (cm), bearing and heading (rad) for matrices L (..., n, n).
+
+    ``max_iterations``: Levenberg-Marquardt iterations per start; ``tolerance``: a matrix has
+    converged when its Gauss-Newton step is shorter than this many standard deviations;
+    ``rotations``: also start from phi0 + 2 pi k / n (k = 1..n-1); ``retry``: refit from a grid
+    about the paper's estimate when the fit's chi-square is improbable (p < RETRY_P);
+    ``floor``: entries at or below it (counts) are censored below (None: exact values);
+    ``chunk``: matrices per batch. A matrix that does not converge is flagged NO_CONVERGENCE;
+    degenerate ones are flagged by ``common.screen``, as by every estimator.
+    """
+    platform = models.platform
+    n = platform.n
+    L = as_matrices(L, n)
+    batch = L.shape[:-2]
+    ceiling = getattr(models, "adc_ceiling", None)
+    power = powers_for(power, batch)
+    if L.size == 0:
+        empty = np.full(batch, np.nan)
+        none = np.full(batch, -1)
+        return MLEstimate(empty, empty.copy(), empty.copy(), none, none.copy(),
+                          np.zeros(batch, np.int8), empty.copy(), np.zeros(batch, np.int32))
+    flag = screen(L, ceiling)
+
+    Lf = L.reshape(-1, n * n)
+    pf = power.reshape(-1)
+    ff = flag.reshape(-1)
+    N = Lf.shape[0]
+    R = np.full(N, np.nan)
+    theta = np.full(N, np.nan)
+    phi = np.full(N, np.nan)
+    cost = np.full(N, np.nan)
+    iters = np.zeros(N, np.int32)
+    good = np.flatnonzero(ff == Flag.OK)
+    fwd = PoseJacobian(models)
+    for lo in range(0, good.size, max(int(chunk), 1)):
+        idx = good[lo:lo + chunk]
+        out = _estimate_chunk(fwd, models, Lf[idx], pf[idx], ceiling, floor, max_iterations,
+                              tolerance, rotations, retry)
+        R[idx], theta[idx], phi[idx], cost[idx], iters[idx], failed = out
+        ff[idx[failed]] = Flag.NO_CONVERGENCE
+    neg1 = np.full(batch, -1)
+    est = finish(R.reshape(batch), wrap_angle(theta.reshape(batch)), wrap_angle(phi.reshape(batch)),
+                 neg1, neg1, ff.reshape(batch))
+    return MLEstimate(est.range_cm, est.bearing, est.heading, est.pair_sensor, est.pair_emitter,
+                      est.flag, np.where(est.flag == Flag.OK, cost.reshape(batch), np.nan),
+                      iters.reshape(batch))
+
+
+def _multistart(prob: _Problem, starts, keep: int, close: float, max_iterations: int, tol: float):
+    """Starts (m, S, 3) per matrix of ``prob``: all are scored, the ``keep`` best (those within
+    ``close`` times the best cost) take STEPS_BEFORE_PRUNING steps, the best of them goes on to
+    convergence; rows that end on a kink are freed by ``_unstick`` and converge again.
+    Returns p (m, 3), cost, status, iterations."""
+    m, S = starts.shape[:2]
+    starts = starts.reshape(m * S, 3).copy()
+    starts[:, 0] = np.maximum(starts[:, 0], prob.r_min)
+    rep = np.repeat(np.arange(m), S)
+    if S > 1:
+        c0 = prob.take(rep).cost_at(starts).reshape(m, S)
+        order = np.argsort(c0, axis=-1, kind="stable")[:, :keep]
+        c_kept = np.take_along_axis(c0, order, -1)
+        take = c_kept <= close * c_kept[:, :1]
+        take[:, 0] = True
+        rows = (order + S * np.arange(m)[:, None])[take]        # sorted by matrix
+    else:
+        rows = np.arange(m)
+    group = rep[rows]
+    p, c, status, it = _minimise(prob.take(group), starts[rows], max_iterations, tol,
+                                 group, STEPS_BEFORE_PRUNING)
+    best = np.lexsort((c, group))
+    best = best[np.r_[True, group[best][1:] != group[best][:-1]]]
+    p, c, status, it = p[best], c[best], status[best], it[best]
+    stuck = np.flatnonzero((status != CONVERGED) & np.isfinite(c))
+    if stuck.size:   # off a kink by differences, then converge again with the exact Jacobian
+        sub = prob.take(stuck)
+        q, _ = _unstick(sub, p[stuck], tol, UNSTICK_ITERATIONS)
+        q, cq, sq, iq = _minimise(sub, q, max_iterations, tol)
+        p[stuck], c[stuck], it[stuck] = q, cq, it[stuck] + iq + UNSTICK_ITERATIONS
+        status[stuck] = np.where(sq == 0, 0, CONVERGED)
+    return p, c, status, it
+
+
+def _estimate_chunk(fwd, models, L, power, ceiling, floor, max_iterations, tol, rotations, retry):
+    """ML for usable matrices L (m, K): (R, theta, phi, cost, iterations, failed)."""
+    m, K = L.shape
+    n = models.platform.n
+    pw = power if np.unique(power).size > 1 else int(power[0])
+    prob = _Problem(fwd, models, L, _censoring(L, ceiling, floor), pw,
+                    float(models.platform.body_diameter_cm))
+    R0, est0 = _starts(models, L.reshape(m, n, n), power)
+    th0 = np.where(np.isfinite(est0.bearing), est0.bearing, 0.0)
+    ph0 = np.where(np.isfinite(est0.heading), est0.heading, 0.0)
+    p0 = np.stack([R0, th0, ph0], axis=-1)
+    # the paper's estimate and the n - 1 other rotations of its heading; a runner-up within
+    # STARTS_CLOSE of the best start's cost gets a head start too
+    turns = 2 * np.pi * np.arange(n if rotations else 1) / n
+    starts = np.repeat(p0[:, None, :], turns.size, axis=1)
+    starts[:, :, 2] += turns
+    p, c, status, it = _multistart(prob, starts, 2, STARTS_CLOSE, max_iterations, tol)
+    if retry:
+        # a fit the noise cannot explain (chi-square tail below RETRY_P) may be a wrong basin:
+        # try a grid of bearings and headings around the paper's estimate
+        bad = np.flatnonzero(np.isfinite(c) & (c > chdtri(K - 3, RETRY_P)))
+        if bad.size:
+            grid = np.repeat(p0[bad, None, :], RETRY_GRID.shape[0], axis=1)
+            grid[:, :, 0] *= RETRY_GRID[:, 0]
+            grid[:, :, 1:] += RETRY_GRID[:, 1:]
+            q, cq, sq, iq = _multistart(prob.take(bad), grid, RETRY_KEPT, np.inf, max_iterations, tol)
+            better = (cq < c[bad]) & (sq == CONVERGED)
+            sel = bad[better]
+            p[sel], c[sel], status[sel] = q[better], cq[better], sq[better]
+            it[bad] += iq
+    failed = (status != CONVERGED) | ~np.isfinite(c)
+    return p[:, 0], p[:, 1], p[:, 2], c, it, failed
+
+
+def cost(L, models, R, theta, phi, power=255, floor: float | None = FLOOR) -> np.ndarray:
+    """The objective C (dimensionless, 2 x negative log-likelihood up to a constant) of poses
+    (R cm, theta, phi rad) for matrices L (..., n, n), with noise_sigma at the prediction and
+    censored entries (at or above the ADC ceiling, at or below ``floor``) as Tobit terms."""
+    n = models.platform.n
+    L = as_matrices(L, n)
+    batch = np.broadcast_shapes(L.shape[:-2], np.shape(R), np.shape(theta), np.shape(phi))
+    L = np.broadcast_to(L, batch + (n, n)).reshape(-1, n * n)
+    p = np.stack([np.broadcast_to(np.asarray(x, dtype=float), batch).reshape(-1)
+                  for x in (R, theta, phi)], axis=-1)
+    pw = powers_for(power, batch).reshape(-1)
+    ceiling = getattr(models, "adc_ceiling", None)
+    prob = _Problem(PoseJacobian(models), models, L, _censoring(L, ceiling, floor), pw, 0.0)
+    return prob.cost_at(p).reshape(batch)

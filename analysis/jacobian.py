@@ -1,0 +1,203 @@
+"""The forward model (eqs. 1-4) with its Jacobian with respect to the pose (R, theta, phi).
+
+The geometry is differentiated by hand: with r_ij = R (cos theta, sin theta) + rho j-hat
+- rho i-hat written as the complex number z = r e^{i d} (d its direction),
+
+    dz / z = dr / r + i dd,   d alpha = dd,   d beta = dd - d phi,
+
+and the models S, E, A by their closed-form slopes for the published families (paper
+sensor and emitter, offset inverse square, cosine) or, for any other model, by a complex step,
+S'(a) = Im S(a + ih) / h, exact to rounding (a model that refuses complex input falls back
+to a central difference). Then d lambda = g_i h_j (S' E A d alpha + S E' A d beta + S E A' dr).
+Values agree with ``analysis.forward.brightness``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from analysis.models import Cosine, OffsetInverseSquare, PaperEmitter, PaperSensor
+
+#: Complex-step size: small enough that h^2 vanishes against any value, large enough not to underflow.
+COMPLEX_STEP = 1e-20
+
+
+def value_and_slope(f, x: np.ndarray):
+    """f(x) and f'(x) elementwise for a real model f of one real argument."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        y = f(x + 1j * COMPLEX_STEP)
+        if np.iscomplexobj(y):
+            return np.real(y), np.imag(y) / COMPLEX_STEP
+        h = 1e-6 * np.maximum(1.0, np.abs(x))
+        return np.real(f(x)), (np.real(f(x + h)) - np.real(f(x - h))) / (2 * h)
+
+
+def _paper_sensor(m: PaperSensor):
+    bp2 = m.breakpoint ** 2
+
+    def f(a):
+        a2 = a * a
+        inside = a2 < bp2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / np.where(inside, 1.0, a2 * a2)
+            return (np.where(inside, m.c0 - m.c4 * a2 * a2, m.k * inv),
+                    np.where(inside, -4.0 * m.c4 * a2 * a, -4.0 * m.k * inv / a))
+    return f
+
+
+def _paper_emitter(m: PaperEmitter):
+    bp2 = m.breakpoint ** 2
+
+    def f(b):
+        b2 = b * b
+        inside = b2 < bp2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / np.where(inside, 1.0, b2 * b2)
+            return (np.where(inside, m.c0 + (m.c2 - m.c4 * b2) * b2, m.k * inv),
+                    np.where(inside, (2.0 * m.c2 - 4.0 * m.c4 * b2) * b, -4.0 * m.k * inv / b))
+    return f
+
+
+def _offset_inverse_square(m: OffsetInverseSquare):
+    def f(r):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / (r - m.r0)
+            q = m.a * inv * inv
+            return q + m.c, -2.0 * q * inv
+    return f
+
+
+def _cosine(m: Cosine):
+    def f(x):
+        c = np.cos(x)
+        front = c > 0
+        return np.where(front, m.scale * c, 0.0), np.where(front, -m.scale * np.sin(x), 0.0)
+    return f
+
+
+#: Closed-form (value, slope) for model families whose form is fixed; others use the complex step.
+_CLOSED_FORM = {PaperSensor: _paper_sensor, PaperEmitter: _paper_emitter,
+                OffsetInverseSquare: _offset_inverse_square, Cosine: _cosine}
+
+
+def slope_function(model, call=None):
+    """A function x -> (model(x), model'(x)): closed form when known, else the complex step."""
+    make = _CLOSED_FORM.get(type(model))
+    if make is not None:
+        return make(model)
+    call = model if call is None else call
+    return lambda x: value_and_slope(call, x)
+
+
+class PoseJacobian:
+    """lambda_ij and d lambda_ij / d(R, theta, phi) for one ModelSet, on flat batches.
+
+    Constants of the platform and per-unit gains are computed once; ``evaluate`` takes
+    poses of shape (M,) and returns arrays of shape (M, n*n) (row-major: i = RX sensor,
+    j = TX emitter).
+    """
+
+    def __init__(self, models):
+        self.models = models
+        p = models.platform
+        self.n = p.n
+        self.rho = float(p.rho_cm)
+        psi = p.angles
+        self.psi = psi
+        offset = getattr(models, "sensor_offset_rad", None)
+        sdir = psi if offset is None else psi + np.asarray(offset, dtype=float)
+        # sensor positions rho i-hat, and the turn by minus each sensor's direction, as complex
+        # numbers shaped to broadcast against (M, n_i, n_j)
+        self.ei = (self.rho * np.exp(1j * psi))[None, :, None]
+        self.turn_i = np.exp(-1j * sdir)[None, :, None]
+        sg = getattr(models, "sensor_gain", None)
+        eg = getattr(models, "emitter_gain", None)
+        gain = np.ones((self.n, self.n))
+        if sg is not None:
+            gain = gain * np.asarray(sg, dtype=float)[:, None]
+        if eg is not None:
+            gain = gain * np.asarray(eg, dtype=float)[None, :]
+        self.gain = None if sg is None and eg is None else gain.reshape(1, self.n * self.n)
+        self._sensor = slope_function(getattr(models, "sensor_model", None), models.sensor)
+        self._emitter = slope_function(getattr(models, "emitter_model", None), models.emitter)
+        self._amps = {}
+
+    def _amp_slope(self, p: int):
+        f = self._amps.get(p)
+        if f is None:
+            table = getattr(self.models, "amplitude_models", None)
+            model = table.get(p) if isinstance(table, dict) else None
+            models = self.models
+            if model is None:   # let the ModelSet raise its own error for an unknown power
+                models.amplitude(np.ones(1), p)
+            f = slope_function(model, lambda x: models.amplitude(x, p))
+            self._amps[p] = f
+        return f
+
+    def _amplitude(self, r, power):
+        """A(r) and A'(r) for r (M, n, n) with power a scalar or (M,) ints."""
+        pw = np.asarray(power)
+        if pw.ndim == 0 or np.all(pw == pw.flat[0]):
+            return self._amp_slope(int(pw.flat[0]))(r)
+        a = np.empty(r.shape)
+        da = np.empty(r.shape)
+        for p in np.unique(pw):
+            sel = pw == p
+            a[sel], da[sel] = self._amp_slope(int(p))(r[sel])
+        return a, da
+
+    def evaluate(self, R, theta, phi, power=255, jacobian: bool = True):
+        """lambda (M, n*n) counts and, if asked, (dR, dtheta, dphi): counts per cm, per rad.
+
+        R, theta, phi: float arrays (M,). Vectors of the plane are complex numbers here:
+        z_ij = R e^{i theta} + rho e^{i(phi + psi_j)} - rho e^{i psi_i} is r_ij, and
+        dz / z = dr / r + i d(arg z) gives both derivatives of the geometry at once."""
+        n, rho = self.n, self.rho
+        M = R.shape[0]
+        et = np.exp(1j * theta)[:, None, None]                         # (M, 1, 1)
+        ej = np.exp(1j * (phi[:, None] + self.psi))[:, None, :]        # (M, 1, n_j)
+        z = (R[:, None, None] * et + rho * ej) - self.ei              # (M, n_i, n_j)
+        alpha = np.angle(z * self.turn_i)       # from the sensor's direction to r_ij
+        beta = np.angle(z * -ej.conj())         # from j-hat to -r_ij
+        r = np.abs(z)
+        S, dS = self._sensor(alpha)
+        E, dE = self._emitter(beta)
+        A, dA = self._amplitude(r, power)
+        SE = S * E
+        lam = (SE * A).reshape(M, n * n)
+        if self.gain is not None:
+            lam = lam * self.gain
+        if not jacobian:
+            return lam
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = 1.0 / z
+        b_ = S * dE * A                # d lambda / d beta
+        ab = dS * E * A + b_           # d lambda / d alpha + d lambda / d beta
+        c2 = SE * dA * r               # d lambda / d r, times r
+        # R: dz = e^{i theta}; theta: dz = i R e^{i theta}
+        u = et * w
+        dR = ab * u.imag + c2 * u.real
+        dT = R[:, None, None] * (ab * u.real - c2 * u.imag)
+        # phi: dz = i rho e^{i(phi + psi_j)}, and beta turns with -phi
+        u = ej * w
+        dP = rho * (ab * u.real - c2 * u.imag) - b_
+        out = [d.reshape(M, n * n) for d in (dR, dT, dP)]
+        if self.gain is not None:
+            out = [d * self.gain for d in out]
+        return lam, out
+
+
+def brightness_and_jacobian(models, R, theta, phi, power=255):
+    """Eq. 4 and its Jacobian for poses of any (broadcast) shape.
+
+    Returns lambda (..., n, n) in counts and J (..., n, n, 3) with J[..., 0] = d lambda / dR
+    (counts/cm), J[..., 1] = d lambda / d theta and J[..., 2] = d lambda / d phi (counts/rad).
+    """
+    R, theta, phi = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (R, theta, phi)))
+    shape = R.shape
+    n = models.platform.n
+    pw = np.broadcast_to(np.asarray(power), shape).reshape(-1)
+    fwd = PoseJacobian(models)
+    lam, d = fwd.evaluate(R.reshape(-1), theta.reshape(-1), phi.reshape(-1), pw)
+    J = np.stack(d, axis=-1)
+    return lam.reshape(shape + (n, n)), J.reshape(shape + (n, n, 3))

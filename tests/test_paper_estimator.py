@@ -189,3 +189,9 @@ def test_firmware_background_pair_gives_zero_range(published):
     L[1, 3] = 2.0
     fw = firmware2013.estimate(L, published)
     assert float(fw.range_cm) == 0.0
+
+
+@pytest.mark.parametrize("method", sorted(ESTIMATORS))
+def test_an_empty_batch_gives_empty_estimates(published, method):
+    est = ESTIMATORS[method](np.zeros((0, 6, 6)), published)
+    assert est.range_cm.shape == (0,) and est.flag.shape == (0,)

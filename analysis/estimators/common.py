@@ -55,7 +55,7 @@ def screen(L: np.ndarray, adc_ceiling=None) -> np.ndarray:
 
     Whole-batch checks first, so a clean batch costs one pass and a row-sum.
     """
-    flat = L.reshape(L.shape[:-2] + (-1,))
+    flat = L.reshape(L.shape[:-2] + (L.shape[-2] * L.shape[-1],))
     flag = np.full(flat.shape[:-1], Flag.OK, dtype=np.int8)
     with np.errstate(invalid="ignore", over="ignore"):
         total = np.einsum("...k->...", flat)

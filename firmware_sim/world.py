@@ -517,7 +517,7 @@ def _parse_amplitude(data: Any) -> tuple[AmplitudeModel, ...]:
         out.append(AmplitudeModel(
             power=power,
             a=s.number("a", 0.0, lo=0.0, lo_open=True),
-            r0=s.number("r0", 0.0, lo=0.0),
+            r0=s.number("r0", 0.0),  # any: a pole behind the sensor (r0 < 0) is fine
             c=s.number("c", 0.0),
         ))
     powers = [m.power for m in out]

@@ -165,9 +165,12 @@ def _amplitude(p: dict[str, Any]) -> Iterator[Point]:
 
 # -- validation plans ------------------------------------------------------------
 def _range(p: dict[str, Any]) -> Iterator[Point]:
+    """Fig. 5: R steps at a fixed orientation; closer than ``near_below_cm`` the emitters
+    run at ``near_power`` (the paper's low-power near range, where full power saturates)."""
     ranges = _thin(_steps(p["r_min_cm"], p["r_max_cm"], p["r_step_cm"]), p["scale"])
     reps = _repeats(p)
-    return _seq((Pose.from_deg(r, p["theta_deg"], p["phi_deg"]), p["power"], reps,
+    return _seq((Pose.from_deg(r, p["theta_deg"], p["phi_deg"]),
+                 p["near_power"] if r < p["near_below_cm"] else p["power"], reps,
                  {"sweep": "range"}) for r in ranges)
 
 
@@ -211,9 +214,11 @@ PLANS: dict[str, PlanSpec] = {s.name: s for s in [
     PlanSpec("amplitude-low", "near-range amplitude model at power 250: R 4.6-14 cm",
              _amplitude, {**_COMMON, "power": LOW_POWER, "repeats": 3, "r_min_cm": 4.6,
                           "r_max_cm": 14.0, "r_step_cm": 0.2, "sweep": "amplitude-low"}),
-    PlanSpec("range", "range validation (Fig. 5): R over 1-4.5 robot diameters", _range,
-             {**_COMMON, "repeats": 250, "r_min_cm": 4.6, "r_max_cm": 19.8, "r_step_cm": 0.8,
-              "theta_deg": 0.0, "phi_deg": 180.0}),
+    PlanSpec("range", "range validation (Fig. 5): R over 1.5-4.5 robot diameters, "
+             "power 250 below 12 cm", _range,
+             {**_COMMON, "repeats": 250, "r_min_cm": 6.6, "r_max_cm": 19.8, "r_step_cm": 0.6,
+              "theta_deg": 0.0, "phi_deg": 180.0, "near_power": LOW_POWER,
+              "near_below_cm": 12.0}),
     PlanSpec("bearing", "bearing validation (Fig. 6): theta over the circle, TX facing RX",
              _bearing, {**_COMMON, "repeats": 150, "range_cm": 15.0, "step_deg": 5.0,
                         "phi_deg": None}),

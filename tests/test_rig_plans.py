@@ -28,7 +28,7 @@ def test_registry_names():
 
 @pytest.mark.parametrize("name,positions,repeats", [
     ("sensor", 4 * 400, 5), ("emitter", 4 * 400, 5), ("amplitude", 111 * 36, 3),
-    ("amplitude-low", 48 * 36, 3), ("range", 20, 250), ("bearing", 72, 150),
+    ("amplitude-low", 48 * 36, 3), ("range", 23, 250), ("bearing", 72, 150),
     ("heading", 72, 125)])
 def test_counts_and_default_repeats(name, positions, repeats):
     pts = list(make_plan(name))
@@ -80,7 +80,11 @@ def test_amplitude_pairs_are_aligned():
 
 def test_validation_plans_span_what_the_paper_checked():
     rs = [p.pose.range_cm for p in make_plan("range")]
-    assert rs[0] == pytest.approx(4.6) and rs[-1] == pytest.approx(4.5 * 4.4)
+    assert rs[0] == pytest.approx(1.5 * 4.4) and rs[-1] == pytest.approx(4.5 * 4.4)
+    # full power saturates close in: there the paper's low power is used
+    powers = {round(p.pose.range_cm, 6): p.power for p in make_plan("range")}
+    assert {pw for r, pw in powers.items() if r < 12.0} == {250}
+    assert {pw for r, pw in powers.items() if r >= 12.0} == {255}
     b = list(make_plan("bearing"))
     assert {round(_facing(p.pose.phi, p.pose.theta + math.pi), 9) for p in b} == {0.0}  # TX faces RX
 
@@ -90,7 +94,7 @@ def test_repeats_scale_and_power_options():
     small = list(make_plan("sensor", scale=0.1))
     assert len(small) == 4 * 40 and {p.repeats for p in small} == {1}
     assert len(list(make_plan("amplitude", scale=0.1))) == 11 * 36
-    assert {p.power for p in make_plan("range", power=200)} == {200}
+    assert {p.power for p in make_plan("range", power=200, near_below_cm=0.0)} == {200}
     with pytest.raises(InputError, match="repeats"):
         make_plan("sensor", repeats=0)
     with pytest.raises(InputError, match="scale"):
@@ -144,8 +148,8 @@ def test_dry_run_cli_prints_counts_and_time(capsys, tmp_path):
 
 def test_dry_run_time_is_matrices_plus_moves():
     d = dry_run(make_plan("range", repeats=10), KIN)
-    assert d.measurements == 200
-    assert d.measure_s == pytest.approx(200 * 0.52)
+    assert d.measurements == 230
+    assert d.measure_s == pytest.approx(230 * 0.52)
     assert 0 < d.move_s < 120 and d.retry_s > 0
     assert d.total_s == pytest.approx(d.move_s + d.measure_s + d.retry_s)
 

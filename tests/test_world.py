@@ -44,10 +44,11 @@ def test_default_world_is_the_shipped_profile():
     w = load_world(None)
     assert w == load_world(WORLDS / "droplet-2013.toml")
     assert w.powers == (250, 255)
+    # the published laws, fitted against centre distance R, in sensor-emitter distance R - 4
     m = w.amplitude_model(255)
-    assert (m.a, m.r0, m.c) == (14000.0, 3.0, -1.0)
+    assert (m.a, m.r0, m.c) == (14000.0, -1.0, -1.0)
     m = w.amplitude_model(250)
-    assert (m.a, m.r0, m.c) == (1100.0, 4.0, 12.5)
+    assert (m.a, m.r0, m.c) == (1100.0, 0.0, 12.5)
     assert w.noise.model == "firmware" and w.noise.sigma > 0
     assert (w.adc.ambient, w.adc.ceiling, w.adc.offset) == (20.0, 199, 72)
     assert 0 < w.ir.loss < 0.1

@@ -69,7 +69,7 @@ class Platform:
 
     def to_dict(self) -> dict:
         return {"n": self.n, "rho_cm": self.rho_cm,
-                "angles_deg": [float(np.rad2deg(a)) for a in self.angles_rad],
+                "angles_deg": [round(float(np.rad2deg(a)), 9) for a in self.angles_rad],
                 "body_diameter_cm": self.body_diameter_cm}
 
     @classmethod

@@ -1,0 +1,14 @@
+"""Calibration: fit the sensor, emitter, amplitude and noise models (and per-unit gains) to sweep runs.
+
+- ``fit_runs(frames, ...) -> FitReport``: the joint fit (calibration.calibrate).
+- ``load_runs(paths, reader=None)``: run directories to DataFrames.
+- ``load_models(path=None)`` / ``save_models(models, path, force=False)``: models.json.
+- ``fit_report_text(report)``, ``calibration.figures.save_figures(report, dir)``: Fig. 4 and the text report.
+"""
+
+from calibration.calibrate import FitReport, fit_runs
+from calibration.modelfile import load_models, save_models
+from calibration.report import fit_report_text
+from calibration.runs import load_runs
+
+__all__ = ["FitReport", "fit_runs", "fit_report_text", "load_models", "load_runs", "save_models"]

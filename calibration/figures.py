@@ -1,0 +1,196 @@
+"""Figures 4a, 4b, 4c as the paper draws them, from a FitReport (matplotlib, Agg).
+
+Each data point of a figure is one entry projected onto its factor with the
+fitted others divided out: for 4a S = lambda / (g h E(beta) A(r)) over the
+sensor sweep's aligned emitter; for 4b E = lambda / (g h S(alpha) A(r)) over the
+emitter sweep's aligned sensor; for 4c A = lambda / (g h S(alpha) E(beta)) over
+the amplitude sweeps' aligned pairs, against the sensor-emitter distance r
+(cm; r = R - 2 rho when aligned). Points are binned (angle in deg, distance in
+cm): mean with one sd error bars. Solid: the fitted model; dashed: sqrt(cos)
+(4a, 4b, scaled to the model at zero) or the fitted 1/r^2 stand-in (4c); thin
+solid in 4c: the low-power model. Entries cut as saturated are drawn faint.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from analysis.errors import InputError  # noqa: E402
+from analysis.models import InverseSquare, SqrtCosine  # noqa: E402
+from analysis.platform import wrap_angle  # noqa: E402
+
+FULL_POWER = 255
+
+
+def _factors(report):
+    s = report.samples
+    m = report.models
+    u = report.units
+    alpha = wrap_angle(s.alpha0 - u.sensor_offset_rad[s.i])
+    gh = u.sensor_gain[s.i] * u.emitter_gain[s.j]
+    S = np.real(m.sensor(alpha))
+    E = np.real(m.emitter(s.beta))
+    A = np.empty(s.y.shape)
+    for p in m.powers:
+        sel = s.power == p
+        A[sel] = np.real(m.amplitude(s.r[sel], p))
+    return alpha, gh, S, E, A
+
+
+def _rows_of(report, prefix):
+    rows = report.samples.rows
+    return rows["sweep"].astype(str).str.startswith(prefix).to_numpy()
+
+
+def _aligned(report, column, index, fallback):
+    """Entries whose sensor (or emitter) is the row's aligned one; ``fallback`` without the column."""
+    s = report.samples
+    rows = s.rows
+    if column in rows.columns:
+        a = rows[column].to_numpy()[s.row]
+        return a == index
+    return fallback
+
+
+def binned(x, y, width):
+    """Bin centres, means and sds of y in bins of x of ``width`` (bins with >= 2 points)."""
+    if x.size == 0:
+        return np.array([]), np.array([]), np.array([])
+    k = np.floor(x / width + 0.5).astype(int)
+    keys, inv, counts = np.unique(k, return_inverse=True, return_counts=True)
+    sums = np.bincount(inv, y)
+    sq = np.bincount(inv, y * y)
+    mean = sums / counts
+    var = np.maximum(sq / counts - mean ** 2, 0.0) * counts / np.maximum(counts - 1, 1)
+    ok = counts >= 2
+    return keys[ok] * width, mean[ok], np.sqrt(var[ok])
+
+
+def _angular_figure(report, which: str, bin_deg: float):
+    s = report.samples
+    alpha, gh, S, E, A = _factors(report)
+    m = report.models
+    if which == "sensor":
+        rows = _rows_of(report, "sensor")[s.row]
+        sel = rows & _aligned(report, "aligned_emitter", s.j, np.abs(s.beta) < np.deg2rad(15))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            proj = s.y / (gh * E * A)
+        x = alpha
+        model, label, title, sym = m.sensor_model, "sensor model S", "(a) sensor model", "\\alpha"
+    else:
+        rows = _rows_of(report, "emitter")[s.row]
+        sel = rows & _aligned(report, "aligned_sensor", s.i, np.abs(alpha) < np.deg2rad(15))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            proj = s.y / (gh * S * A)
+        x = s.beta
+        model, label, title, sym = m.emitter_model, "emitter model E", "(b) emitter model", "\\beta"
+    used = sel & report.used & np.isfinite(proj)
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    xc, mean, sd = binned(np.rad2deg(x[used]), proj[used], bin_deg)
+    ax.errorbar(xc, mean, yerr=sd, fmt="o", ms=2.5, lw=0.8, color="0.35", ecolor="0.6", capsize=0,
+                label=f"data, mean +- 1 sd ({int(used.sum())} entries)")
+    cut = sel & report.cut["saturated"] & np.isfinite(proj)
+    if cut.any():
+        ax.plot(np.rad2deg(x[cut]), proj[cut], "x", ms=2.5, color="0.8", label="cut: saturated")
+    grid = np.linspace(-np.pi, np.pi, 1441)
+    ax.plot(np.rad2deg(grid), np.real(model(grid)), "-", color="k", lw=1.6, label=f"{label} (fit)")
+    scale = float(np.real(model(0.0)))
+    ax.plot(np.rad2deg(grid), SqrtCosine(scale)(grid), "--", color="k", lw=1.0,
+            label=r"$\sqrt{\cos}$ stand-in")
+    ax.set_xlim(-180, 180)
+    ax.set_xticks(np.arange(-180, 181, 45))
+    top = max(scale, float(np.nanmax(mean)) if mean.size else scale)
+    ax.set_ylim(-0.05 * top, 1.15 * top)
+    ax.set_xlabel(f"${sym}$ (deg)")
+    ax.set_ylabel(f"${which[0].upper()}({sym})$")
+    ax.set_title(title)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return fig
+
+
+def figure_4a(report, bin_deg: float = 1.8):
+    """Fig. 4a: the sensor model S(alpha) over the sensor sweep's data."""
+    return _angular_figure(report, "sensor", bin_deg)
+
+
+def figure_4b(report, bin_deg: float = 1.8):
+    """Fig. 4b: the emitter model E(beta) over the emitter sweep's data."""
+    return _angular_figure(report, "emitter", bin_deg)
+
+
+def figure_4c(report, bin_cm: float = 0.2):
+    """Fig. 4c: the amplitude model A(r) at full power, the low-power model, a 1/r^2 stand-in."""
+    s = report.samples
+    alpha, gh, S, E, A = _factors(report)
+    m = report.models
+    rows = _rows_of(report, "amplitude")[s.row]
+    fallback = (np.abs(alpha) < np.deg2rad(5)) & (np.abs(s.beta) < np.deg2rad(5))
+    sel = rows & _aligned(report, "aligned_sensor", s.i, fallback) & \
+        _aligned(report, "aligned_emitter", s.j, fallback)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = s.y / (gh * S * E)
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    powers = m.powers
+    full = FULL_POWER if FULL_POWER in powers else max(powers)
+    r_lo = float(s.r[sel].min()) if sel.any() else 2.0
+    r_hi = float(s.r[sel].max()) if sel.any() else 30.0
+    for p in powers:
+        here = sel & (s.power == p) & np.isfinite(proj)
+        used = here & report.used
+        xc, mean, sd = binned(s.r[used], proj[used], bin_cm)
+        marker = "o" if p == full else "s"
+        ax.errorbar(xc, mean, yerr=sd, fmt=marker, ms=2.5, lw=0.8, color="0.35" if p == full else "0.55",
+                    ecolor="0.7", capsize=0, label=f"data, power {p}, mean +- 1 sd")
+        cut = here & report.cut["saturated"]
+        if cut.any():
+            ax.plot(s.r[cut], proj[cut], "x", ms=2.5, color="0.8",
+                    label=f"cut: saturated (power {p})")
+        grid = np.linspace(max(r_lo, m.amplitude_models[p].params.get("r0", 0.0) + 0.3), r_hi, 600)
+        ax.plot(grid, np.real(m.amplitude(grid, p)), "-", color="k", lw=1.6 if p == full else 0.7,
+                label=f"amplitude model, power {p}" + (" (low power)" if p != full else ""))
+    try:
+        inv = report.stand_in("amplitude", "inverse-square").params[str(full)]["a"]
+    except KeyError:
+        inv = float(np.median(np.real(m.amplitude(s.r[sel & report.used], full)) * s.r[sel & report.used] ** 2)) \
+            if (sel & report.used).any() else 1.0
+    grid = np.linspace(r_lo, r_hi, 600)
+    ax.plot(grid, InverseSquare(inv)(grid), "--", color="k", lw=1.0, label=r"$1/r^2$ stand-in")
+    ceiling = m.adc_ceiling
+    top = 1.3 * (ceiling / float(np.real(m.sensor(0.0) * m.emitter(0.0))) if ceiling else
+                 float(np.nanmax(proj[sel & report.used])) if (sel & report.used).any() else 1.0)
+    ax.set_ylim(0, top)
+    ax.set_xlim(max(0.0, r_lo - 0.5), r_hi + 0.5)
+    ax.set_xlabel("$r$ (cm), sensor to emitter ($r = R - 2\\rho$ when aligned)")
+    ax.set_ylabel("$A(r)$ (counts)")
+    ax.set_title("(c) amplitude model")
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    return fig
+
+
+def figures(report) -> dict:
+    """{"4a": Figure, "4b": Figure, "4c": Figure}."""
+    return {"4a": figure_4a(report), "4b": figure_4b(report), "4c": figure_4c(report)}
+
+
+def save_figures(report, directory: str | Path, formats=("png", "svg")) -> list[Path]:
+    """Write fig4a/4b/4c as PNG and SVG into ``directory`` (created); the paths written."""
+    d = Path(directory)
+    if d.exists() and not d.is_dir():
+        raise InputError(f"{d}: not a directory")
+    d.mkdir(parents=True, exist_ok=True)
+    out = []
+    for name, fig in figures(report).items():
+        for fmt in formats:
+            p = d / f"fig{name}.{fmt}"
+            fig.savefig(p, dpi=150)
+            out.append(p)
+        plt.close(fig)
+    return out

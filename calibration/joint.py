@@ -1,0 +1,186 @@
+"""The joint model of all entries: lambda_ij = g_i h_j S(alpha_ij - o_i) E(beta_ij) A_p(r_ij).
+
+One parameter vector holds the free coefficients of S, E and each A_p, then
+(when the units are fitted) the log sensor gains, log emitter gains and sensor
+offsets (rad). Gauge: the gains' geometric means are 1 (the last log gain is
+minus the sum of the others), the offsets' mean is 0 when ``offset_gauge`` is
+"mean-zero" (the last offset is minus the sum) or all n offsets are free when it
+is "free" (S is even, so a common offset is seen in the data). The Jacobian is
+analytic for the units and a one-sided difference of each factor alone for its
+coefficients, so it costs a few factor evaluations, not a full model per column.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from analysis.platform import wrap_angle
+from calibration.families import Component
+from calibration.samples import Samples
+
+OFFSET_GAUGES = ("mean-zero", "free")
+OFFSET_BOUND_RAD = 0.5
+
+
+@dataclass
+class Units:
+    """Per-unit calibration: sensor gains g_i, emitter gains h_j, sensor offsets o_i (rad)."""
+
+    sensor_gain: np.ndarray
+    emitter_gain: np.ndarray
+    sensor_offset_rad: np.ndarray
+
+    @classmethod
+    def identity(cls, n: int) -> "Units":
+        return cls(np.ones(n), np.ones(n), np.zeros(n))
+
+
+class JointModel:
+    """Predictions and Jacobian of eq. 4 with per-unit factors over a set of samples."""
+
+    def __init__(self, samples: Samples, sensor: Component, emitter: Component,
+                 amplitudes: dict[int, Component], fit_units: bool = True,
+                 fixed_units: Units | None = None, offset_gauge: str = "free"):
+        if offset_gauge not in OFFSET_GAUGES:
+            raise ValueError(f"offset_gauge must be one of {OFFSET_GAUGES}")
+        self.samples = samples
+        self.n = samples.platform.n
+        self.sensor, self.emitter = sensor, emitter
+        self.amplitudes = {int(p): c for p, c in sorted(amplitudes.items())}
+        self.fit_units = fit_units
+        self.fixed_units = fixed_units or Units.identity(self.n)
+        self.offset_gauge = offset_gauge
+        self._layout()
+
+    # -- parameter layout ---------------------------------------------------------------
+
+    def _layout(self):
+        self.slices, names, start, lo, hi = {}, [], [], [], []
+        k = 0
+
+        def add(key, comp_names, comp_start, comp_bounds):
+            nonlocal k
+            self.slices[key] = slice(k, k + len(comp_names))
+            k += len(comp_names)
+            names.extend(comp_names)
+            start.extend(comp_start)
+            lo.extend(b[0] for b in comp_bounds)
+            hi.extend(b[1] for b in comp_bounds)
+
+        add("sensor", self.sensor.names(), self.sensor.start, self.sensor.bounds)
+        add("emitter", self.emitter.names(), self.emitter.start, self.emitter.bounds)
+        for p, c in self.amplitudes.items():
+            add(f"amplitude.{p}", c.names(), c.start, c.bounds)
+        if self.fit_units:
+            m = self.n - 1
+            inf = (-np.inf, np.inf)
+            add("log_g", [f"units.log_sensor_gain.{i}" for i in range(m)], [0.0] * m, [inf] * m)
+            add("log_h", [f"units.log_emitter_gain.{j}" for j in range(m)], [0.0] * m, [inf] * m)
+            no = m if self.offset_gauge == "mean-zero" else self.n
+            add("offset", [f"units.sensor_offset_rad.{i}" for i in range(no)], [0.0] * no,
+                [(-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD)] * no)
+        self.names = names
+        self.x0 = np.asarray(start, dtype=float)
+        self.lower = np.asarray(lo, dtype=float)
+        self.upper = np.asarray(hi, dtype=float)
+        # start strictly inside the bounds
+        span = np.where(np.isfinite(self.upper - self.lower), self.upper - self.lower, 2.0)
+        self.x0 = np.clip(self.x0, self.lower + 1e-6 * span, self.upper - 1e-6 * span)
+
+    def _gauge(self, free: np.ndarray) -> np.ndarray:
+        return np.concatenate([free, [-free.sum()]])
+
+    def units(self, theta) -> Units:
+        """The per-unit factors at parameter vector ``theta``."""
+        if not self.fit_units:
+            return self.fixed_units
+        th = np.asarray(theta, dtype=float)
+        off = th[self.slices["offset"]]
+        return Units(np.exp(self._gauge(th[self.slices["log_g"]])),
+                     np.exp(self._gauge(th[self.slices["log_h"]])),
+                     self._gauge(off) if self.offset_gauge == "mean-zero" else off.copy())
+
+    def models(self, theta, tolerant: bool = True):
+        """(S, E, {power: A_p}) at ``theta``; ``tolerant=False`` builds the plain model classes."""
+        th = np.asarray(theta, dtype=float)
+        S = self.sensor.build(th[self.slices["sensor"]], tolerant)
+        E = self.emitter.build(th[self.slices["emitter"]], tolerant)
+        A = {p: c.build(th[self.slices[f"amplitude.{p}"]], tolerant) for p, c in self.amplitudes.items()}
+        return S, E, A
+
+    # -- evaluation --------------------------------------------------------------------
+
+    def _factors(self, theta, s: Samples):
+        S, E, A = self.models(theta)
+        u = self.units(theta)
+        alpha = wrap_angle(s.alpha0 - u.sensor_offset_rad[s.i])
+        gh = u.sensor_gain[s.i] * u.emitter_gain[s.j]
+        sv = np.real(S(alpha))
+        ev = np.real(E(s.beta))
+        av = np.empty(s.y.shape)
+        for p, model in A.items():
+            sel = s.power == p
+            av[sel] = np.real(model(s.r[sel]))
+        return S, E, A, alpha, gh, sv, ev, av
+
+    def predict(self, theta, samples: Samples | None = None) -> np.ndarray:
+        """lambda (counts) of every entry of ``samples`` (default: the fitted ones)."""
+        s = samples if samples is not None else self.samples
+        missing = set(np.unique(s.power).tolist()) - set(self.amplitudes)
+        if missing:
+            raise ValueError(f"no amplitude component for power(s) {sorted(missing)}")
+        *_, gh, sv, ev, av = self._factors(theta, s)
+        return gh * sv * ev * av
+
+    def jacobian(self, theta) -> np.ndarray:
+        """d lambda / d theta, shape (N, P)."""
+        th = np.asarray(theta, dtype=float)
+        s = self.samples
+        S, E, A, alpha, gh, sv, ev, av = self._factors(th, s)
+        lam = gh * sv * ev * av
+        J = np.empty((s.y.size, th.size))
+
+        def dfactor(comp, key, x, base, sel=None):
+            sl = self.slices[key]
+            vals = th[sl]
+            cols = []
+            for k in range(vals.size):
+                h = 1e-6 * max(1.0, abs(vals[k]))
+                v = vals.copy()
+                v[k] += h
+                xs = x if sel is None else x[sel]
+                cols.append((np.real(comp.build(v)(xs)) - base) / h)
+            return sl, cols
+
+        sl, cols = dfactor(self.sensor, "sensor", alpha, sv)
+        for k, c in enumerate(cols):
+            J[:, sl.start + k] = gh * c * ev * av
+        sl, cols = dfactor(self.emitter, "emitter", s.beta, ev)
+        for k, c in enumerate(cols):
+            J[:, sl.start + k] = gh * sv * c * av
+        for p, comp in self.amplitudes.items():
+            sel = s.power == p
+            sl, cols = dfactor(comp, f"amplitude.{p}", s.r, av[sel], sel)
+            for k, c in enumerate(cols):
+                J[:, sl.start + k] = 0.0
+                J[sel, sl.start + k] = (gh * sv * ev)[sel] * c
+        if self.fit_units:
+            m = self.n - 1
+            last_i = s.i == m
+            last_j = s.j == m
+            for k in range(m):
+                J[:, self.slices["log_g"].start + k] = lam * ((s.i == k) ^ last_i) * np.where(last_i, -1.0, 1.0)
+                J[:, self.slices["log_h"].start + k] = lam * ((s.j == k) ^ last_j) * np.where(last_j, -1.0, 1.0)
+            h = 1e-5
+            dS = (np.real(S(alpha + h)) - np.real(S(alpha - h))) / (2 * h)
+            d_off = -gh * dS * ev * av                      # d lambda / d o_i for the entry's own i
+            start = self.slices["offset"].start
+            if self.offset_gauge == "mean-zero":
+                for k in range(m):
+                    J[:, start + k] = d_off * ((s.i == k) ^ last_i) * np.where(last_i, -1.0, 1.0)
+            else:
+                for k in range(self.n):
+                    J[:, start + k] = d_off * (s.i == k)
+        return J

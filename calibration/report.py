@@ -1,0 +1,107 @@
+"""The plain-text fit report: parameters +- standard errors, goodness of fit, stand-ins, noise, cuts."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _pm(v, e, digits=5):
+    e_txt = "nan" if e is None or not np.isfinite(e) else f"{e:.2g}"
+    return f"{v:.{digits}g} +- {e_txt}"
+
+
+def fit_report_text(report) -> str:
+    """A plain-text table of everything ``fit_runs`` found (FitReport in, str out)."""
+    m = report.models
+    fit = report.fit
+    prov = report.provenance
+    lines = ["Droplet model characterisation (paper section IV, Fig. 4)", ""]
+    lines.append("Data")
+    for run in prov["runs"]:
+        lines.append(f"  run {run['run']}: {run['rows']} usable rows, sweeps {', '.join(run['sweeps'])}, "
+                     f"powers {', '.join(map(str, run['powers']))}, {run['entries_used']} entries in the fit")
+    dropped = prov["rows_dropped"]
+    lines.append(f"  rows: {prov['rows_total']} read; dropped {dropped.get('failed', 0)} failed, "
+                 f"{dropped.get('spurious', 0)} flagged spurious, {dropped.get('no_pose', 0)} without pose")
+    c = prov["cuts"]
+    lines.append(f"  entries: {prov['entries_total']} read, {prov['entries_used']} used")
+    ceil = c["ceiling"]["ceiling"]
+    lines.append(f"  ADC ceiling: {'none seen' if ceil is None else f'{ceil:g} counts'} "
+                 f"(largest entry {c['ceiling']['max_entry']:g}, {c['ceiling']['n_in_top_window']} in the top window)")
+    lines.append(f"  cut: {c['saturated']} saturated, {c['near_pole']} near the amplitude pole, "
+                 f"{c['tiny']} tiny (< 3 sd), "
+                 f"{c['outlier_entries']} outlier entries, {prov['outlier_rows']['count']} outlier rows "
+                 f"({c['outlier_rows']} entries), {c['not_finite_entries']} not finite")
+    for p, sat in c["saturation"].items():
+        if sat["entries"]:
+            lines.append(f"  saturation at power {p}: {sat['entries']} entries in {sat['rows_with_cut']} rows, "
+                         f"all at R <= {sat['saturates_below_R_cm']:.1f} cm")
+    lines += ["", "Models (" + m.extra["fit"]["normalisation"] + ")"]
+    lines.append(f"  {'parameter':34s} {'value +- standard error':>28s}")
+    for name, val, err in zip(fit.names, fit.values, fit.stderr):
+        if name.startswith("units."):
+            continue
+        lines.append(f"  {name:34s} {_pm(val, err):>28s}")
+    for name, d in report.derived.items():
+        if name.startswith("units."):
+            continue
+        lines.append(f"  {name + ' (' + d.get('unit', '') + ')':34s} {_pm(d['value'], d['stderr']):>28s}")
+    lines.append(f"  sensor: {m.sensor_model.family} {_params(m.sensor_model)}")
+    lines.append(f"  emitter: {m.emitter_model.family} {_params(m.emitter_model)}")
+    for p, a in sorted(m.amplitude_models.items()):
+        lines.append(f"  amplitude.{p}: {a.family} {_params(a)}")
+    if any(k.startswith("units.") for k in report.derived):
+        lines += ["", "Per-unit calibration (" + m.extra["fit"]["offset_gauge"] + ")"]
+        n = m.platform.n
+        d = report.derived
+        lines.append("  unit   sensor gain        emitter gain       sensor offset (deg)")
+        for k in range(n):
+            g, h, o = (d[f"units.{w}.{k}"] for w in ("sensor_gain", "emitter_gain", "sensor_offset_deg"))
+            lines.append(f"  {k:4d}   {_pm(g['value'], g['stderr'], 4):17s}  {_pm(h['value'], h['stderr'], 4):17s}  "
+                         f"{_pm(o['value'], o['stderr'], 3)}")
+    g = fit.summary()
+    lines += ["", "Goodness of fit",
+              f"  chi2/dof = {g['chi2']:.1f}/{g['dof']} = {g['reduced_chi2']:.3f}; AIC {g['aic']:.1f}; "
+              f"BIC {g['bic']:.1f}; rms residual {g['rms_residual_counts']:.3f} counts; "
+              f"{g['n_params']} parameters; {'converged' if g['converged'] else 'NOT converged'}; "
+              f"{report.seconds:.1f} s"]
+    if report.stand_ins:
+        lines += ["", "Stand-ins (each replaces its factor: its own parameters and the amplitude "
+                  "scales a_p refitted, all else held at the fit above)",
+                  f"  {'factor':10s} {'family':16s} {'delta AIC':>12s} {'delta BIC':>12s} {'rms (counts)':>13s} "
+                  f"{'delta rms':>10s}  parameters"]
+        for s in report.stand_ins:
+            lines.append(f"  {s.factor:10s} {s.family:16s} {s.delta_aic:12.1f} {s.delta_bic:12.1f} "
+                         f"{s.fit.rms_counts:13.3f} {s.delta_rms_counts:10.3f}  {_fmt_params(s.params)}")
+    nz = report.noise
+    lines += ["", "Noise model",
+              f"  chosen: {nz.model}; sd = sqrt({nz.sigma:.4g}^2 + {nz.shot:.4g} * lambda) counts",
+              f"  residual mean {nz.mean:.4f} counts (t = {nz.t_statistic:.2f}, p = {nz.p_value:.3g} for zero mean); "
+              f"sd {nz.sd:.4f} counts; n = {nz.n}",
+              f"  AIC constant {nz.aic_constant:.1f}, shot-noise-like {nz.aic_shot:.1f} "
+              f"(sigma {nz.shot_candidate[0]:.4g}, shot {nz.shot_candidate[1]:.4g})",
+              "  sd by fitted intensity:"]
+    for b in nz.bins:
+        lines.append(f"    lambda {b['lambda_lo']:7.1f} - {b['lambda_hi']:7.1f}: n {b['n']:6d}, "
+                     f"mean {b['mean_counts']:+.3f}, sd {b['sd_counts']:.3f}")
+    listed = prov["outlier_rows"]["listed"]
+    if listed:
+        lines += ["", f"Outlier rows ({prov['outlier_rows']['count']}; first {min(len(listed), 20)})"]
+        for r in listed[:20]:
+            lines.append("  " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                                          for k, v in r.items()))
+    return "\n".join(lines) + "\n"
+
+
+def _params(model) -> str:
+    return _fmt_params(model.params)
+
+
+def _fmt_params(params: dict) -> str:
+    parts = []
+    for k, v in params.items():
+        if isinstance(v, dict):
+            parts.append(f"[{k}: {_fmt_params(v)}]")
+        else:
+            parts.append(f"{k}={v:.5g}")
+    return " ".join(parts)

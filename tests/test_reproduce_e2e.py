@@ -10,6 +10,7 @@ import sys
 import pytest
 
 from analysis.models import ModelSet
+from rig.reproduce import plan_for
 
 pytestmark = pytest.mark.slow
 
@@ -37,8 +38,10 @@ def test_reproduce_quick_end_to_end(tmp_path):
     assert all(c["decided"] for c in s["claims"])
     assert {"paper", "firmware-2013", "ml", "paper-identical-units"} <= set(s["claims_by_estimator"])
     sweeps = {r["run"]: r for r in s["sweeps"]}
-    assert sweeps["heading"]["positions"] == 36 and sweeps["range"]["measurements"] + \
-        sweeps["range"]["failed"] == 100
+    quick_range = list(plan_for("range", quick=True))
+    assert sweeps["heading"]["positions"] == 36
+    assert sweeps["range"]["measurements"] + sweeps["range"]["failed"] == \
+        sum(p.repeats for p in quick_range)
     assert all(r["rig_time_s"] > r["wall_time_s"] for r in s["sweeps"])
 
     again = _cli("--quick", "--seed", "5", "--out", str(out))

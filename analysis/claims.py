@@ -142,9 +142,15 @@ def _pooled_mean_abs(pos: pd.DataFrame) -> tuple[float, int]:
 
 
 def heading_larger_than_bearing(heading_pos: pd.DataFrame, bearing_pos: pd.DataFrame,
-                                estimator: str = "paper") -> Claim:
+                                estimator: str = "paper",
+                                heading_sweep_bearing: pd.DataFrame | None = None) -> Claim:
     """C4 (Figs. 6, 7): pooled mean |heading error| (heading sweep) / pooled mean |bearing
-    error| (bearing sweep) > 1."""
+    error| (bearing sweep) > 1.
+
+    ``heading_sweep_bearing`` (the bearing error on the heading sweep's own matrices) only
+    adds context to the detail: the heading estimate inherits that bearing error (eq. 10),
+    so where the heading sweep holds TX on a symmetry axis the comparison can go either way.
+    """
     statement = "Heading error is larger than bearing error."
     threshold = "mean |heading error| / mean |bearing error| > 1"
     h, nh = _pooled_mean_abs(heading_pos)
@@ -153,9 +159,15 @@ def heading_larger_than_bearing(heading_pos: pd.DataFrame, bearing_pos: pd.DataF
         return _undecided("C4", statement, "ratio", threshold, "Figs. 6, 7",
                           "no heading or no bearing measurements", estimator)
     ratio = h / b
+    detail = (f"mean |heading error| {h:.2f} deg ({nh} measurements) vs mean |bearing error| "
+              f"{b:.2f} deg ({nb})")
+    if heading_sweep_bearing is not None:
+        hb, nhb = _pooled_mean_abs(heading_sweep_bearing)
+        if nhb and hb > 0:
+            detail += (f"; on the heading sweep's own matrices the bearing error is {hb:.2f} deg "
+                       f"and the heading error {h / hb:.1f} times it")
     return Claim("C4", statement, ratio > 1.0, ratio, "ratio", threshold, "Figs. 6, 7",
-                 f"mean |heading error| {h:.2f} deg ({nh} measurements) vs mean |bearing error| "
-                 f"{b:.2f} deg ({nb})", estimator=estimator)
+                 detail, estimator=estimator)
 
 
 def harmonic_power(phi_deg, values, kmax: int) -> tuple[np.ndarray, float]:
@@ -217,7 +229,8 @@ def check_claims(evaluation: Evaluation, estimator: str = "paper", platform=None
         range_within_diameter(rng, d, estimator=estimator),
         range_constant_close(rng, d, estimator=estimator),
         bearing_biased_negative(brg, estimator=estimator),
-        heading_larger_than_bearing(hdg, quantity("bearing", "bearing"), estimator=estimator),
+        heading_larger_than_bearing(hdg, quantity("bearing", "bearing"), estimator=estimator,
+                                    heading_sweep_bearing=quantity("heading", "bearing")),
         heading_periodicity(hdg, n, estimator=estimator),
     ]
 

@@ -317,7 +317,7 @@ def _section_claims(d: ReportData) -> str:
     if not d.claims:
         return '<p class="empty">No claims checked.</p>'
     others = [e for e in d.claims_by_estimator if d.claims and e != d.claims[0].estimator]
-    head = ("<tr><th>id</th><th>claim</th><th>figure</th><th>value</th><th>threshold</th>"
+    header = ("<tr><th>id</th><th>claim</th><th>figure</th><th>value</th><th>threshold</th>"
             f"<th>{_esc(d.claims[0].estimator)}</th>"
             + "".join(f"<th>{_esc(e)}</th>" for e in others) + "<th>detail</th></tr>")
     rows = []
@@ -341,7 +341,7 @@ def _section_claims(d: ReportData) -> str:
             "the other columns check the same claims for the other estimators "
             "(<em>paper</em>: the same algorithm with the per-unit calibration). "
             "Thresholds are documented in <code>analysis/claims.py</code>.</p>"
-            f'<table class="claims"><thead>{head}</thead><tbody>{"".join(rows)}</tbody></table>')
+            f'<table class="claims"><thead>{header}</thead><tbody>{"".join(rows)}</tbody></table>')
 
 
 def comparison_pivot(comp: pd.DataFrame) -> pd.DataFrame:

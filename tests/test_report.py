@@ -85,6 +85,10 @@ def test_every_section_and_figure(data):
     assert "Quick run" in page
     for c in data.claims:
         assert c.statement in page
+    # the claims table names each estimator's column in its header
+    thead = re.search(r'<table class="claims"><thead>(.*?)</thead>', page).group(1)
+    for est in data.claims_by_estimator:
+        assert f"<th>{html.escape(est)}</th>" in thead
     assert "c4" in page and "0.02" in page            # fit table with uncertainties
     assert "dry-run estimate" in page
 

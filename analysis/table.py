@@ -26,6 +26,22 @@ def table_format(path: str | Path) -> str:
     return FORMATS[suffix]
 
 
+def _check_last_csv_line(p: Path, columns: int, rows: int) -> None:
+    """A CSV cut short (a crash, a partial copy) ends in a row with too few fields, which
+    pandas fills with NaN silently: refuse it, naming the line."""
+    if rows == 0:
+        return
+    with open(p, "rb") as fh:
+        fh.seek(0, os.SEEK_END)
+        fh.seek(max(0, fh.tell() - 65536))
+        tail = fh.read().decode("utf-8", "replace").rstrip("\r\n").rsplit("\n", 1)[-1]
+    import csv
+    fields = next(csv.reader([tail]), [])
+    if len(fields) < columns:
+        raise InputError(f"{p}: the last line has {len(fields)} of {columns} fields "
+                         "(a truncated file?)")
+
+
 def read_table(path: str | Path) -> pd.DataFrame:
     """Read a CSV or Parquet file; a missing, truncated or foreign file is an InputError."""
     p = Path(path)
@@ -35,7 +51,9 @@ def read_table(path: str | Path) -> pd.DataFrame:
     try:
         if fmt == "parquet":
             return pd.read_parquet(p)
-        return pd.read_csv(p)
+        df = pd.read_csv(p)
+        _check_last_csv_line(p, len(df.columns), len(df))
+        return df
     except (OSError, ValueError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise InputError(f"{p}: cannot read as {fmt}: {first}") from None

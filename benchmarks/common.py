@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import os
 
-# one core for numpy's BLAS before numpy is imported anywhere (the targets are per core)
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+# one core for numpy's BLAS before numpy is imported anywhere (the targets are per core);
+# what the environment had is kept, so a command run as a subprocess gets its own threading
+_BLAS_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+ORIGINAL_ENV = {_var: os.environ.get(_var) for _var in _BLAS_VARS}
+for _var in _BLAS_VARS:
     os.environ.setdefault(_var, "1")
 
 import json  # noqa: E402
@@ -41,15 +44,48 @@ class Figure:
     note: str = ""
 
 
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (else platform.processor())."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def load_average() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages (others' work on a shared machine skews wall times)."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def machine_info() -> dict:
+    import numpy
+
+    return {
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "machine": platform.machine(),
+        "cpu_model": cpu_model(),
+        "cpus": os.cpu_count(),
+        "affinity_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        # set by the environment, not by us: recorded, never changed
+        "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE", "(not set)"),
+        "blas_threads": {v: os.environ.get(v) for v in
+                         _BLAS_VARS},
+        "load_average_at_start": load_average(),
+    }
+
+
 @dataclass
 class Results:
     figures: list[Figure] = field(default_factory=list)
-    machine: dict = field(default_factory=lambda: {
-        "python": platform.python_version(),
-        "machine": platform.machine(),
-        "processor": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-    })
+    machine: dict = field(default_factory=machine_info)
 
     def add(self, *args, **kwargs) -> Figure:
         f = Figure(*args, **kwargs)
@@ -62,7 +98,8 @@ class Results:
         mark = {True: "ok  ", False: "MISS", None: "    "}[f.passed]
         return f"{mark} {f.name:<58} {f.value:>14.6g} {f.unit:<14} {f.target:<16} {f.note}"
 
-    def write(self, path: str) -> None:
+    def write(self, path: str, command: str = "") -> None:
+        machine = {**self.machine, "load_average_at_end": load_average()}
         with open(path, "w") as fh:
-            json.dump({"machine": self.machine, "figures": [asdict(f) for f in self.figures]},
-                      fh, indent=2)
+            json.dump({"command": command, "machine": machine,
+                       "figures": [asdict(f) for f in self.figures]}, fh, indent=2)

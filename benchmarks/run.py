@@ -32,7 +32,8 @@ def main(argv=None) -> int:
     for name in args.only or names:
         print(f"--- {name}", flush=True)
         sections.SECTIONS[name](results, quick=args.quick)
-    results.write(args.output)
+    given = sys.argv[1:] if argv is None else list(argv)
+    results.write(args.output, command=" ".join(["python -m benchmarks.run", *given]))
     missed = [f.name for f in results.figures if f.passed is False]
     print(f"wrote {args.output}; {len(results.figures)} figures, {len(missed)} below target")
     return 0

@@ -53,7 +53,389 @@ def forward_model(res: Results, quick: bool = False) -> None:
     res.add(f"forward model, batch {N:.0e}", N / t, "matrices/s")
 
 
+def _slope(sizes, seconds) -> float:
+    """The log-log slope of time against size: 1.0 is linear, below 1 means a fixed per-call
+    cost still shows at the small sizes."""
+    return float(np.polyfit(np.log(np.asarray(sizes, float)), np.log(np.asarray(seconds, float)), 1)[0])
+
+
+def _scaling(res: Results, label: str, sizes, seconds, unit: str = "matrix") -> None:
+    """Figures for how cost grows: per-item time at the smallest and largest size, the slope."""
+    per = [t / n for n, t in zip(sizes, seconds)]
+    res.add(f"{label}: us/{unit} at {sizes[0]:g} / at {sizes[-1]:g}", per[0] / per[-1], "ratio",
+            note=f"{1e6 * per[0]:.3g} vs {1e6 * per[-1]:.3g} us/{unit}")
+    res.add(f"{label}: log-log slope of time vs size", _slope(sizes, seconds), "",
+            note="1 = linear")
+
+
+def forward_scaling(res: Results, quick: bool = False) -> None:
+    """The forward model and the paper estimator, time against batch size (10 .. 1e5; the
+    ``paper`` and ``forward`` sections measure 1e6)."""
+    from analysis.estimators import paper
+    from analysis.forward import brightness
+    from analysis.models import ModelSet
+
+    m = ModelSet.published()
+    rng = np.random.default_rng(3)
+    sizes = [10, 100, 10 ** 3, 10 ** 4] + ([] if quick else [10 ** 5])
+    R, th, ph = _poses(rng, sizes[-1])
+    L = brightness(m, R, th, ph)
+    fwd = [best_time(lambda: brightness(m, R[:n], th[:n], ph[:n]), repeat=3, min_time=0.05)
+           for n in sizes]
+    _scaling(res, "forward model", sizes, fwd)
+    est = [best_time(lambda: paper.estimate(L[:n], m), repeat=3, min_time=0.05) for n in sizes]
+    _scaling(res, "paper estimator", sizes, est)
+
+
+def _noisy(m, rng, R, th, ph, sigma=2.0):
+    """Matrices with Gaussian noise (sigma counts) on the published models, clipped at 0."""
+    from analysis.forward import brightness
+
+    return np.maximum(brightness(m, R, th, ph) + rng.normal(0.0, sigma, (len(R), 6, 6)), 0.0)
+
+
+def ml_estimator(res: Results, quick: bool = False) -> None:
+    """The ML estimator: batched matrices a second (one core) beside a per-matrix loop, how its
+    cost grows with the batch, and its RMS error against the Cramer-Rao bound at 13 cm."""
+    try:
+        from analysis import crlb
+        from analysis.estimators import ml, paper
+    except ImportError as exc:
+        res.add("ML estimator: not available", float("nan"), "", note=str(exc))
+        return
+    from analysis.models import ModelSet
+    from analysis.platform import wrap_angle
+
+    m = ModelSet.published()
+    rng = np.random.default_rng(4)
+    sizes = [10, 100, 10 ** 3] + ([2000] if quick else [10 ** 4, 3 * 10 ** 4])
+    L = _noisy(m, rng, *_poses(rng, sizes[-1]))
+    ml.estimate(L[:10], m)                                      # warm up (imports, caches)
+    times = []
+    for n in sizes:
+        t = best_time(lambda: ml.estimate(L[:n], m), repeat=3 if n <= 10 ** 4 else 1)
+        times.append(t)
+        top = n == sizes[-1]
+        res.add(f"ML estimator, batch {n:g}", n / t, "matrices/s", ">= 10000" if top else "",
+                (n / t >= 1e4) if top else None)
+    n_loop = 50 if quick else 200
+    t_loop = best_time(lambda: [ml.estimate(L[k], m) for k in range(n_loop)], repeat=1)
+    res.add("ML estimator, per-matrix Python loop", n_loop / t_loop, "matrices/s")
+    res.add("ML estimator, batched / loop", (sizes[-1] / times[-1]) / (n_loop / t_loop), "x")
+    _scaling(res, "ML estimator", sizes, times)
+
+    # efficiency at 13 cm, sigma 2, published models (DESIGN.md 4; tests/test_ml.py's recipe)
+    N = 100 if quick else 1000
+    rng = np.random.default_rng(13)
+    R = np.full(N, 13.0)
+    th, ph = rng.uniform(-np.pi, np.pi, N), rng.uniform(-np.pi, np.pi, N)
+    L = _noisy(m, rng, R, th, ph)
+    e_ml, e_pp = ml.estimate(L, m), paper.estimate(L, m)
+    b = crlb.bound(m, R, th, ph)
+
+    def rms(x):
+        return float(np.sqrt(np.nanmean(np.square(x))))
+
+    for what, err_ml, err_pp, sd, unit, k in (
+            ("range", e_ml.range_cm - R, e_pp.range_cm - R, b.range_cm, "cm", 1.0),
+            ("bearing", wrap_angle(e_ml.bearing - th), wrap_angle(e_pp.bearing - th), b.bearing,
+             "deg", np.rad2deg(1.0)),
+            ("heading", wrap_angle(e_ml.heading - ph), wrap_angle(e_pp.heading - ph), b.heading,
+             "deg", np.rad2deg(1.0))):
+        ratio = rms(err_ml) / rms(sd)
+        res.add(f"ML {what} RMS / CRLB at 13 cm (sigma 2, {N} poses)", ratio, "ratio", "<= 1.1",
+                ratio <= 1.1, note=f"ML {k * rms(err_ml):.3g} {unit}, bound {k * rms(sd):.3g} "
+                                   f"{unit}, paper {k * rms(err_pp):.3g} {unit}")
+
+
+# --- the sweep over real ptys -----------------------------------------------------------------
+
+def _rusage():
+    import resource
+
+    s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return s.ru_utime + s.ru_stime, c.ru_utime + c.ru_stime
+
+
+def _emulated_sweep(plan, batch: bool = True, seed: int = 1, world=None) -> dict:
+    """Run ``plan`` on an embedded emulator (real ptys, virtual time) into a temporary directory.
+
+    Returns the end-to-end wall time (emulator start, reset, homing included), the steady-state
+    rate (first to last point, from the progress callback), CPU seconds of the host and of the
+    emulator process, and the rig time the real rig would have needed (virtual seconds)."""
+    import dataclasses
+    import shutil
+    import tempfile
+    import time
+    from pathlib import Path
+
+    from rig.config import RigConfig
+    from rig.engine import run_emulated
+
+    cfg = RigConfig()
+    cfg = dataclasses.replace(cfg, measure=dataclasses.replace(cfg.measure, batch=batch))
+    marks: list[tuple[float, int, int]] = []
+
+    def progress(p):
+        marks.append((time.perf_counter(), p.measurements_done, p.positions_done))
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
+    try:
+        cpu0 = _rusage()
+        t0 = time.perf_counter()
+        out = run_emulated(plan, tmp / "run", world=world, seed=seed, config=cfg,
+                           progress=progress, handle_sigint=False)
+        wall = time.perf_counter() - t0
+        cpu1 = _rusage()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    (ta, ma, pa), (tb, mb, pb) = marks[0], marks[-1]
+    rows = out.counts.rows
+    return {"rows": rows, "positions": pb, "wall_s": wall, "rate_e2e": rows / wall,
+            "rate_steady": (mb - ma) / (tb - ta) if tb > ta else float("nan"),
+            "s_per_position": (tb - ta) / (pb - pa) if pb > pa else float("nan"),
+            "host_cpu_s": cpu1[0] - cpu0[0], "emu_cpu_s": cpu1[1] - cpu0[1],
+            "rig_time_s": out.progress.rig_time_s, "status": out.status,
+            "failed": out.counts.failed}
+
+
+def _grid(n_ranges: int, repeats: int, *, theta=(0.0,), phi=(180.0,)):
+    from rig.plans import make_plan
+
+    rs = [float(r) for r in np.linspace(12.0, 28.0, n_ranges)]
+    return make_plan("grid", grid={"range_cm": rs, "theta_deg": list(theta), "phi_deg": list(phi)},
+                     repeats=repeats)
+
+
+def sweep(res: Results, quick: bool = False) -> None:
+    """End to end over real ptys in virtual time (move, measure, parse, journal): matrices a
+    second with rnb_n (N a command) beside rnb_c (one a command), and a sweep of the paper's shape
+    (5 matrices a position), with the CPU each side spends per matrix."""
+    from rig.plans import make_plan
+
+    big = _grid(10 if quick else 20, 250)                        # 2500 / 5000 matrices, rnb_n
+    r = _emulated_sweep(big, batch=True)
+    res.add(f"sweep rnb_n, {r['positions']} positions x 250, steady", r["rate_steady"],
+            "matrices/s", ">= 2000", r["rate_steady"] >= 2000,
+            note=f"end to end {r['rate_e2e']:.0f}/s incl. start-up; {r['failed']} failed")
+    res.add("sweep rnb_n: host CPU per matrix", 1e6 * r["host_cpu_s"] / r["rows"], "us",
+            note="engine + link + parser + run store (start-up included)")
+    res.add("sweep rnb_n: emulator CPU per matrix", 1e6 * r["emu_cpu_s"] / r["rows"], "us",
+            note="pty server + Droplet + noise pipeline (start-up included)")
+    res.add("sweep rnb_n: rig time the real rig would need", r["rig_time_s"], "s",
+            note=f"virtual; {r['rig_time_s'] / r['wall_s']:.0f}x faster than real")
+    c = _emulated_sweep(_grid(4 if quick else 10, 50 if quick else 100), batch=False)
+    res.add(f"sweep rnb_c, {c['positions']} positions x {c['rows'] // c['positions']}, steady",
+            c["rate_steady"], "matrices/s", note=f"end to end {c['rate_e2e']:.0f}/s")
+    res.add("sweep rnb_n / rnb_c (steady)", r["rate_steady"] / c["rate_steady"], "x",
+            note="one round trip and one echo a batch instead of a matrix")
+    s = _emulated_sweep(make_plan("sensor", scale=0.05 if quick else 0.2, repeats=5))
+    res.add(f"sweep sensor plan, {s['positions']} positions x 5, steady", s["rate_steady"],
+            "matrices/s", note=f"{1e3 * s['s_per_position']:.2f} ms a position "
+                               "(move, 2 status polls, rnb_n, sim_clock)")
+
+
+def sweep_scaling(res: Results, quick: bool = False) -> None:
+    """How a sweep's wall time grows with its number of points (5 matrices each, the paper's
+    shape): per-point time at the smallest and largest size, and the log-log slope."""
+    sizes = [25, 50, 100] if quick else [50, 100, 200, 400, 800]
+    walls, steady = [], []
+    for n in sizes:
+        thetas = list(np.linspace(-180.0, 180.0, n, endpoint=False))
+        r = _emulated_sweep(_grid(1, 5, theta=thetas, phi=(180.0,)))
+        walls.append(r["wall_s"])
+        steady.append(r["s_per_position"])
+    res.add("sweep: fixed cost (emulator start, reset, homing)",
+            float(np.polyfit(sizes, walls, 1)[1]), "s", note="intercept of wall = a + b * points")
+    res.add("sweep: cost per point (fit)", 1e3 * float(np.polyfit(sizes, walls, 1)[0]), "ms",
+            note="slope of wall = a + b * points")
+    res.add(f"sweep: ms/point at {sizes[0]} / at {sizes[-1]} points (steady)",
+            steady[0] / steady[-1], "ratio", note=f"{1e3 * steady[0]:.2f} vs {1e3 * steady[-1]:.2f} ms")
+    res.add("sweep: log-log slope of steady time vs points",
+            _slope(sizes, [s * n for s, n in zip(steady, sizes)]), "", note="1 = linear")
+
+
+# --- calibration fit at the paper's size -------------------------------------------------------
+
+def _paper_frames(m, rng, repeats=(5, 5, 3, 3), stride: int = 1):
+    """Synthetic calibration runs with the paper's sweeps and repeats (sensor, emitter,
+    amplitude, amplitude-low), every ``stride``-th pose (stride 1: the paper's size)."""
+    from calibration.synthetic import amplitude_poses, emitter_poses, sensor_poses, simulate
+
+    psi = np.rad2deg(m.platform.angles)
+    poses = [("sensor", sensor_poses(psi)), ("emitter", emitter_poses(psi)),
+             ("amplitude", amplitude_poses(psi)),
+             ("amplitude-low", amplitude_poses(psi, 8.4, 14.0, 0.2, None, 250, "amplitude-low"))]
+    frames = []
+    for (name, p), k in zip(poses, repeats):
+        f = simulate(m, p.iloc[::stride].reset_index(drop=True), rng, repeats=k)
+        f["run"] = name
+        frames.append(f)
+    return frames
+
+
+def fit(res: Results, quick: bool = False) -> None:
+    """calibration.fit_runs on synthetic runs of the paper's size (and smaller, for the scaling)."""
+    import time
+
+    try:
+        from calibration import fit_runs
+    except ImportError as exc:
+        res.add("calibration fit: not available", float("nan"), "", note=str(exc))
+        return
+    from analysis.models import ModelSet
+
+    m = ModelSet.published()
+    strides = [8, 4] if quick else [8, 4, 2, 1]
+    rows, secs = [], []
+    for stride in strides:
+        frames = _paper_frames(m, np.random.default_rng(2013), stride=stride)
+        n = sum(len(f) for f in frames)
+        t0 = time.perf_counter()
+        fit_runs(frames)
+        secs.append(time.perf_counter() - t0)
+        rows.append(n)
+        res.add(f"calibration fit, {n} matrices" + (" (the paper's size)" if stride == 1 else ""),
+                secs[-1], "s")
+    _scaling(res, "calibration fit", rows, secs, unit="row")
+
+
+# --- droplet-rig reproduce at the paper's counts -----------------------------------------------
+
+def _tree_rss_bytes(root: int) -> int:
+    """Resident memory of process ``root`` and all its descendants (from /proc)."""
+    import os
+
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    page = os.sysconf("SC_PAGE_SIZE")
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat", "rb") as fh:
+                stat = fh.read()
+            with open(f"/proc/{d}/statm", "rb") as fh:
+                rss[int(d)] = int(fh.read().split()[1]) * page
+        except (OSError, IndexError, ValueError):
+            continue
+        ppid = int(stat[stat.rindex(b")") + 2:].split()[1])
+        children.setdefault(ppid, []).append(int(d))
+    total, todo = 0, [root]
+    while todo:
+        p = todo.pop()
+        total += rss.get(p, 0)
+        todo += children.get(p, [])
+    return total
+
+
+_MAXRSS_HELPER = (
+    "import resource, subprocess, sys\n"
+    "rc = subprocess.call(sys.argv[1:], stdout=subprocess.DEVNULL)\n"
+    "print(rc, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n")
+
+
+def reproduce(res: Results, quick: bool = False) -> None:
+    """``droplet-rig reproduce`` at the paper's counts (``--quick`` with --quick) as a subprocess:
+    wall time, peak memory (the whole process tree, sampled from /proc, and the largest single
+    process), where the time goes (each sweep, the fit, evaluation + report) and the time the
+    real rig would need (virtual seconds, and the dry run's estimate)."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    import tempfile
+    import threading
+    import time
+    from pathlib import Path
+
+    try:
+        from rig.reproduce import sweeps_table
+    except ImportError as exc:
+        res.add("reproduce: not available", float("nan"), "", note=str(exc))
+        return
+    from benchmarks.common import ORIGINAL_ENV
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-reproduce-"))
+    out = tmp / "out"
+    cmd = [sys.executable, "-m", "rig.cli", "reproduce", "--seed", "2013", "--out", str(out)]
+    if quick:
+        cmd.append("--quick")
+    env = dict(os.environ)
+    for var, value in ORIGINAL_ENV.items():     # the command's own threading, not our pin
+        if value is None:
+            env.pop(var, None)
+        else:
+            env[var] = value
+    lines: list[tuple[float, str]] = []
+    peak = [0]
+    try:
+        t0 = time.perf_counter()
+        # a small helper runs the command and prints its children's ru_maxrss: a child forked
+        # from this (large) process would count our pages as its own until it execs
+        proc = subprocess.Popen([sys.executable, "-c", _MAXRSS_HELPER, *cmd],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+
+        def read_stderr():
+            for line in proc.stderr:
+                lines.append((time.perf_counter() - t0, line.rstrip()))
+
+        reader = threading.Thread(target=read_stderr, daemon=True)
+        reader.start()
+        while proc.poll() is None:
+            peak[0] = max(peak[0], _tree_rss_bytes(proc.pid))
+            time.sleep(0.2)
+        wall = time.perf_counter() - t0
+        reader.join(5.0)
+        helper_out = proc.stdout.read().split()
+        big = int(helper_out[-1]) * 1024 if helper_out and helper_out[-1].isdigit() else 0
+        rc = int(helper_out[-2]) if len(helper_out) >= 2 else proc.returncode
+        if rc != 0:
+            tail = "; ".join(text for _, text in lines[-3:])
+            res.add("reproduce: failed", float(rc), "exit status", passed=False,
+                    note=tail[:200])
+            return
+        label = "reproduce --quick" if quick else "reproduce (paper's counts)"
+        res.add(f"{label}: wall time", wall, "s", "<= 120" if not quick else "",
+                (wall <= 120) if not quick else None, note=" ".join(cmd[1:4] + cmd[4:6]))
+        res.add(f"{label}: peak memory, process tree", peak[0] / 2 ** 20, "MB",
+                "<= 500" if not quick else "", (peak[0] <= 500 * 2 ** 20) if not quick else None,
+                note="sum of RSS, sampled every 0.2 s")
+        res.add(f"{label}: peak memory, largest process", big / 2 ** 20, "MB",
+                "<= 500" if not quick else "", (big <= 500 * 2 ** 20) if not quick else None,
+                note="ru_maxrss: the kernel's high-water mark, short spikes included")
+        sw = sweeps_table(out)
+        res.add(f"{label}: rig time the real rig would need", float(sw["rig_time_s"].sum()) / 3600,
+                "h", note=f"virtual; dry-run estimate {float(sw['rig_estimate_s'].sum()) / 3600:.1f} h")
+        res.add(f"{label}: matrices measured", float(sw["measurements"].sum() + sw["failed"].sum()),
+                "", note=f"{int(sw['positions'].sum())} positions")
+        res.add(f"{label}: time in the sweeps", float(sw["wall_time_s"].sum()), "s",
+                note=", ".join(f"{r.run} {r.wall_time_s:.1f}" for r in sw.itertuples()))
+
+        def at(prefix):
+            return next((t for t, text in lines if text.startswith(prefix)), None)
+
+        t_fit, t_eval, t_end = at("reproduce: fitting"), at("reproduce: evaluating"), \
+            at("reproduce: claims")
+        if t_fit is not None and t_eval is not None:
+            res.add(f"{label}: time in the fit", t_eval - t_fit, "s")
+        if t_eval is not None and t_end is not None:
+            res.add(f"{label}: time in evaluation + report", t_end - t_eval, "s")
+        if t_fit is not None:
+            res.add(f"{label}: time before the first sweep and between sweeps",
+                    t_fit - float(sw["wall_time_s"].sum()), "s",
+                    note="interpreter start, emulator start, per-run setup")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 SECTIONS = {
     "paper": paper_estimator,
     "forward": forward_model,
+    "scaling": forward_scaling,
+    "ml": ml_estimator,
+    "sweep": sweep,
+    "sweep-scaling": sweep_scaling,
+    "fit": fit,
+    "reproduce": reproduce,
 }

@@ -22,7 +22,14 @@ __all__ = ["start_emulator", "EmulatorHandle", "EmulatorError"]
 
 
 class EmulatorError(RuntimeError):
-    """The emulator subprocess failed to start or died."""
+    """The emulator subprocess failed to start or died. ``returncode``: its exit
+    status (2: it refused its arguments, e.g. a bad world file); ``reason``: the
+    last line it wrote on stderr ('' if none)."""
+
+    def __init__(self, message: str, returncode: int | None = None, reason: str = ""):
+        super().__init__(message)
+        self.returncode = returncode
+        self.reason = reason
 
 
 class EmulatorHandle:
@@ -95,15 +102,25 @@ def _fault_args(faults) -> list[str]:
 
 def start_emulator(world=None, seed: int | None = None, speedup: float | None = None,
                    realtime: bool = False, faults=None, directory: str | os.PathLike | None = None,
-                   timeout: float = 30.0) -> EmulatorHandle:
+                   timeout: float = 30.0, tap: str | os.PathLike | None = None) -> EmulatorHandle:
     """Start ``python -m firmware_sim`` and wait for its two port lines.
 
     world: TOML path or None (default world); seed: int or None; speedup:
     None = virtual time; realtime: speedup 1; faults: ``{"droplet.serial_drop":
     0.01}`` or ``["droplet.serial_drop=0.01"]``; directory: where the symlinks
-    go (default: a fresh temporary directory the child removes on exit).
+    go (default: a fresh temporary directory the child removes on exit);
+    tap: test-only, a directory where the child writes ``<device>.tap``, the
+    exact bytes each device sent before any fault touched them (the
+    emulator's truth; the host never uses it).
     Raises EmulatorError with the child's stderr if it dies or is silent for
     ``timeout`` seconds.
+
+    The child runs in its own process group (a Ctrl-C meant for the host does
+    not hit it) and dies with this process: it asks the kernel for SIGTERM
+    when its parent dies (Linux ``PR_SET_PDEATHSIG``) and also watches its
+    parent's pid (``--watch-parent``), so a SIGKILLed host leaves no orphan.
+    The kernel signal fires when the *thread* that started the child ends:
+    call this from a thread that outlives the emulator (normally the main one).
     """
     cmd = [sys.executable, "-m", "firmware_sim"]
     if world is not None:
@@ -120,12 +137,15 @@ def start_emulator(world=None, seed: int | None = None, speedup: float | None = 
     cmd += _fault_args(faults)
     if directory is not None:
         cmd += ["--dir", os.fspath(directory)]
+    if tap is not None:
+        cmd += ["--tap", os.fspath(tap)]
+    cmd += ["--watch-parent", str(os.getpid())]
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     stderr_file = tempfile.TemporaryFile()
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=stderr_file, env=env)
+                            stderr=stderr_file, env=env, process_group=0)
     ports: dict[str, str] = {}
     buf = b""
     deadline = time.monotonic() + timeout
@@ -139,7 +159,9 @@ def start_emulator(world=None, seed: int | None = None, speedup: float | None = 
         err = stderr_file.read().decode("utf-8", "replace").strip()
         stderr_file.close()
         proc.stdout.close()
-        return EmulatorError(f"{msg} (exit status {proc.returncode})" + (f":\n{err}" if err else ""))
+        last = err.splitlines()[-1].strip() if err else ""
+        return EmulatorError(f"{msg} (exit status {proc.returncode})" + (f":\n{err}" if err else ""),
+                             proc.returncode, last)
 
     while len(ports) < 2:
         left = deadline - time.monotonic()

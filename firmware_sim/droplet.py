@@ -334,7 +334,7 @@ class DropletPair:
             unheard = lost or self.target_id != w.ir.tx_id
             yield POST_BROADCAST_DELAY_S + TIME_FOR_SET_IR_POWERS_S
             pose = tuple(float(x) for x in self.pose())
-            truth = None if unheard else physics.brightness_matrix(w, *pose, power=power)
+            truth = None if unheard else self._truth(pose, power)
             m, baseline = sensing.measure_matrix(w, self.rng, truth, baseline)
             yield try_time_s(n) - POST_BROADCAST_DELAY_S - TIME_FOR_SET_IR_POWERS_S
             if sensing.heard(m):
@@ -345,11 +345,22 @@ class DropletPair:
         self._error("Gave up hearing from other droplet.")
         return False
 
+    def _truth(self, pose: tuple[float, float, float], power: int) -> np.ndarray:
+        """The noise-free matrix at ``pose`` (read-only; the last one is kept, since a sweep
+        measures each pose many times and the physics is deterministic)."""
+        cached = getattr(self, "_truth_cache", None)
+        if cached is not None and cached[0] is self.world and cached[1] == (pose, power):
+            return cached[2]
+        truth = physics.brightness_matrix(self.world, *pose, power=power)
+        truth.flags.writeable = False
+        self._truth_cache = (self.world, (pose, power), truth)
+        return truth
+
     def _result_line(self, m: np.ndarray, power: int) -> str:
         """The Mathematica-style result line; the matrix printed [emitter][sensor]."""
         p = self.world.platform
         rng_cm, bearing, heading = rnb2013.estimate(m, power, p.angles_rad, p.sensor_radius_cm)
-        lam = ",".join("{" + ",".join(str(int(v)) for v in row) + "}" for row in m.T)
+        lam = ",".join("{" + ",".join(map(str, row)) + "}" for row in m.T.tolist())
         return ("{Range-> %f,Bearing-> %f,Heading-> %f,ID-> %u,\\[Lambda]->{%s}}"
                 % (rng_cm, _deg(bearing), _deg(heading), self.world.ir.tx_id, lam))
 

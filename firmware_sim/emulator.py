@@ -85,6 +85,8 @@ class Rig:
                        "droplet": SerialFaults(self.world.faults.droplet, fd)}
         self._devices = {"gantry": self.gantry, "droplet": self.droplet}
         self._connected = {d: True for d in DEVICES}
+        #: test-only: device -> binary file receiving what the device sent, before faults
+        self.tap: dict = {}
         for name, dev in self._devices.items():
             self._emit(name, dev.advance(0.0))
 
@@ -151,6 +153,9 @@ class Rig:
 
     def _emit(self, device: str, out: bytes) -> None:
         if out and self._connected[device]:
+            tap = self.tap.get(device)
+            if tap is not None:
+                tap.write(out)
             self.faults[device].outbound(out, self.clock.now)
 
     # -- time

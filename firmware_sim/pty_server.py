@@ -33,6 +33,8 @@ READ_CHUNK = 65536
 BACKLOG_LIMIT = 64 * 1024    # bytes pending to one port before virtual time waits
 STEP_BATCH = 256             # virtual-time events run between two polls
 STEP_BUDGET_S = 0.005        # wall seconds spent stepping between two polls
+WRITE_CHUNK = 4096           # while stepping, output is written once this much is pending
+                             # (one write, one host wake-up, for many lines)
 ATTACH_POLL_S = 0.02         # how often a port nobody has open is checked
 GREET_DELAY_S = 0.1          # wall seconds after a host opens a port until the banner
 
@@ -241,18 +243,26 @@ class PtyServer:
             if not rig.step():
                 break
             if any(rig.has_output(d) for d in DEVICES):
-                self._collect()
+                self._collect(write=False)
+                if any(len(p.pending) >= WRITE_CHUNK for p in self.ports.values()):
+                    self._write_pending()
                 if any(len(p.pending) > BACKLOG_LIMIT // 4 for p in self.ports.values()):
                     break
             if time.monotonic() > t_end:
                 break
         self._collect()
 
-    def _collect(self) -> None:
+    def _collect(self, write: bool = True) -> None:
         for dev, port in self.ports.items():
             data = self.rig.read(dev)
             if data and port.is_open:
                 port.pending += data
+        if write:
+            self._write_pending()
+
+    def _write_pending(self) -> None:
+        for port in self.ports.values():
+            if port.pending:
                 port.flush()
 
     def _vanish(self, dev: str) -> None:

@@ -82,13 +82,13 @@ def estimate(m: np.ndarray, power: int, angles_rad, rho_cm: float) -> tuple[floa
     m: measured matrix M[i, j] (RX sensor i, TX emitter j), counts 0-255.
     angles_rad: the firmware's basis angles; rho_cm: its sensor radius.
     """
-    b = np.asarray(m, dtype=np.int64)            # b[s, e]
-    n = b.shape[0]
+    b = np.asarray(m, dtype=np.int64).tolist()   # b[s][e], Python ints (scalar loops below)
+    n = len(b)
     psi = [float(a) for a in angles_rad]
     bx = [math.cos(a) for a in psi]
     by = [math.sin(a) for a in psi]
-    sensor_total = [int(v) & 0xFF for v in b.sum(axis=1)]
-    emitter_total = [int(v) & 0xFF for v in b.sum(axis=0)]
+    sensor_total = [sum(row) & 0xFF for row in b]
+    emitter_total = [sum(col) & 0xFF for col in zip(*b)]
 
     bearing = math.atan2(sum(by[i] * sensor_total[i] for i in range(n)),
                          sum(bx[i] * sensor_total[i] for i in range(n)))
@@ -107,15 +107,15 @@ def estimate(m: np.ndarray, power: int, angles_rad, rho_cm: float) -> tuple[floa
     alpha = pretty_angle(bearing - psi[best_s])
     beta = pretty_angle(bearing - heading - psi[best_e] - math.pi)
     ec = sensor_model_2013(alpha) * emitter_model_2013(beta)
-    amplitude = b[best_s, best_e] / ec if ec > 0 else 0.0
+    amplitude = b[best_s][best_e] / ec if ec > 0 else 0.0
     r0 = inverse_amplitude_2013(amplitude, power) + 2 * rho_cm
 
     # refinement at the pair with the largest entry, first in [emitter][sensor] order
     max_b, max_e, max_s = 0, 0, 0
     for e in range(n):
         for s in range(n):
-            if b[s, e] > max_b:
-                max_b, max_e, max_s = int(b[s, e]), e, s
+            if b[s][e] > max_b:
+                max_b, max_e, max_s = b[s][e], e, s
     if max_b <= BASELINE_NOISE_THRESHOLD:
         return 0.0, bearing, heading
     e, s = max_e, max_s

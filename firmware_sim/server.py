@@ -38,6 +38,45 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="override a [faults.<device>] key, e.g. droplet.serial_corrupt=1e-3 (repeatable)")
     p.add_argument("--dir", metavar="DIR", default=None,
                    help="directory for the gantry/droplet symlinks (default: a fresh temporary directory)")
+    # set by firmware_sim.start_emulator: exit when that process dies (no orphans)
+    p.add_argument("--watch-parent", type=int, metavar="PID", default=None, help=argparse.SUPPRESS)
+    # test-only: write each device's output, before faults, to DIR/<device>.tap
+    p.add_argument("--tap", metavar="DIR", default=None, help=argparse.SUPPRESS)
+
+
+WATCH_PARENT_S = 0.5     # how often the parent-pid watchdog looks
+
+
+def _die_with_parent(parent: int, stop) -> None:
+    """Call ``stop()`` when process ``parent`` is no longer our parent.
+
+    Linux: the kernel sends SIGTERM when the parent dies (PR_SET_PDEATHSIG,
+    through ctypes; the handler calls ``stop``); everywhere, as the portable
+    fallback: a daemon thread polls ``os.getppid()`` (`_watch_parent`)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            libc = ctypes.CDLL(None, use_errno=True)
+            PR_SET_PDEATHSIG = 1
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    _watch_parent(parent, stop)
+
+
+def _watch_parent(parent: int, stop, every_s: float = WATCH_PARENT_S):
+    """Start a daemon thread that calls ``stop()`` once ``os.getppid() != parent``."""
+    import threading
+    import time
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(every_s)
+        stop()
+
+    t = threading.Thread(target=watch, name="watch-parent", daemon=True)
+    t.start()
+    return t
 
 
 def run(args: argparse.Namespace, out=None) -> int:
@@ -52,7 +91,7 @@ def run(args: argparse.Namespace, out=None) -> int:
         return 2
     try:
         rig = Rig(args.world, args.seed, speedup=args.speedup, realtime=args.realtime, faults=args.fault)
-    except (WorldError, ValueError) as e:
+    except (WorldError, ValueError, OSError) as e:   # OSError: an unreadable world file
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     created = args.dir is None or not os.path.isdir(args.dir)
@@ -64,10 +103,20 @@ def run(args: argparse.Namespace, out=None) -> int:
     def on_signal(signum, frame):
         server.stop()
 
+    taps = {}
     try:
         server.open()
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, on_signal)
+        if args.watch_parent is not None:
+            if os.getppid() != args.watch_parent:
+                return 0                       # the parent died before we got here
+            _die_with_parent(args.watch_parent, server.stop)
+        if args.tap is not None:
+            os.makedirs(args.tap, exist_ok=True)
+            for dev in ("gantry", "droplet"):
+                taps[dev] = open(os.path.join(args.tap, f"{dev}.tap"), "wb")
+            rig.tap.update(taps)
         print(f"gantry: {server.paths['gantry']}", file=out)
         print(f"droplet: {server.paths['droplet']}", file=out, flush=True)
         server.serve()
@@ -75,6 +124,9 @@ def run(args: argparse.Namespace, out=None) -> int:
         for sig, handler in old.items():
             signal.signal(sig, handler)
         server.close()
+        rig.tap.clear()
+        for fh in taps.values():
+            fh.close()
         if created:
             shutil.rmtree(directory, ignore_errors=True)
     return 0

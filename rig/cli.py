@@ -45,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args._run(args) or 0)
     except InputError as exc:
-        print(f"droplet-rig: error: {exc}", file=sys.stderr)
+        msg = " ".join(str(exc).split()) or type(exc).__name__   # always one line
+        print(f"droplet-rig: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("droplet-rig: interrupted", file=sys.stderr)

@@ -85,7 +85,9 @@ class Measure:
 class Run:
     """Part flushing: every `flush_rows` rows or `flush_s` seconds."""
 
-    flush_rows: int = 200
+    # on hardware flush_s comes first (about 19 matrices in 10 s); in virtual time flush_rows
+    # does, and each part costs ~10-20 ms (parquet + fsync): docs/performance.md
+    flush_rows: int = 1000
     flush_s: float = 10.0
     max_recoveries: int = 5       # re-homes / reconnects for one point before giving up
 

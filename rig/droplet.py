@@ -42,6 +42,20 @@ _HEAD_RE = re.compile(
     r"\{Range-> " + _FLOAT + r",Bearing-> " + _FLOAT + r",Heading-> " + _FLOAT
     + r",ID-> " + _UINT + r",\\\[Lambda\]->\{\{(.*)\}\}\}\Z", re.S)
 _CK_RE = re.compile(rb" \*([0-9A-F]{8})\Z")
+_FAST_RE: dict[int, re.Pattern[bytes]] = {}
+
+
+def _fast_re(n: int) -> re.Pattern[bytes]:
+    """The whole result line for an n x n matrix as one bytes regex (the same language as the
+    strict entry-by-entry parse; entries above 255 are left to that parse to reject)."""
+    pat = _FAST_RE.get(n)
+    if pat is None:
+        row = r"\{" + ",".join([r"(0|[1-9][0-9]{0,2})"] * n) + r"\}"
+        pat = re.compile((r"\{Range-> " + _FLOAT + r",Bearing-> " + _FLOAT + r",Heading-> "
+                          + _FLOAT + r",ID-> " + _UINT + r",\\\[Lambda\]->\{"
+                          + ",".join([row] * n) + r"\}\}\Z").encode("ascii"))
+        _FAST_RE[n] = pat
+    return pat
 _UNKNOWN_RE = re.compile(r"^\s*Command \( (.*) \) not recognized\.\s*$")
 
 
@@ -111,6 +125,15 @@ def parse_result_line(line: bytes | str, n: int = 6, checksum: bool = False) -> 
         raw = bytes(line)
     if checksum:
         raw = strip_checksum(raw)
+    m = _fast_re(n).fullmatch(raw)   # one regex for the whole well-formed line
+    if m is not None:
+        g = m.groups()
+        vals = list(map(int, g[4:]))
+        if max(vals) <= 255:
+            mat = np.array(vals, dtype=np.int64).reshape(n, n)
+            return RnbResult(range_cm=float(g[0]), bearing_deg=float(g[1]),
+                             heading_deg=float(g[2]), tx_id=int(g[3]), L=mat.T.copy())
+    # the strict path, entry by entry, names what is wrong
     try:
         text = raw.decode("ascii")
     except UnicodeDecodeError:

@@ -38,15 +38,23 @@ import numpy as np
 from analysis.errors import InputError
 from rig.config import RigConfig
 from rig.droplet import CommandRefused, DropletClient, ParseError, RnbFailed, RnbResult, UnknownCommand
-from rig.gantry import GrblAlarm, GrblClient, GrblError, Status
+from rig.gantry import GrblAlarm, GrblClient, GrblError, GrblProtocolError, Status
 from rig.kinematics import Kinematics, MachinePos, Placement, wrap_rad
-from rig.link import Link, LinkLost, LinkTimeout
+from rig.link import Link, LinkLost, LinkTimeout, PortGone
 from rig.plans import PSI_DEG, Plan, Point, dry_run, plan_from_params
 from rig.runstore import INTENSITY_COLUMNS, RunStore
 
 
+START_TRIES = 3   # handshakes (reset, $$, get_id, rnb_ck) before the rig is declared mute
+
+
 class EngineError(RuntimeError):
     """The run cannot go on (recoveries exhausted, homing impossible)."""
+
+
+class PortLost(EngineError):
+    """A port vanished and did not come back within ``[timeouts] reconnect_s``: the run
+    stops cleanly (status ``port_lost``) and can be resumed once the device is back."""
 
 
 class MissedSteps(RuntimeError):
@@ -141,12 +149,23 @@ class SerialDroplet:
         self.want_checksum = m.checksum
         self.max_batch = m.max_batch
 
+    START_TRIES = 5   # a garbled or lost reply during the handshake is asked again
+
     def start(self) -> dict[str, Any]:
-        self.client.resync_quick()
-        ident = self.client.get_id()
-        ck = self.client.enable_checksum(True) if self.want_checksum else False
-        clk = self.client.clock()
-        return {"id": f"{ident:04X}", "checksum": ck, "clock": clk is not None}
+        tries = 0
+        while True:
+            self.client.resync_quick()
+            try:
+                ident = self.client.get_id()
+                # a device that has checksums must end up with them on: a garbled
+                # answer to rnb_ck is asked again, never taken for "not supported"
+                ck = self.client.enable_checksum(True) if self.want_checksum else False
+                clk = self.client.clock()
+                return {"id": f"{ident:04X}", "checksum": ck, "clock": clk is not None}
+            except (ParseError, LinkTimeout):
+                tries += 1
+                if tries >= self.START_TRIES:
+                    raise
 
     def measure(self, count: int, power: int) -> list[RnbResult | Exception]:
         count = min(count, self.max_batch)
@@ -182,8 +201,16 @@ class SerialDroplet:
     def reconnect(self, total_s: float) -> None:
         self.client.link.reconnect(total_s)
         self.client.resync_quick()
-        if self.client.checksum:
-            self.client.enable_checksum(True)
+        if self.client.checksum:   # a Droplet that rebooted has them off again
+            for k in range(self.START_TRIES):
+                try:
+                    self.client.enable_checksum(True)
+                    break
+                except (ParseError, LinkTimeout) as exc:
+                    if k == self.START_TRIES - 1:
+                        raise LinkTimeout(f"droplet: no clean answer to rnb_ck 1 after the "
+                                          f"reconnect ({exc})") from exc
+                    self.client.resync_quick()
 
 
 # -- progress --------------------------------------------------------------------
@@ -217,6 +244,11 @@ class Counts:
     alarms: int = 0
     reconnects: int = 0
     homings: int = 0
+    #: failed attempts by cause (each one was retried or ended in a failed row)
+    rejected_lines: int = 0      # corrupt, truncated or checksum-failing lines: never accepted
+    rnb_errors: int = 0          # the firmware's own error lines (gave up hearing TX)
+    timeouts: int = 0            # no line within the timeout
+    background: int = 0          # a matrix whose largest entry is background (not heard)
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -239,6 +271,7 @@ class Engine:
         if self.kin is None:
             self.kin = Kinematics(self.config.mount, self.config.gantry.settings)
         self.counts = Counts()
+        self._last_clock: float | None = None   # the droplet clock read after the last batch
         self._stop = threading.Event()
         self._pos = MachinePos(0.0, 0.0, 0.0)
 
@@ -369,6 +402,7 @@ class Engine:
             outcomes = self._droplet_call(self.droplet.measure, len(pending), pt.power)
             t_wall = time.time()
             t_virtual = self._droplet_call(self.droplet.clock)
+            self._last_clock = t_virtual
             used = 0
             for rep, out in zip(list(pending), outcomes):
                 used += 1
@@ -376,6 +410,8 @@ class Engine:
                 good = isinstance(out, RnbResult) and out.peak >= mcfg.background
                 if isinstance(out, RnbResult):
                     last_L[rep] = out.L
+                if not good:
+                    self._count_failure(out)
                 if good:
                     spur = self._spurious(out, place)
                     rows.append(self._row(pt, place, st, rep, attempts[rep], "ok", out, out.L,
@@ -403,17 +439,23 @@ class Engine:
         attempts = {r: 0 for r in todo}
         last_L: dict[int, np.ndarray] = {}
         recoveries = 0
+        to_recover: Exception | None = None
         while True:
             have = {row["repeat"] for row in kept}
             pending = [r for r in todo if r not in have]
             rows: list[dict[str, Any]] = []
             try:
+                if to_recover is not None:   # inside the try: a fault while recovering
+                    self._recover(to_recover, pt.index)   # is one more recovery
+                    to_recover = None
                 st = self._move(place)
                 self._measure(pt, place, st, pending, attempts, last_L, rows)
                 after = self._gantry_call(self.gantry.status)
                 self._check_encoder(after, place, "after measuring")
                 kept += rows
                 return sorted(kept, key=lambda r: r["repeat"])
+            except PortGone as exc:
+                raise PortLost(str(exc)) from exc
             except (LinkLost, GrblAlarm, MissedSteps, LinkTimeout) as exc:
                 if isinstance(exc, LinkLost):
                     kept += rows
@@ -425,7 +467,26 @@ class Engine:
                 for r in todo:
                     if r not in have:
                         attempts[r] = 0
-                self._recover(exc, pt.index)
+                to_recover = exc
+
+    def _guard(self, point: int, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)`` outside a point (start homing, clock reads), recovering from a lost
+        port, an alarm or a timeout like a point does (PortLost when a port stays away)."""
+        recoveries = 0
+        to_recover: Exception | None = None
+        while True:
+            try:
+                if to_recover is not None:
+                    self._recover(to_recover, point)
+                    to_recover = None
+                return fn(*args)
+            except PortGone as exc:
+                raise PortLost(str(exc)) from exc
+            except (LinkLost, GrblAlarm, MissedSteps, LinkTimeout) as exc:
+                recoveries += 1
+                if recoveries > self.config.run.max_recoveries:
+                    raise EngineError(f"gave up after {recoveries - 1} recoveries ({exc})") from exc
+                to_recover = exc
 
     # -- the run -------------------------------------------------------------
     def run(self, plan: Plan) -> Counts:
@@ -439,9 +500,10 @@ class Engine:
                              f"travel, first: point {i}: {msg}")
         done = self.store.done_pairs()
         prog = Progress(positions_total=check.positions, measurements_total=check.measurements)
+        self.last_progress = prog        # also when the run stops with an error
         t0 = time.monotonic()
-        clock0 = self._droplet_call(self.droplet.clock)
-        self._home("start")
+        clock0 = self._guard(-1, self._droplet_call, self.droplet.clock)
+        self._guard(-1, self._home, "start")
         rcfg = self.config.run
         for pt in plan.points():
             if self.stop_requested:
@@ -450,11 +512,16 @@ class Engine:
             prog.point = pt.index
             if todo:
                 place = self.kin.place(pt.pose)
+                self._last_clock = None
                 for row in self._do_point(pt, place, todo):
                     self.store.add(row)
                     self._count(row, prog)
                 self.store.maybe_flush(rcfg.flush_rows, rcfg.flush_s)
-                clk = self._droplet_call(self.droplet.clock) if clock0 is not None else None
+                # the clock read after the point's last batch (no virtual time passes in the
+                # status poll after it), else ask: one round trip a point saved
+                clk = self._last_clock
+                if clk is None and clock0 is not None:
+                    clk = self._guard(pt.index, self._droplet_call, self.droplet.clock)
                 if clk is not None:
                     prog.rig_time_s = clk - clock0
             prog.measurements_done += pt.repeats - len(todo)
@@ -467,6 +534,18 @@ class Engine:
         self.store.flush()
         self.last_progress = prog
         return self.counts
+
+    def _count_failure(self, out: object) -> None:
+        """Count one failed attempt by its cause."""
+        c = self.counts
+        if isinstance(out, RnbResult):
+            c.background += 1
+        elif isinstance(out, RnbFailed):
+            c.rnb_errors += 1
+        elif isinstance(out, LinkTimeout):
+            c.timeouts += 1
+        else:                                   # ParseError: a corrupt line, rejected
+            c.rejected_lines += 1
 
     def _count(self, row: dict[str, Any], prog: Progress) -> None:
         c = self.counts
@@ -575,16 +654,31 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
     store: RunStore | None = None
     engine: Engine | None = None
     status = "error"
+    error: str | None = None
     t0 = time.monotonic()
     try:
         gantry = SerialGantry(glink, config)
         droplet = SerialDroplet(dlink, config)
-        try:
-            gid = gantry.start()
-            config = config.with_settings(gantry.settings())
-            did = droplet.start()
-        except (LinkTimeout, GrblError, ParseError) as exc:
-            raise EngineError(f"the rig did not answer as expected: {exc}") from exc
+        tries = 0
+        while True:   # the handshake, asked again after a garbled reply or a lost port
+            try:
+                gid = gantry.start()
+                config = config.with_settings(gantry.settings())
+                did = droplet.start()
+                break
+            except PortGone as exc:
+                raise PortLost(str(exc)) from exc
+            except (LinkLost, LinkTimeout, GrblError, GrblAlarm, GrblProtocolError,
+                    ParseError) as exc:
+                tries += 1
+                if tries >= START_TRIES:
+                    raise EngineError(f"the rig did not answer as expected: {exc}") from exc
+                if isinstance(exc, LinkLost):
+                    for link in (glink, dlink):
+                        try:
+                            link.reconnect(config.timeouts.reconnect_s)
+                        except PortGone as gone:
+                            raise PortLost(str(gone)) from gone
         devices = {"gantry": {"port": gantry_port, **gid}, "droplet": {"port": droplet_port, **did}}
         kin = Kinematics(config.mount, config.gantry.settings)
         check = dry_run(plan, kin)
@@ -613,7 +707,14 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
     except KeyboardInterrupt:
         status = "interrupted"
         raise
+    except PortLost as exc:
+        status, error = "port_lost", str(exc)
+        raise
+    except EngineError as exc:
+        error = str(exc)
+        raise
     except (LinkLost, LinkTimeout, GrblError, GrblAlarm, CommandRefused) as exc:
+        error = str(exc)
         raise EngineError(str(exc)) from exc
     finally:
         if store is not None:
@@ -622,6 +723,8 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
             info = {**counts, "wall_s": time.monotonic() - t0,
                     "rig_time_s": prog.rig_time_s if prog else None,
                     "positions_done": prog.positions_done if prog else None}
+            if error is not None:
+                info["error"] = error
             store.finish(status, info)
             store.event("session_end", status=status, **info)
         glink.close()
@@ -638,9 +741,16 @@ def run_emulated(plan: Plan | None, out_dir: str | Path, *, world: str | Path | 
         start_emulator = firmware_sim.start_emulator
     except (ImportError, AttributeError):
         raise InputError("the emulator (firmware_sim.start_emulator) is not available") from None
-    extra = {"emulator": {"world": str(world) if world else None, "seed": seed,
-                          "speedup": speedup, "faults": faults}}
-    with start_emulator(world=str(world) if world else None, seed=seed, speedup=speedup,
-                        faults=faults) as emu:
+    world = str(Path(world).resolve()) if world else None   # a resume may start elsewhere
+    extra = {"emulator": {"world": world, "seed": seed, "speedup": speedup, "faults": faults}}
+    try:
+        emu = start_emulator(world=world, seed=seed, speedup=speedup, faults=faults)
+    except firmware_sim.EmulatorError as exc:
+        if exc.returncode == 2:   # it refused its input (a bad world file or --fault)
+            reason = exc.reason.removeprefix("python -m firmware_sim: error: ")
+            raise InputError(f"{world}: {reason}" if world and reason.startswith("[")
+                             else reason or str(exc)) from None
+        raise EngineError(str(exc).splitlines()[0]) from None
+    with emu:
         return run_sweep(plan, emu.gantry_port, emu.droplet_port, out_dir, seed=seed,
                          extra=extra, **kwargs)

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from rig.link import Link, LinkTimeout
 
 BANNER_RE = re.compile(r"^Grbl (\S+) \['\$' for help\]$")
+ALARM_DRAIN_S = 0.5   # wall seconds to wait for a line's own response after its ALARM:N
+FIRST_POLL_S = 0.0005   # wall seconds before the second status poll of a move (then doubling)
 
 #: GRBL 1.1 error codes (the ones a rig meets; others print as "error:N").
 ERROR_CODES = {
@@ -181,6 +183,28 @@ class GrblClient:
         self.link.write(line.encode("ascii") + b"\n")
         return self._wait_ok(line, self.line_timeout if timeout is None else timeout)
 
+    def _drain_response(self, line: str) -> None:
+        """After ``ALARM:N`` for `line`: take the line's own response, which still comes
+        (``ok`` after ALARM:2, ``error:9`` after ALARM:1: one response per line), so the
+        next command does not read it as its reply. Stock GRBL may send none until a
+        reset: give up after ALARM_DRAIN_S."""
+        deadline = time.monotonic() + ALARM_DRAIN_S
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            try:
+                reply = self._readline(left)
+            except LinkTimeout:
+                return
+            if reply == "ok" or reply.startswith("error:"):
+                return
+            if BANNER_RE.match(reply):
+                self.banner = reply
+                return
+            if reply.startswith("[MSG:"):
+                self.messages.append(reply)
+
     def _wait_ok(self, line: str, timeout: float) -> list[str]:
         deadline = time.monotonic() + timeout
         lines: list[str] = []
@@ -194,6 +218,7 @@ class GrblClient:
             if reply.startswith("error:"):
                 raise GrblError(_code(reply), line)
             if reply.startswith("ALARM:"):
+                self._drain_response(line)
                 raise GrblAlarm(_code(reply), line)
             if BANNER_RE.match(reply):
                 self.banner = reply
@@ -290,8 +315,12 @@ class GrblClient:
                   timeout: float = 60.0, tol: tuple[float, ...] = (1e-3, 1e-3, 1e-3)) -> Status:
         """Poll ``?`` until Idle (and within `tol` of `target` when given); GrblAlarm on Alarm.
 
-        `tol` should be about half a step: GRBL reports steps / its own steps-per-unit."""
+        `tol` should be about half a step: GRBL reports steps / its own steps-per-unit.
+        The pause between polls starts at FIRST_POLL_S and doubles up to ``poll_s``: a move
+        that is already over (a short one, or the emulator in virtual time) costs one or two
+        polls instead of a full ``poll_s``, a long one is polled at ``poll_s``."""
         deadline = time.monotonic() + timeout
+        pause = min(FIRST_POLL_S, self.poll_s)
         while True:
             st = self.status()
             if st.state == "Alarm":
@@ -302,7 +331,8 @@ class GrblClient:
             if time.monotonic() >= deadline:
                 raise LinkTimeout(f"{self.link.name}: not Idle at {target} within {timeout:g} s "
                                   f"(last: {st.state} {st.mpos})")
-            time.sleep(self.poll_s)
+            time.sleep(pause)
+            pause = min(2.0 * pause, self.poll_s)
 
 
 def _code(reply: str) -> int | None:

@@ -110,12 +110,15 @@ class Kinematics:
             steps = round((base + 360.0 * k) * spu)
             pos = steps / spu
             if -travel - 1e-9 <= pos <= 1e-9:
-                if best is None or abs(pos - centre) < abs(best[1] - centre):
-                    best = (steps, pos)
+                # nearest mid-travel; a tie (half a turn either way) goes to the lower
+                # position, so the same angle always lands on the same steps
+                key = (round(abs(pos - centre), 6), pos)
+                if best is None or key < best[0]:
+                    best = (key, steps, pos)
         if best is None:
             raise LimitError(f"{what} = {wrap_deg(raw_deg):.3f} deg: no position of the "
                              f"{'YZ'[axis - 1]} axis within its travel [-{travel:g}, 0] deg")
-        return best
+        return best[1], best[2]
 
     def place(self, pose: Pose) -> Placement:
         """The nearest whole-step machine position for `pose` (LimitError if out of travel)."""

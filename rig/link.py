@@ -39,6 +39,10 @@ class LinkTimeout(LinkError):
     """No complete line arrived before the deadline."""
 
 
+class PortGone(LinkLost):
+    """A vanished port did not come back within the reconnect time (``reconnect``)."""
+
+
 class PortError(InputError):
     """A port named by the user cannot be opened."""
 
@@ -182,7 +186,7 @@ class Link:
             except (PortError, *_IO_ERRORS) as exc:
                 last = exc
             if time.monotonic() + delay > deadline:
-                raise LinkLost(f"{self.name}: did not come back within {total_s:g} s ({last})")
+                raise PortGone(f"{self.name}: did not come back within {total_s:g} s ({last})")
             time.sleep(delay)
             delay = min(delay * 2, max_delay_s)
 

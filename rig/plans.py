@@ -291,6 +291,7 @@ def _check_common(p: dict[str, Any]) -> None:
 
 # -- grid files ------------------------------------------------------------------
 _GRID_KEYS = {"name", "range_cm", "theta_deg", "phi_deg", "repeats", "power"}
+MAX_GRID_POINTS = 1_000_000   # positions a grid may have (a typo in a step must not hang)
 
 
 def _axis(key: str, value: Any) -> list[float]:
@@ -312,6 +313,10 @@ def _axis(key: str, value: Any) -> list[float]:
             raise InputError(f"{key}.step: must be > 0, got {step:g}")
         if stop < start:
             raise InputError(f"{key}.stop: must be >= start ({start:g}), got {stop:g}")
+        count = math.floor((stop - start) / step + 1e-9) + 1
+        if count > MAX_GRID_POINTS:
+            raise InputError(f"{key}: {count:.3g} values (start {start:g}, stop {stop:g}, "
+                             f"step {step:g}); at most {MAX_GRID_POINTS} a grid")
         return _steps(start, stop, step)
     if isinstance(value, list):
         if not value:
@@ -335,6 +340,10 @@ def grid_from_dict(data: dict[str, Any]) -> dict[str, Any]:
         if not isinstance(data["name"], str) or not data["name"]:
             raise InputError(f"name: expected a non-empty string, got {data['name']!r}")
         out["sweep"] = data["name"]
+    total = math.prod(len(out.get(k, [0.0])) for k in ("range_cm", "theta_deg", "phi_deg"))
+    if total > MAX_GRID_POINTS:
+        raise InputError(f"range_cm x theta_deg x phi_deg: {total} positions; "
+                         f"at most {MAX_GRID_POINTS} a grid")
     for k, lo, hi in (("repeats", 1, None), ("power", 0, 255)):
         if k in data:
             v = data[k]

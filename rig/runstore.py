@@ -13,9 +13,10 @@ import json
 import math
 import os
 import re
+import shutil
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import pandas as pd
 import pyarrow as pa
@@ -42,6 +43,7 @@ BASE_SCHEMA: list[tuple[str, pa.DataType]] = [
     ("t_virtual_s", pa.float64()), ("t_wall_s", pa.float64()),
 ]
 BASE_COLUMNS = [name for name, _ in BASE_SCHEMA]
+_BASE_SET = frozenset(BASE_COLUMNS)
 
 
 def _meta_type(v: Any) -> pa.DataType:
@@ -60,7 +62,7 @@ def rows_to_table(rows: list[dict[str, Any]]) -> pa.Table:
     extra: dict[str, pa.DataType] = {}
     for row in rows:
         for k, v in row.items():
-            if k not in extra and k not in BASE_COLUMNS and v is not None:
+            if k not in extra and k not in _BASE_SET and v is not None:
                 extra[k] = _meta_type(v)
     fields += [pa.field(k, t) for k, t in extra.items()]
     missing = [c for c in BASE_COLUMNS if c not in rows[0]] if rows else []
@@ -134,11 +136,35 @@ def _check_run_dir(path: Path) -> None:
         raise InputError(f"{path}: not a run directory (no start.json)")
 
 
+#: Columns a part must have to be a run part, and the kind of type each needs.
+_PART_KINDS: dict[str, Callable[[pa.DataType], bool]] = {
+    "point": pa.types.is_integer, "repeat": pa.types.is_integer,
+    "attempts": pa.types.is_integer,
+    "status": lambda t: pa.types.is_string(t) or pa.types.is_large_string(t),
+    **{c: pa.types.is_integer for c in INTENSITY_COLUMNS},
+}
+
+
 def _read_part(p: Path, columns: list[str] | None = None) -> pa.Table:
+    try:
+        schema = pq.read_schema(p)
+    except (pa.ArrowException, OSError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{p}: unreadable part: {first}") from None
+    for name in (columns if columns is not None else _PART_KINDS):
+        kind = _PART_KINDS.get(name)
+        if kind is None:
+            continue
+        i = schema.get_field_index(name)
+        if i < 0:
+            raise InputError(f"{p}: not a run part (no column {name!r})")
+        if not kind(schema.field(i).type):
+            raise InputError(f"{p}: not a run part (column {name!r} is {schema.field(i).type})")
     try:
         return pq.read_table(p, columns=columns)
     except (pa.ArrowException, OSError) as exc:
-        raise InputError(f"{p}: unreadable part: {exc}") from None
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{p}: unreadable part: {first}") from None
 
 
 def load_run(path: str | Path) -> pd.DataFrame:
@@ -176,9 +202,20 @@ class RunStore:
             raise InputError(f"{path}: already exists (use --resume {path} to continue a run)")
         if not path.parent.is_dir():
             raise InputError(f"{path.parent}: no such directory")
-        path.mkdir()
-        (path / "parts").mkdir()
-        _write_json_atomic(path / "start.json", start)
+        # built under a hidden name and renamed: a crash never leaves a run directory
+        # without its start.json (which could be neither resumed nor re-created)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir()
+        (tmp / "parts").mkdir()
+        _write_json_atomic(tmp / "start.json", start)
+        try:
+            os.rename(tmp, path)
+        except OSError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise InputError(f"{path}: already exists (use --resume {path} to continue a run)") from None
+        _fsync_dir(path.parent)
         return cls(path, start)
 
     @classmethod
@@ -196,6 +233,12 @@ class RunStore:
         stop = path / "stop.json"
         if stop.exists():
             stop.unlink()
+        events = path / "events.jsonl"
+        if events.exists() and events.stat().st_size:
+            with open(events, "rb+") as fh:      # a line cut by a kill: end it, so the
+                fh.seek(-1, os.SEEK_END)         # next event starts on a line of its own
+                if fh.read(1) != b"\n":
+                    fh.write(b"\n")
         return store
 
     # -- reading -------------------------------------------------------------
@@ -318,4 +361,12 @@ def summarize(path: str | Path) -> dict[str, Any]:
         "sessions_killed": max(0, sessions - len(ended)),
         "state": "complete" if complete else "resumable",
         "stop_status": stop.get("status") if stop else None,
+        "stop_error": stop.get("error") if stop else None,
+        # failed attempts by cause and recoveries, summed over the sessions that ended
+        "faults": {k: sum(int(e.get(k) or 0) for e in ended) for k in FAULT_COUNTS},
     }
+
+
+#: Per-session counts (stop.json, session_end events) that `droplet-rig runs` reports.
+FAULT_COUNTS = ("rejected_lines", "rnb_errors", "timeouts", "background",
+                "reconnects", "alarms", "missed_steps")

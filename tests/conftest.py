@@ -24,3 +24,15 @@ def models_n(request):
 @pytest.fixture
 def published():
     return ModelSet.published()
+
+
+def pytest_collection_modifyitems(config, items):
+    """``long`` tests (the 10,000-case fuzz runs) are opt-in: they run with ``-m long`` (any
+    -m expression naming ``long``) or with DROPLET_LONG=1, and are skipped otherwise."""
+    import os
+    if os.environ.get("DROPLET_LONG") == "1" or "long" in (config.getoption("markexpr") or ""):
+        return
+    skip = pytest.mark.skip(reason="long run: opt in with -m long or DROPLET_LONG=1")
+    for item in items:
+        if "long" in item.keywords:
+            item.add_marker(skip)

@@ -363,3 +363,21 @@ def test_cli_ml_with_crlb(tmp_path, published, capsys):
     bad.write_text("{not json")
     assert main(["estimate", str(src), "--method", "ml", "--models", str(bad)]) == 2
     assert "droplet-rig: error:" in capsys.readouterr().err
+
+
+def test_the_retry_adapts_to_noise_the_model_understates():
+    # costs of fits whose noise is twice what the model says (every chi-square x4), plus a
+    # few wrong basins: only those are refitted, not the whole batch
+    from analysis.estimators.ml import _retry_candidates
+    rng = np.random.default_rng(21)
+    K = 36
+    c = 4.0 * rng.chisquare(K - 3, 2000)
+    c[[5, 50, 500]] = 40.0 * (K - 3)
+    picked = _retry_candidates(c, K)
+    assert {5, 50, 500} <= set(picked.tolist())
+    assert picked.size < 20
+    # a well-modelled batch keeps the plain chi-square test (about 0.1 % picked)
+    c = rng.chisquare(K - 3, 20000)
+    assert 0 < _retry_candidates(c, K).size < 60
+    # a small batch is judged by the chi-square alone: inflated costs are all retried
+    assert _retry_candidates(4.0 * rng.chisquare(K - 3, 10) + 200, K).size == 10

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from rig.config import Mount
 from rig.kinematics import (Kinematics, LimitError, MachinePos, Pose, trapezoid_time, wrap_deg,
@@ -36,6 +36,7 @@ def test_wrap_conventions():
 
 @settings(max_examples=200, deadline=None)
 @given(r=st.floats(4.6, 31.0), t=st.floats(-180, 180), f=st.floats(-180, 180))
+@example(r=5.0, t=180.0, f=0.25)  # TX half a turn from mid-travel either way: a tie
 def test_place_lands_on_whole_steps_within_half_a_step(r, t, f):
     pl = KIN.place(Pose.from_deg(r, t, f))
     m = pl.machine

@@ -43,6 +43,8 @@ RETRY_P = 1e-3            # a fit whose chi-square tail probability is below thi
 RETRY_GRID = np.array([(f, np.deg2rad(a), np.deg2rad(b)) for f in (0.6, 0.8, 1.0, 1.25)
                        for a in (-20, -10, 0, 10, 20) for b in (-30, -15, 0, 15, 30)])
 RETRY_KEPT = 4            # of those, how many take a head start
+RETRY_BLOCK = 128         # matrices retried together (the grid multiplies the working set)
+RETRY_MIN_BATCH = 32      # below this many matrices the batch median says too little
 STEPS_BEFORE_PRUNING = 2  # iterations both take before each matrix keeps its best
 FLOOR = 0.0               # counts: an entry at or below it is censored below
 CHUNK = 2048              # matrices per batch (keeps the working set in cache)
@@ -440,18 +442,35 @@ def _estimate_chunk(fwd, models, L, power, ceiling, floor, max_iterations, tol, 
     if retry:
         # a fit the noise cannot explain (chi-square tail below RETRY_P) may be a wrong basin:
         # try a grid of bearings and headings around the paper's estimate
-        bad = np.flatnonzero(np.isfinite(c) & (c > chdtri(K - 3, RETRY_P)))
-        if bad.size:
-            grid = np.repeat(p0[bad, None, :], RETRY_GRID.shape[0], axis=1)
+        bad = _retry_candidates(c, K)
+        for start in range(0, bad.size, RETRY_BLOCK):
+            block = bad[start:start + RETRY_BLOCK]
+            grid = np.repeat(p0[block, None, :], RETRY_GRID.shape[0], axis=1)
             grid[:, :, 0] *= RETRY_GRID[:, 0]
             grid[:, :, 1:] += RETRY_GRID[:, 1:]
-            q, cq, sq, iq = _multistart(prob.take(bad), grid, RETRY_KEPT, np.inf, max_iterations, tol)
-            better = (cq < c[bad]) & (sq == CONVERGED)
-            sel = bad[better]
+            q, cq, sq, iq = _multistart(prob.take(block), grid, RETRY_KEPT, np.inf,
+                                        max_iterations, tol)
+            better = (cq < c[block]) & (sq == CONVERGED)
+            sel = block[better]
             p[sel], c[sel], status[sel] = q[better], cq[better], sq[better]
-            it[bad] += iq
+            it[block] += iq
     failed = (status != CONVERGED) | ~np.isfinite(c)
     return p[:, 0], p[:, 1], p[:, 2], c, it, failed
+
+
+def _retry_candidates(c: np.ndarray, K: int) -> np.ndarray:
+    """Indices of fits whose cost the noise model cannot explain: above the chi-square
+    (K - 3 dof) quantile 1 - RETRY_P, and, when the batch is large enough to tell, above that
+    quantile's multiple of the batch's median cost. On data whose noise the model understates
+    (every cost inflated alike), the second test keeps the retry for the outliers, the wrong
+    basins, instead of refitting every matrix."""
+    dof = K - 3
+    threshold = chdtri(dof, RETRY_P)
+    finite = np.isfinite(c)
+    if finite.sum() >= RETRY_MIN_BATCH:
+        inflation = np.median(c[finite]) / chdtri(dof, 0.5)
+        threshold *= max(1.0, float(inflation))
+    return np.flatnonzero(finite & (c > threshold))
 
 
 def cost(L, models, R, theta, phi, power=255, floor: float | None = FLOOR) -> np.ndarray:

@@ -30,12 +30,26 @@ def format_summary(s: dict) -> list[str]:
                                      if s["measurements_planned"] else "")
         + f": {s['ok']} ok, {s['failed']} failed, {s['spurious']} spurious",
         f"  retries:      {s['retries']}",
+        "  faults:       " + _faults(s.get("faults") or {}),
         f"  rig time:     {format_duration(s['rig_time_s'])}",
         f"  wall time:    {format_duration(s['wall_s'])}"
         + (f" ({s['sessions']} session(s), {s['sessions_killed']} killed)" if s["sessions"] else ""),
         f"  state:        {state}",
     ]
+    if s.get("stop_error"):
+        lines.append(f"  stopped by:   {s['stop_error']}")
     return lines
+
+
+_FAULT_LABELS = (("rejected_lines", "corrupt lines rejected"), ("rnb_errors", "firmware errors"),
+                 ("timeouts", "timeouts"), ("background", "unheard"),
+                 ("reconnects", "reconnects"), ("alarms", "alarms"),
+                 ("missed_steps", "missed steps"))
+
+
+def _faults(f: dict) -> str:
+    """``3 corrupt lines rejected, 0 firmware errors, ...`` (sessions that ended)."""
+    return ", ".join(f"{int(f.get(k) or 0)} {label}" for k, label in _FAULT_LABELS)
 
 
 def run(args: argparse.Namespace) -> int:

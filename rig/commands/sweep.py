@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
 from analysis.errors import InputError
 from rig.config import RigConfig, load_config
-from rig.engine import EngineError, Progress, run_emulated, run_sweep
+from rig.engine import EngineError, PortLost, Progress, run_emulated, run_sweep
 from rig.kinematics import Kinematics
 from rig.plans import dry_run, format_duration, make_plan, plan_from_params, plan_names
 from rig.runstore import read_start, summarize
@@ -44,12 +45,30 @@ def _scale(text: str) -> float:
     return v
 
 
+def _resume_command(args: argparse.Namespace, out: Path) -> str:
+    """The exact command that continues this run (same ports or --emulate, same --config)."""
+    cmd = ["droplet-rig", "sweep", "--resume", str(out)]
+    if args.emulate:
+        cmd.append("--emulate")
+    else:
+        if args.gantry:
+            cmd += ["--gantry", args.gantry]
+        if args.droplet:
+            cmd += ["--droplet", args.droplet]
+    if args.config:
+        cmd += ["--config", args.config]
+    return shlex.join(cmd)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plan", choices=plan_names(), help="the sweep plan")
     p.add_argument("--gantry", metavar="PORT", help="gantry port (device path or pyserial URL)")
     p.add_argument("--droplet", metavar="PORT", help="RX Droplet port (device path or URL)")
     p.add_argument("--emulate", action="store_true", help="start the embedded emulator on ptys")
     p.add_argument("--world", metavar="FILE", help="world profile for --emulate")
+    p.add_argument("--fault", action="append", default=None, metavar="DEVICE.KEY=VALUE",
+                   help="inject a fault into --emulate, e.g. droplet.serial_corrupt=1e-3 "
+                        "(repeatable; a [faults.<device>] key of the world, docs/world.md)")
     p.add_argument("--repeats", type=_positive_int, metavar="N", help="matrices a position")
     p.add_argument("--scale", type=_scale, metavar="F", help="shrink the plan to about F (0-1]")
     p.add_argument("--power", type=int, metavar="P", help="emitter power byte 0..255")
@@ -131,11 +150,16 @@ def run(args: argparse.Namespace) -> int:
                 emu = read_start(args.resume).get("emulator") or {}
                 world = world or emu.get("world")
                 seed = seed if seed is not None else emu.get("seed")
+            faults = args.fault
+            if args.resume and faults is None:
+                faults = emu.get("faults")
             if world and not Path(world).is_file():
                 raise InputError(f"{world}: no such world file")
             result = run_emulated(plan, out, world=world, seed=seed, config=cfg,
-                                  progress=bar, resume=bool(args.resume))
+                                  progress=bar, resume=bool(args.resume), faults=faults)
         else:
+            if args.fault:
+                raise InputError("--fault injects faults into the emulator: give --emulate")
             gport = args.gantry or config.ports.gantry
             dport = args.droplet or config.ports.droplet
             if not gport or not dport:
@@ -144,8 +168,11 @@ def run(args: argparse.Namespace) -> int:
                                progress=bar, resume=bool(args.resume))
     except EngineError as exc:
         bar.close()
-        print(f"droplet-rig: error: {exc} (the run can be resumed: --resume {out})",
-              file=sys.stderr)
+        msg = " ".join(str(exc).split())
+        if (out / "start.json").is_file():   # there is a run to resume: say exactly how
+            saved = "the data so far is saved" if isinstance(exc, PortLost) else "data saved"
+            msg += f"; {saved} in {out}; resume with: {_resume_command(args, out)}"
+        print(f"droplet-rig: error: {msg}", file=sys.stderr)
         return 1
     bar.close()
     c = result.counts

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from analysis.errors import InputError
+from rig.tomlfile import load_toml
 
 #: GRBL settings assumed when no gantry is connected (dry run): the architecture
 #: defaults ($100-$102 steps per unit, $130-$132 travel) plus a slow linear
@@ -187,20 +187,7 @@ def load_config(path: str | Path | None = None) -> RigConfig:
     """Read a rig configuration TOML file; None gives the defaults."""
     if path is None:
         return RigConfig()
-    p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise InputError(f"{p}: no such configuration file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{p}: not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise InputError(f"{p}: cannot read: {exc.strerror}") from None
-    try:
-        return config_from_dict(data)
-    except InputError as exc:
-        raise InputError(f"{p}: {exc}") from None
+    return load_toml(path, "configuration file", config_from_dict)
 
 
 def config_from_snapshot(snap: dict[str, Any]) -> RigConfig:

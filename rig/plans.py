@@ -29,7 +29,6 @@ max(1, round(repeats * scale)).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -37,6 +36,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from analysis.errors import InputError
+from rig.tomlfile import load_toml
 from rig.kinematics import Kinematics, LimitError, MachinePos, Pose, wrap_deg
 
 #: Sensor/emitter k points at PSI_DEG[k] (DESIGN.md 3: the firmware's basis table).
@@ -356,20 +356,7 @@ def grid_from_dict(data: dict[str, Any]) -> dict[str, Any]:
 
 def grid_from_toml(path: str | Path) -> dict[str, Any]:
     """Read a grid file (InputError naming the file and the key)."""
-    p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise InputError(f"{p}: no such grid file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{p}: not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise InputError(f"{p}: cannot read: {exc.strerror}") from None
-    try:
-        return grid_from_dict(data)
-    except InputError as exc:
-        raise InputError(f"{p}: {exc}") from None
+    return load_toml(path, "grid file", grid_from_dict)
 
 
 # -- dry run ---------------------------------------------------------------------

@@ -195,3 +195,18 @@ def test_firmware_background_pair_gives_zero_range(published):
 def test_an_empty_batch_gives_empty_estimates(published, method):
     est = ESTIMATORS[method](np.zeros((0, 6, 6)), published)
     assert est.range_cm.shape == (0,) and est.flag.shape == (0,)
+
+
+def test_large_batches_are_estimated_in_blocks_with_the_same_result(published, monkeypatch):
+    rng = np.random.default_rng(31)
+    N = 50
+    L = brightness(published, rng.uniform(8, 25, N), rng.uniform(-3, 3, N), rng.uniform(-3, 3, N))
+    L = L.reshape(5, 10, 6, 6)
+    L[2, 3] = 0.0                                       # a flagged one inside a block
+    power = np.full((5, 10), 255)
+    whole = paper.estimate(L, published, power=power)
+    monkeypatch.setattr(paper, "BLOCK", 7)
+    blocks = paper.estimate(L, published, power=power)
+    for f in ("range_cm", "bearing", "heading", "pair_sensor", "pair_emitter", "flag"):
+        np.testing.assert_array_equal(getattr(blocks, f), getattr(whole, f))
+    assert blocks.range_cm.shape == (5, 10) and int(blocks.flag[2, 3]) == Flag.NO_SIGNAL

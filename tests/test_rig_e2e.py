@@ -68,13 +68,15 @@ def test_sigkilled_sweep_resumes_without_gaps_or_duplicates(tmp_path):
                 assert proc.poll() is None, proc.stderr.read().decode()
                 time.sleep(0.01)
         finally:
-            os.kill(proc.pid, signal.SIGKILL)
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGKILL)
             proc.wait()
             proc.stderr.close()
+        assert proc.returncode == -signal.SIGKILL, "the sweep ended before it could be killed"
         assert read_stop(out) is None                 # killed: no clean stop
         before = {p.name: p.read_bytes() for p in part_files(out)}
         rows_before = load_run(out)
-        assert 0 < len(rows_before) < 20 * 150
+        assert 0 < len(rows_before) < len(planned_pairs(out))
         res = run_sweep(None, emu.gantry_port, emu.droplet_port, out, resume=True,
                         handle_sigint=False)
     assert res.status == "complete"

@@ -41,8 +41,29 @@ def _calibrated(L, models):
     return L
 
 
+#: Matrices estimated together: large batches are cut into blocks whose temporaries stay
+#: in cache (in one piece a 1e6 batch ran at 0.8e6/s against 1.4e6/s at 1e4).
+BLOCK = 1 << 13
+
+
 def estimate(L, models, power=255) -> Estimate:
     """The paper's range, bearing and heading for brightness matrices L (..., n, n)."""
+    n = models.platform.n
+    L = as_matrices(L, n)
+    batch = L.shape[:-2]
+    count = int(np.prod(batch)) if batch else 1
+    if count <= BLOCK:
+        return _estimate(L, models, power)
+    flat = L.reshape(count, n, n)
+    pw = powers_for(power, batch).reshape(count)
+    parts = [_estimate(flat[k:k + BLOCK], models, pw[k:k + BLOCK]) for k in range(0, count, BLOCK)]
+    return Estimate(*(np.concatenate([getattr(p, f) for p in parts]).reshape(batch)
+                      for f in ("range_cm", "bearing", "heading", "pair_sensor", "pair_emitter",
+                                "flag")))
+
+
+def _estimate(L, models, power) -> Estimate:
+    """``estimate`` on one block."""
     platform = models.platform
     n = platform.n
     L = as_matrices(L, n)

@@ -40,19 +40,23 @@ def _rms(x):
 
 # --- the Jacobian ------------------------------------------------------------------------------
 
-def test_jacobian_matches_central_differences(published):
-    rng = np.random.default_rng(11)
-    R, th, ph = rng.uniform(7.5, 30, 400), rng.uniform(-np.pi, np.pi, 400), rng.uniform(-np.pi, np.pi, 400)
-    lam, J = brightness_and_jacobian(published, R, th, ph)
-    np.testing.assert_allclose(lam, brightness(published, R, th, ph), rtol=1e-12, atol=1e-10)
-    h = 1e-6
+def _difference_errors(models, R, th, ph, J, h=1e-6):
+    """Per pose coordinate (R, theta, phi): |central difference - J| relative to max(1, |J|)."""
     for k in range(3):
         up = [R.copy(), th.copy(), ph.copy()]
         down = [R.copy(), th.copy(), ph.copy()]
         up[k] += h
         down[k] -= h
-        fd = (brightness(published, *up) - brightness(published, *down)) / (2 * h)
-        err = np.abs(fd - J[..., k]) / np.maximum(1.0, np.abs(J[..., k]))
+        fd = (brightness(models, *up) - brightness(models, *down)) / (2 * h)
+        yield np.abs(fd - J[..., k]) / np.maximum(1.0, np.abs(J[..., k]))
+
+
+def test_jacobian_matches_central_differences(published):
+    rng = np.random.default_rng(11)
+    R, th, ph = rng.uniform(7.5, 30, 400), rng.uniform(-np.pi, np.pi, 400), rng.uniform(-np.pi, np.pi, 400)
+    lam, J = brightness_and_jacobian(published, R, th, ph)
+    np.testing.assert_allclose(lam, brightness(published, R, th, ph), rtol=1e-12, atol=1e-10)
+    for err in _difference_errors(published, R, th, ph, J):
         # exact but where a difference straddles a model breakpoint (slopes jump there)
         assert np.median(err) < 1e-8
         assert np.mean(err < 1e-5) > 0.999
@@ -68,14 +72,7 @@ def test_jacobian_with_units_and_other_families():
     R, th, ph = rng.uniform(6, 25, 200), rng.uniform(-np.pi, np.pi, 200), rng.uniform(-np.pi, np.pi, 200)
     lam, J = brightness_and_jacobian(models, R, th, ph)
     np.testing.assert_allclose(lam, brightness(models, R, th, ph), rtol=1e-12, atol=1e-12)
-    h = 1e-6
-    for k in range(3):
-        up = [R.copy(), th.copy(), ph.copy()]
-        down = [R.copy(), th.copy(), ph.copy()]
-        up[k] += h
-        down[k] -= h
-        fd = (brightness(models, *up) - brightness(models, *down)) / (2 * h)
-        err = np.abs(fd - J[..., k]) / np.maximum(1.0, np.abs(J[..., k]))
+    for err in _difference_errors(models, R, th, ph, J):
         assert np.mean(err < 1e-5) > 0.995
 
 

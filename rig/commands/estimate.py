@@ -26,9 +26,6 @@ DESCRIPTION = (
     "(crlb_range_cm, crlb_bearing_deg, crlb_heading_deg)."
 )
 
-#: Extra output columns an estimator may add: method name -> function(args, L, models, power, df)
-EXTRA_COLUMNS: dict = {}
-
 
 def add_arguments(p) -> None:
     p.add_argument("input", metavar="INPUT", help="CSV or Parquet file with the l_s{i}_e{j} columns")
@@ -43,12 +40,6 @@ def add_arguments(p) -> None:
     p.add_argument("--crlb", action="store_true",
                    help="add the Cramer-Rao bound on the standard deviations at the estimated "
                    "pose: crlb_range_cm, crlb_bearing_deg, crlb_heading_deg")
-    for hook in _ARGUMENT_HOOKS:
-        hook(p)
-
-
-#: Functions that add estimator-specific options (registered by estimator modules).
-_ARGUMENT_HOOKS: list = []
 
 
 def run(args) -> int:
@@ -85,9 +76,6 @@ def run(args) -> int:
         out["crlb_range_cm"] = np.where(ok, b.range_cm, np.nan)
         out["crlb_bearing_deg"] = np.where(ok, np.rad2deg(b.bearing), np.nan)
         out["crlb_heading_deg"] = np.where(ok, np.rad2deg(b.heading), np.nan)
-    extra = EXTRA_COLUMNS.get(args.method)
-    if extra is not None:
-        out = extra(args, L, models, power, out)
     if args.output is None:
         out.to_csv(sys.stdout, index=False)
     else:

@@ -121,6 +121,7 @@ class PoseJacobian:
         self._sensor = slope_function(getattr(models, "sensor_model", None), models.sensor)
         self._emitter = slope_function(getattr(models, "emitter_model", None), models.emitter)
         self._amps = {}
+        self.turns = _turn_permutations(psi)
 
     def _amp_slope(self, p: int):
         f = self._amps.get(p)
@@ -146,10 +147,23 @@ class PoseJacobian:
             a[sel], da[sel] = self._amp_slope(int(p))(r[sel])
         return a, da
 
-    def evaluate(self, R, theta, phi, power=255, jacobian: bool = True):
+    def evaluate_turns(self, R, theta, phi, power=255):
+        """lambda (M, n, n*n) at the headings phi + 2 pi k / n, k = 0..n-1, from one evaluation:
+        turning the TX by one channel spacing moves every emitter onto its neighbour's place,
+        so each turn is a permutation of the emitter columns (the per-unit gains stay put).
+        None when the channels are not evenly spaced."""
+        if self.turns is None:
+            return None
+        M, n = R.shape[0], self.n
+        base = self.evaluate(R, theta, phi, power, jacobian=False, gain=False).reshape(M, n, n)
+        lam = base[:, :, self.turns].transpose(0, 2, 1, 3).reshape(M, n, n * n)
+        return lam if self.gain is None else lam * self.gain
+
+    def evaluate(self, R, theta, phi, power=255, jacobian: bool = True, gain: bool = True):
         """lambda (M, n*n) counts and, if asked, (dR, dtheta, dphi): counts per cm, per rad.
 
-        R, theta, phi: float arrays (M,). Vectors of the plane are complex numbers here:
+        R, theta, phi: float arrays (M,); ``gain``: apply the per-unit gains (False: the bare
+        models, as if every unit were nominal). Vectors of the plane are complex numbers here:
         z_ij = R e^{i theta} + rho e^{i(phi + psi_j)} - rho e^{i psi_i} is r_ij, and
         dz / z = dr / r + i d(arg z) gives both derivatives of the geometry at once."""
         n, rho = self.n, self.rho
@@ -165,7 +179,7 @@ class PoseJacobian:
         A, dA = self._amplitude(r, power)
         SE = S * E
         lam = (SE * A).reshape(M, n * n)
-        if self.gain is not None:
+        if self.gain is not None and gain:
             lam = lam * self.gain
         if not jacobian:
             return lam
@@ -182,9 +196,21 @@ class PoseJacobian:
         u = ej * w
         dP = rho * (ab * u.real - c2 * u.imag) - b_
         out = [d.reshape(M, n * n) for d in (dR, dT, dP)]
-        if self.gain is not None:
+        if self.gain is not None and gain:
             out = [d * self.gain for d in out]
         return lam, out
+
+
+def _turn_permutations(psi: np.ndarray):
+    """perm (n, n) with psi_j + 2 pi k / n = psi_perm[k, j] (mod 2 pi), or None when the
+    channel directions psi (rad) are not evenly spaced."""
+    n = psi.size
+    turned = psi[None, :] + 2 * np.pi * np.arange(n)[:, None] / n            # (k, j)
+    gap = np.angle(np.exp(1j * (turned[:, :, None] - psi[None, None, :])))  # (k, j, j')
+    hit = np.abs(gap) < 1e-9
+    if not np.all(hit.sum(axis=-1) == 1):
+        return None
+    return np.argmax(hit, axis=-1)
 
 
 def brightness_and_jacobian(models, R, theta, phi, power=255):

@@ -87,6 +87,55 @@ def test_closed_form_slopes_match_complex_step(model):
     np.testing.assert_allclose(d, d2, rtol=1e-10, atol=1e-10)
 
 
+def test_turns_are_emitter_permutations():
+    """evaluate_turns (one evaluation, columns permuted) equals evaluating every heading
+    phi + 2 pi k / n, with per-unit gains and sensor offsets; None off an even spacing."""
+    for plat in (Platform.droplet(), Platform.regular(8)):
+        n = plat.n
+        rng = np.random.default_rng(13 + n)
+        models = dataclasses.replace(ModelSet.published(), platform=plat,
+                                     sensor_gain=rng.uniform(0.8, 1.2, n),
+                                     emitter_gain=rng.uniform(0.8, 1.2, n),
+                                     sensor_offset_rad=rng.normal(0, 0.05, n))
+        fwd = PoseJacobian(models)
+        R, th, ph = rng.uniform(8, 30, 50), rng.uniform(-np.pi, np.pi, 50), rng.uniform(-np.pi, np.pi, 50)
+        turned = fwd.evaluate_turns(R, th, ph)
+        assert turned.shape == (50, n, n * n)
+        for k in range(n):
+            np.testing.assert_allclose(turned[:, k], fwd.evaluate(R, th, ph + 2 * np.pi * k / n,
+                                                                  jacobian=False), rtol=1e-9)
+    uneven = Platform(3, 2.0, (0.0, 1.0, 2.5), 4.4)
+    models = ModelSet(uneven, PaperSensor(), PaperEmitter(), {255: OffsetInverseSquare()})
+    assert PoseJacobian(models).evaluate_turns(np.array([10.0]), np.zeros(1), np.zeros(1)) is None
+
+
+def test_paused_stragglers_resume_exactly(published, monkeypatch):
+    """Pausing the slow rows of a batch and finishing them together changes nothing: the same
+    estimates, costs and iterations as letting every row run on."""
+    rng = np.random.default_rng(25)
+    R, th, ph = rng.uniform(7.5, 30, 600), rng.uniform(-np.pi, np.pi, 600), rng.uniform(-np.pi, np.pi, 600)
+    L = np.maximum(brightness(published, R, th, ph) + rng.normal(0, SIGMA, (600, 6, 6)), 0)
+    paused = ml.estimate(L, published, chunk=256)
+    monkeypatch.setattr(ml, "PAUSE_AT", ml.MAX_ITERATIONS + 1)
+    straight = ml.estimate(L, published, chunk=256)
+    assert np.sum(paused.iterations > 12) > 20       # the pause was taken
+    np.testing.assert_array_equal(paused.flag, straight.flag)
+    np.testing.assert_array_equal(paused.iterations, straight.iterations)
+    for a, b in ((paused.range_cm, straight.range_cm), (paused.bearing, straight.bearing),
+                 (paused.heading, straight.heading), (paused.cost, straight.cost)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_chunk_size_does_not_change_estimates(published):
+    rng = np.random.default_rng(26)
+    R, th, ph = rng.uniform(8, 26, 300), rng.uniform(-np.pi, np.pi, 300), rng.uniform(-np.pi, np.pi, 300)
+    L = np.maximum(brightness(published, R, th, ph) + rng.normal(0, SIGMA, (300, 6, 6)), 0)
+    a, b = ml.estimate(L, published, chunk=64), ml.estimate(L, published, chunk=4096)
+    np.testing.assert_array_equal(a.flag, b.flag)
+    np.testing.assert_allclose(a.range_cm, b.range_cm, rtol=1e-12)
+    np.testing.assert_allclose(a.cost, b.cost, rtol=1e-12)
+
+
 # --- efficiency on paper-ideal matrices --------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -162,10 +211,10 @@ def test_rotations_recover_a_heading_one_emitter_off(published):
                        ml._censoring(L.reshape(200, 36), None, 0.0), 255,
                        published.platform.body_diameter_cm)
     off = np.stack([R, th, ph + np.pi], axis=-1)[:, None, :]
-    alone, c_alone, _, _ = ml._multistart(prob, off, 2, ml.STARTS_CLOSE, 50, 1e-3)
+    alone, c_alone, _, _, _ = ml._multistart(prob, off, 2, ml.STARTS_CLOSE, 50, 1e-3)
     turns = np.repeat(off, 6, axis=1)
     turns[:, :, 2] += 2 * np.pi * np.arange(6) / 6
-    rotated, c_rot, status, _ = ml._multistart(prob, turns, 2, ml.STARTS_CLOSE, 50, 1e-3)
+    rotated, c_rot, status, _, _ = ml._multistart(prob, turns, 2, ml.STARTS_CLOSE, 50, 1e-3)
     assert np.all(status == ml.CONVERGED)
     assert np.all(np.abs(wrap_angle(rotated[:, 2] - ph)) < 0.1)
     assert np.mean(np.abs(wrap_angle(alone[:, 2] - ph)) > 0.3) > 0.3

@@ -14,17 +14,21 @@ e_ij^2 = -2 log Phi((f - lambda_ij) / sigma_ij).
 The minimiser is a batched Levenberg-Marquardt in numpy: every matrix iterates at once with its
 own damping, and converged ones drop out. It starts from the paper's estimate and from the
 n - 1 other rotations phi0 + 2 pi k / n of its heading (the matrix is nearly n-fold symmetric):
-all n are scored, the best (and a close runner-up) take a few steps, then each matrix keeps its
-best and runs to convergence. R is kept >= the body diameter. A matrix stuck on a crease of a
-piecewise model (one-sided slopes give no descent) is moved off it with central differences;
-a fit whose chi-square is improbable is refitted from a grid of starts (docs/estimators.md). With a signal-dependent sigma the weights are refreshed every step
-(iteratively reweighted least squares): the fixed point is the quasi-likelihood estimate whose
-covariance is the inverse of ``analysis.crlb.fisher_information``.
+all n are scored from one forward evaluation (a rotation permutes the emitter columns), the best
+(and a close runner-up) take a few steps, then each matrix keeps its best and runs to
+convergence; rows still iterating after PAUSE_AT steps finish together with those of the other
+batches. R is kept >= the body diameter. A matrix stuck on a crease of a piecewise model
+(one-sided slopes give no descent) is moved off it with central differences; a fit whose
+chi-square is improbable is refitted from a grid of starts (docs/estimators.md). With a
+signal-dependent sigma the weights are refreshed every step (iteratively reweighted least
+squares): the fixed point is the quasi-likelihood estimate whose covariance is the inverse of
+``analysis.crlb.fisher_information``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.special import chdtri, log_ndtr
@@ -36,7 +40,7 @@ from analysis.platform import wrap_angle
 
 #: Defaults of ``estimate``.
 MAX_ITERATIONS = 50
-TOLERANCE = 1e-3          # converged: a step shorter than this many standard deviations
+TOLERANCE = 1e-3          # converged: a Gauss-Newton step shorter than this many standard deviations
 STARTS_CLOSE = 3.0        # a second rotation also starts when its cost is within 3x the best
 RETRY_P = 1e-3            # a fit whose chi-square tail probability is below this is retried
 #: the retry's starts: range factors and bearing, heading offsets (rad) about the paper's estimate
@@ -49,10 +53,13 @@ STEPS_BEFORE_PRUNING = 2  # iterations both take before each matrix keeps its be
 FLOOR = 0.0               # counts: an entry at or below it is censored below
 CHUNK = 2048              # matrices per batch (keeps the working set in cache)
 
-CONVERGED, STUCK = 1, 2    # row status of _minimise
+CONVERGED, STUCK, PAUSED = 1, 2, 3    # row status of _minimise
+PAUSE_AT = 12             # iterations after which the stragglers of a batch wait for the others
 UNSTICK_STEP = 0.1         # standard deviations: the difference step across a kink
 UNSTICK_ITERATIONS = 10
+UNSTICK_GAIN = 1e-3        # stop freeing a row when its step is predicted to gain less (cost)
 _MU0 = 1e-3               # initial damping (relative to the diagonal of J^T W J)
+_MU0_FAR, _FAR = 0.1, 20  # ... and where the start's cost is above _FAR per entry
 _MU_MAX = 1e10            # damping past which no step can lower the cost: a minimum
 _LOG_2PI = np.log(2 * np.pi)
 
@@ -68,45 +75,57 @@ class MLEstimate(Estimate):
 
 # --- the objective ---------------------------------------------------------------------------
 
+class _Censored:
+    """The censored entries of a batch L (M, K): +1 at or above the ceiling (the truth is >= it),
+    -1 at or below the floor (the truth is <= it). ``flat`` indexes them in L.ravel(), with
+    their ``level`` and ``sign``; the residuals touch only those."""
+
+    def __init__(self, mask, level, sign):
+        self.mask, self._level, self._sign = mask, level, sign
+        self.flat = np.flatnonzero(mask)
+        self.level, self.sign = level.ravel()[self.flat], sign.ravel()[self.flat]
+
+    def take(self, idx):
+        """The censoring of rows idx, or None when none of them has a censored entry."""
+        mask = self.mask[idx]
+        return _Censored(mask, self._level[idx], self._sign[idx]) if mask.any() else None
+
+
 def _censoring(L, ceiling, floor):
-    """(mask, level, sign) of the censored entries of L (M, K), or None: +1 at or above the
-    ceiling (the truth is >= it), -1 at or below the floor (the truth is <= it)."""
+    """The censored entries of L (M, K) as a ``_Censored``, or None when there are none."""
     hi = (L >= ceiling) if ceiling is not None else np.zeros(L.shape, bool)
     lo = (L <= floor) & ~hi if floor is not None else np.zeros(L.shape, bool)
     mask = hi | lo
     if not mask.any():
         return None
     level = np.where(hi, np.inf if ceiling is None else ceiling, -np.inf if floor is None else floor)
-    return mask, level, np.where(hi, 1.0, -1.0)
+    return _Censored(mask, level, np.where(hi, 1.0, -1.0))
 
 
 def _take_censoring(cens, idx):
-    if cens is None:
-        return None
-    mask = cens[0][idx]
-    return (mask, cens[1][idx], cens[2][idx]) if mask.any() else None
+    return None if cens is None else cens.take(idx)
 
 
 def _residuals(L, cens, lam, sigma):
-    """e (M, K) and w = -de/d lambda (M, K) per entry; censored entries as Tobit terms."""
+    """e (M, K) and w = -de/d lambda (M, K) per entry; censored entries as Tobit terms.
+    sigma: (1,) for a constant noise model, else (M, K)."""
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         inv = 1.0 / sigma
-        e = (L - lam) * inv
+        e = np.multiply(L - lam, inv, order="C")    # C order: written through reshape(-1)
         w = inv
         if cens is not None:
-            mask, level, sign = cens
-            invc = np.broadcast_to(inv, e.shape)[mask]
-            sg = sign[mask]
-            z = sg * (lam[mask] - level[mask]) * invc
+            flat, sg = cens.flat, cens.sign
+            invc = inv[0] if inv.size == 1 else inv.ravel()[flat]
+            z = sg * (lam.ravel()[flat] - cens.level) * invc
             logcdf = log_ndtr(z)
             ec = np.sqrt(np.maximum(-2.0 * logcdf, 0.0))
             # d e / d lambda = -sign phi(z) / (Phi(z) sigma e); zero where e vanished (z >> 0)
             ratio = np.exp(-0.5 * z * z - 0.5 * _LOG_2PI - logcdf)
-            wc = np.where(ec > 1e-150, sg * ratio * invc / np.where(ec > 1e-150, ec, 1.0), 0.0)
-            e = e.copy()
-            w = np.broadcast_to(w, e.shape).copy()
-            e[mask] = ec
-            w[mask] = wc
+            live = ec > 1e-150
+            wc = np.where(live, sg * ratio * invc / np.where(live, ec, 1.0), 0.0)
+            e.reshape(-1)[flat] = ec
+            w = np.array(np.broadcast_to(w, e.shape))
+            w.reshape(-1)[flat] = wc
     return e, w
 
 
@@ -151,6 +170,10 @@ class _Problem:
         """The objective at poses p (M, 3), without the Jacobian."""
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             lam = self.fwd.evaluate(p[:, 0], p[:, 1], p[:, 2], self.power, jacobian=False)
+        return self.cost_of_prediction(lam)
+
+    def cost_of_prediction(self, lam):
+        """The objective of predictions lam (M, K)."""
         return _cost_of(_residuals(self.L, self.cens, lam, self.sigma(lam))[0])
 
     def weigh(self, lam, d, sigma):
@@ -195,22 +218,37 @@ def _solve3(J, e, mu):
     return np.stack([x0 * s[0], x1 * s[1], x2 * s[2]], axis=-1), dg, dAd
 
 
-def _minimise(prob: _Problem, p0, max_iterations: int, tol: float, group=None, prune_at=0):
+class _Fits(NamedTuple):
+    """Per row: pose p (M, 3), cost, status (0, CONVERGED, STUCK, PAUSED), iterations (trial
+    evaluations), and damping (M, 2): the (mu, nu) a PAUSED row resumes with."""
+
+    p: np.ndarray
+    cost: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    damping: np.ndarray
+
+
+def _minimise(prob: _Problem, p0, max_iterations: int, tol: float, group=None, prune_at=0,
+              pause_at=None, damping=None) -> _Fits:
     """Levenberg-Marquardt (Nielsen's damping update) from p0 (M, 3), all rows at once.
 
     A row has converged (status CONVERGED) when its step is shorter than ``tol`` standard
     deviations (Fisher metric); it is STUCK when no damping lowers its cost (a kink of a
     piecewise model). ``group`` (M,) sorted: rows that are starts of the same matrix; after
-    ``prune_at`` iterations only the best row of each group goes on.
-    Returns p, cost, status, iterations (per row)."""
+    ``prune_at`` iterations only the best row of each group goes on. Rows still iterating after
+    ``pause_at`` iterations stop as PAUSED with their damping; ``_minimise`` from their p with
+    that ``damping`` (M, 2) goes on exactly where they stopped (the stragglers of many batches
+    can so finish together, instead of each batch paying numpy's per-call cost for a few rows)."""
     M = p0.shape[0]
     p = p0.copy()
     p[:, 0] = np.maximum(p[:, 0], prob.r_min)
     cost = np.full(M, np.inf)
     status = np.zeros(M, np.int8)
     iters = np.zeros(M, np.int32)
+    damping_out = np.full((M, 2), np.nan)
     if M == 0:
-        return p, cost, status, iters
+        return _Fits(p, cost, status, iters, damping_out)
     lam, d = prob.predict(p)
     sigma = prob.sigma(lam)
     e, J, c = prob.weigh(lam, d, sigma)
@@ -221,14 +259,58 @@ def _minimise(prob: _Problem, p0, max_iterations: int, tol: float, group=None, p
     if sigma.shape[0] > 1:
         sigma = sigma[live]
     pl, cl = p[live], c[live]
-    mul = np.full(live.size, _MU0)
-    nul = np.full(live.size, 2.0)
+    if damping is None:
+        # far from a minimum (a cost far above its degrees of freedom) the linearisation is
+        # poor: start damped there, instead of spending the first evaluations on rejected steps
+        mul = np.where(cl > _FAR * e.shape[1], _MU0_FAR, _MU0)
+        nul = np.full(live.size, 2.0)
+    else:
+        mul, nul = damping[live, 0].copy(), damping[live, 1].copy()
     tol2 = tol * tol
-    for it in range(max_iterations):
+    last = np.full((M, 3), np.nan)
+
+    def drop(keep):
+        nonlocal live, pl, cl, mul, nul, e, sigma, J, sub
+        live, pl, cl, mul, nul, e = live[keep], pl[keep], cl[keep], mul[keep], nul[keep], e[keep]
+        if sigma.shape[0] > 1:
+            sigma = sigma[keep]
+        J = [j[keep] for j in J]
+        sub = sub.take(np.flatnonzero(keep))
+
+    for it in range(max_iterations + 1):
         if live.size == 0:
             break
         delta, dg, dAd = _solve3(J, e, mul)
-        near_gn = mul < 1.0          # damping small enough that delta is close to Gauss-Newton's
+        # a step shorter than tol standard deviations: a minimum when the damping is light (the
+        # step is close to Gauss-Newton's), a kink when only heavy damping made it short (more
+        # damping would only shorten it). Decided before the trial evaluation, which it saves.
+        small = dAd < tol2
+        converged = small & (mul < 1.0)
+        status[live[converged]] = CONVERGED
+        status[live[small & ~converged]] = STUCK
+        if converged.any():   # its last step, taken below without the Jacobian
+            last[live[converged]] = pl[converged] + delta[converged]
+        stop = small | ~np.isfinite(dAd)
+        if group is not None and it == prune_at:
+            # each matrix keeps its best start: drop every row but the group's least cost
+            order = np.lexsort((cost, group))
+            first = np.r_[True, group[order][1:] != group[order][:-1]]
+            loser = np.ones(M, bool)
+            loser[order[first]] = False
+            stop |= loser[live]
+        if it == max_iterations:
+            break
+        if it == pause_at:
+            going = live[~stop]
+            status[going] = PAUSED
+            damping_out[going, 0], damping_out[going, 1] = mul[~stop], nul[~stop]
+            break
+        if stop.any():
+            keep = ~stop
+            delta, dg, dAd = delta[keep], dg[keep], dAd[keep]
+            drop(keep)
+            if live.size == 0:
+                break
         trial = pl + delta
         trial[:, 0] = np.maximum(trial[:, 0], prob.r_min)
         lt, dt = sub.predict(trial)
@@ -250,33 +332,23 @@ def _minimise(prob: _Problem, p0, max_iterations: int, tol: float, group=None, p
             pl[acc], cl[acc], e[acc] = trial[acc], ca, ea
             for j, ja in zip(J, Ja):
                 j[acc] = ja
+            p[live[acc]], cost[live[acc]] = pl[acc], cl[acc]
         rej = ~ok
         mul[rej] *= nul[rej]
         nul[rej] *= 2.0
-        small = ok & (dAd < tol2)
-        converged = small & near_gn
-        # a short step only because of heavy damping, or no step at all: a kink, not a minimum
-        stuck = ~converged & (small | (mul > _MU_MAX)) & np.isfinite(dAd)
-        stop = converged | stuck | ~np.isfinite(dAd)
-        p[live], cost[live] = pl, cl
-        status[live[converged]] = CONVERGED
-        status[live[stuck]] = STUCK
-        if group is not None and it + 1 == prune_at:
-            # each matrix keeps its best start: drop every row but the group's least cost
-            order = np.lexsort((cost, group))
-            first = np.r_[True, group[order][1:] != group[order][:-1]]
-            loser = np.ones(M, bool)
-            loser[order[first]] = False
-            stop |= loser[live]
-        if stop.any():
-            keep = ~stop
-            live, pl, cl, mul, nul = live[keep], pl[keep], cl[keep], mul[keep], nul[keep]
-            e = e[keep]
-            if sigma.shape[0] > 1:
-                sigma = sigma[keep]
-            J = [j[keep] for j in J]
-            sub = sub.take(np.flatnonzero(keep))
-    return p, cost, status, iters
+        hopeless = mul > _MU_MAX     # no damping lowers the cost: a kink
+        if hopeless.any():
+            status[live[hopeless]] = STUCK
+            drop(~hopeless)
+    # the converged rows' last (Gauss-Newton, shorter than tol) step: kept where it lowers the cost
+    done = np.flatnonzero(np.isfinite(last[:, 0]))
+    if done.size:
+        q = last[done]
+        q[:, 0] = np.maximum(q[:, 0], prob.r_min)
+        cq = prob.take(done).cost_at(q)
+        better = cq <= cost[done]
+        p[done[better]], cost[done[better]] = q[better], cq[better]
+    return _Fits(p, cost, status, iters, damping_out)
 
 
 def _unstick(prob: _Problem, p0, tol: float, iterations: int):
@@ -292,29 +364,40 @@ def _unstick(prob: _Problem, p0, tol: float, iterations: int):
                                           1e-300))
     mu = np.full(M, _MU0)
     nu = np.full(M, 2.0)
+    live = np.arange(M)               # rows still iterating; each stops on its own
+    sub, sig, hl = prob, sigma, h
 
     def residuals(q):
-        lq = prob.fwd.evaluate(q[:, 0], q[:, 1], q[:, 2], prob.power, jacobian=False)
-        return _residuals(prob.L, prob.cens, lq, sigma)[0]
+        lq = sub.fwd.evaluate(q[:, 0], q[:, 1], q[:, 2], sub.power, jacobian=False)
+        return _residuals(sub.L, sub.cens, lq, sig)[0]
 
     e = residuals(p)
     for _ in range(iterations):
+        pl = p[live]
         J = []
         for k in range(3):
-            step = np.zeros_like(p)
-            step[:, k] = h[:, k]
-            J.append((residuals(p - step) - residuals(p + step)) / (2 * h[:, k:k + 1]))
+            step = np.zeros_like(pl)
+            step[:, k] = hl[:, k]
+            J.append((residuals(pl - step) - residuals(pl + step)) / (2 * hl[:, k:k + 1]))
         delta, dg, dAd = _solve3(J, e, mu)
-        trial = p + delta
+        trial = pl + delta
         trial[:, 0] = np.maximum(trial[:, 0], prob.r_min)
         et = residuals(trial)
         ct = _cost_of(et)
-        ok = ct < cost
-        p[ok], cost[ok], e[ok] = trial[ok], ct[ok], et[ok]
+        ok = ct < cost[live]
+        p[live[ok]], cost[live[ok]], e[ok] = trial[ok], ct[ok], et[ok]
         mu = np.where(ok, mu / 3, mu * nu)
         nu = np.where(ok, 2.0, nu * 2)
-        if np.all(~ok & (mu > _MU_MAX) | ok & (dAd < tol * tol)):
+        # done: a short step, no damping that helps, or too little left to gain
+        done = ~ok & (mu > _MU_MAX) | ok & (dAd < tol * tol) | (2 * dg - dAd < UNSTICK_GAIN)
+        if done.all():
             break
+        if done.any():
+            keep = np.flatnonzero(~done)
+            live, mu, nu, e, hl = live[keep], mu[keep], nu[keep], e[keep], hl[keep]
+            sub = sub.take(keep)
+            if sig.shape[0] > 1:
+                sig = sig[keep]
     return p, cost
 
 
@@ -373,13 +456,11 @@ def estimate(L, models, power=255, *, max_iterations: int = MAX_ITERATIONS,
     cost = np.full(N, np.nan)
     iters = np.zeros(N, np.int32)
     good = np.flatnonzero(ff == Flag.OK)
-    fwd = PoseJacobian(models)
-    for lo in range(0, good.size, max(int(chunk), 1)):
-        idx = good[lo:lo + chunk]
-        out = _estimate_chunk(fwd, models, Lf[idx], pf[idx], ceiling, floor, max_iterations,
-                              tolerance, rotations, retry)
-        R[idx], theta[idx], phi[idx], cost[idx], iters[idx], failed = out
-        ff[idx[failed]] = Flag.NO_CONVERGENCE
+    if good.size:
+        out = _estimate_usable(PoseJacobian(models), models, Lf[good], pf[good], ceiling, floor,
+                               max_iterations, tolerance, rotations, retry, max(int(chunk), 1))
+        R[good], theta[good], phi[good], cost[good], iters[good], failed = out
+        ff[good[failed]] = Flag.NO_CONVERGENCE
     neg1 = np.full(batch, -1)
     est = finish(R.reshape(batch), wrap_angle(theta.reshape(batch)), wrap_angle(phi.reshape(batch)),
                  neg1, neg1, ff.reshape(batch))
@@ -388,17 +469,18 @@ def estimate(L, models, power=255, *, max_iterations: int = MAX_ITERATIONS,
                       iters.reshape(batch))
 
 
-def _multistart(prob: _Problem, starts, keep: int, close: float, max_iterations: int, tol: float):
-    """Starts (m, S, 3) per matrix of ``prob``: all are scored, the ``keep`` best (those within
-    ``close`` times the best cost) take STEPS_BEFORE_PRUNING steps, the best of them goes on to
-    convergence; rows that end on a kink are freed by ``_unstick`` and converge again.
-    Returns p (m, 3), cost, status, iterations."""
+def _multistart(prob: _Problem, starts, keep: int, close: float, max_iterations: int, tol: float,
+                scores=None, free: bool = True, pause_at=None) -> _Fits:
+    """Starts (m, S, 3) per matrix of ``prob``: all are scored (or ``scores`` (m, S) are their
+    costs), the ``keep`` best (those within ``close`` times the best cost) take
+    STEPS_BEFORE_PRUNING steps, the best of them goes on to convergence (or to ``pause_at``,
+    see ``_minimise``); with ``free``, rows that end on a kink are freed (``_free``)."""
     m, S = starts.shape[:2]
     starts = starts.reshape(m * S, 3).copy()
     starts[:, 0] = np.maximum(starts[:, 0], prob.r_min)
     rep = np.repeat(np.arange(m), S)
     if S > 1:
-        c0 = prob.take(rep).cost_at(starts).reshape(m, S)
+        c0 = prob.take(rep).cost_at(starts).reshape(m, S) if scores is None else scores
         order = np.argsort(c0, axis=-1, kind="stable")[:, :keep]
         c_kept = np.take_along_axis(c0, order, -1)
         take = c_kept <= close * c_kept[:, :1]
@@ -407,23 +489,73 @@ def _multistart(prob: _Problem, starts, keep: int, close: float, max_iterations:
     else:
         rows = np.arange(m)
     group = rep[rows]
-    p, c, status, it = _minimise(prob.take(group), starts[rows], max_iterations, tol,
-                                 group, STEPS_BEFORE_PRUNING)
-    best = np.lexsort((c, group))
+    fits = _minimise(prob.take(group), starts[rows], max_iterations, tol, group,
+                     STEPS_BEFORE_PRUNING, pause_at)
+    best = np.lexsort((fits.cost, group))
     best = best[np.r_[True, group[best][1:] != group[best][:-1]]]
-    p, c, status, it = p[best], c[best], status[best], it[best]
-    stuck = np.flatnonzero((status != CONVERGED) & np.isfinite(c))
-    if stuck.size:   # off a kink by differences, then converge again with the exact Jacobian
-        sub = prob.take(stuck)
-        q, _ = _unstick(sub, p[stuck], tol, UNSTICK_ITERATIONS)
-        q, cq, sq, iq = _minimise(sub, q, max_iterations, tol)
-        p[stuck], c[stuck], it[stuck] = q, cq, it[stuck] + iq + UNSTICK_ITERATIONS
-        status[stuck] = np.where(sq == 0, 0, CONVERGED)
-    return p, c, status, it
+    fits = _Fits(*(x[best] for x in fits))
+    if free:
+        _free(prob, fits, max_iterations, tol)
+    return fits
 
 
-def _estimate_chunk(fwd, models, L, power, ceiling, floor, max_iterations, tol, rotations, retry):
-    """ML for usable matrices L (m, K): (R, theta, phi, cost, iterations, failed)."""
+def _resume(prob: _Problem, fits: _Fits, max_iterations: int, tol: float, chunk: int) -> None:
+    """Rows of ``fits`` PAUSED after ``pause`` iterations go on, together, in batches of
+    ``chunk``, to ``max_iterations`` in all; ``fits`` is updated in place."""
+    rows = np.flatnonzero(fits.status == PAUSED)
+    for lo in range(0, rows.size, chunk):
+        r = rows[lo:lo + chunk]
+        done = fits.iterations[r]
+        left = max_iterations - int(done.max())
+        more = _minimise(prob.take(r), fits.p[r], left, tol, damping=fits.damping[r])
+        fits.p[r], fits.cost[r], fits.status[r] = more.p, more.cost, more.status
+        fits.iterations[r] = done + more.iterations
+
+
+def _free(prob: _Problem, fits: _Fits, max_iterations: int, tol: float, chunk: int = CHUNK) -> None:
+    """Rows stuck on a kink (status STUCK, finite cost): off it by differences (``_unstick``),
+    then converged again with the exact Jacobian; ``fits`` is updated in place (a row that ends
+    on the kink again is taken as converged: that kink is the minimum)."""
+    stuck = np.flatnonzero((fits.status != CONVERGED) & np.isfinite(fits.cost))
+    for lo in range(0, stuck.size, chunk):
+        r = stuck[lo:lo + chunk]
+        sub = prob.take(r)
+        q, _ = _unstick(sub, fits.p[r], tol, UNSTICK_ITERATIONS)
+        more = _minimise(sub, q, max_iterations, tol)
+        fits.p[r], fits.cost[r] = more.p, more.cost
+        fits.iterations[r] += more.iterations + UNSTICK_ITERATIONS
+        fits.status[r] = np.where(more.status == 0, 0, CONVERGED)
+
+
+def _turn_scores(prob: _Problem, p0):
+    """The objective at the n rotations phi0 + 2 pi k / n of each start p0 (m, 3): (m, n), from
+    one evaluation of the forward model (``PoseJacobian.evaluate_turns``), or None when the
+    platform's channels are not evenly spaced."""
+    R = np.maximum(p0[:, 0], prob.r_min)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        lam = prob.fwd.evaluate_turns(R, p0[:, 1], p0[:, 2], prob.power)
+    if lam is None:
+        return None
+    m, n, K = lam.shape
+    lam = lam.reshape(m * n, K)
+    return prob.take(np.repeat(np.arange(m), n)).cost_of_prediction(lam).reshape(m, n)
+
+
+def _empty_fits(m: int) -> _Fits:
+    return _Fits(np.full((m, 3), np.nan), np.full(m, np.inf), np.zeros(m, np.int8),
+                 np.zeros(m, np.int32), np.full((m, 2), np.nan))
+
+
+def _put(fits: _Fits, rows, part: _Fits) -> None:
+    for whole, x in zip(fits, part):
+        whole[rows] = x
+
+
+def _estimate_usable(fwd, models, L, power, ceiling, floor, max_iterations, tol, rotations,
+                     retry, chunk):
+    """ML for usable matrices L (m, K), in stages over the whole batch (each in batches of
+    ``chunk``): the n rotation starts, the stragglers together, the chi-square retry, the rows
+    stuck on a kink. Returns (R, theta, phi, cost, iterations, failed)."""
     m, K = L.shape
     n = models.platform.n
     pw = power if np.unique(power).size > 1 else int(power[0])
@@ -433,29 +565,45 @@ def _estimate_chunk(fwd, models, L, power, ceiling, floor, max_iterations, tol, 
     th0 = np.where(np.isfinite(est0.bearing), est0.bearing, 0.0)
     ph0 = np.where(np.isfinite(est0.heading), est0.heading, 0.0)
     p0 = np.stack([R0, th0, ph0], axis=-1)
+    pause = PAUSE_AT if PAUSE_AT < max_iterations else None
     # the paper's estimate and the n - 1 other rotations of its heading; a runner-up within
     # STARTS_CLOSE of the best start's cost gets a head start too
     turns = 2 * np.pi * np.arange(n if rotations else 1) / n
-    starts = np.repeat(p0[:, None, :], turns.size, axis=1)
-    starts[:, :, 2] += turns
-    p, c, status, it = _multistart(prob, starts, 2, STARTS_CLOSE, max_iterations, tol)
+    fits = _empty_fits(m)
+    for lo in range(0, m, chunk):
+        idx = np.arange(lo, min(lo + chunk, m))
+        sub = prob.take(idx)
+        starts = np.repeat(p0[idx, None, :], turns.size, axis=1)
+        starts[:, :, 2] += turns
+        scores = _turn_scores(sub, p0[idx]) if rotations else None
+        _put(fits, idx, _multistart(sub, starts, 2, STARTS_CLOSE, max_iterations, tol, scores,
+                                    free=False, pause_at=pause))
+    _resume(prob, fits, max_iterations, tol, chunk)
     if retry:
         # a fit the noise cannot explain (chi-square tail below RETRY_P) may be a wrong basin:
-        # try a grid of bearings and headings around the paper's estimate
-        bad = _retry_candidates(c, K)
-        for start in range(0, bad.size, RETRY_BLOCK):
-            block = bad[start:start + RETRY_BLOCK]
-            grid = np.repeat(p0[block, None, :], RETRY_GRID.shape[0], axis=1)
+        # try a grid of bearings and headings around the paper's estimate. Rows stuck on a kink
+        # are freed after the retry, so that a wrong basin is not freed first and then left.
+        bad = _retry_candidates(fits.cost, K)
+        again = _empty_fits(bad.size)
+        sub = prob.take(bad) if bad.size else None
+        for lo in range(0, bad.size, RETRY_BLOCK):
+            idx = np.arange(lo, min(lo + RETRY_BLOCK, bad.size))
+            grid = np.repeat(p0[bad[idx], None, :], RETRY_GRID.shape[0], axis=1)
             grid[:, :, 0] *= RETRY_GRID[:, 0]
             grid[:, :, 1:] += RETRY_GRID[:, 1:]
-            q, cq, sq, iq = _multistart(prob.take(block), grid, RETRY_KEPT, np.inf,
-                                        max_iterations, tol)
-            better = (cq < c[block]) & (sq == CONVERGED)
-            sel = block[better]
-            p[sel], c[sel], status[sel] = q[better], cq[better], sq[better]
-            it[block] += iq
-    failed = (status != CONVERGED) | ~np.isfinite(c)
-    return p[:, 0], p[:, 1], p[:, 2], c, it, failed
+            _put(again, idx, _multistart(sub.take(idx), grid, RETRY_KEPT, np.inf,
+                                         max_iterations, tol, free=False, pause_at=pause))
+        if bad.size:
+            _resume(sub, again, max_iterations, tol, chunk)
+            better = (again.cost < fits.cost[bad]) & (again.status != 0)
+            sel = bad[better]
+            fits.p[sel], fits.cost[sel], fits.status[sel] = (again.p[better], again.cost[better],
+                                                             again.status[better])
+            fits.iterations[bad] += again.iterations
+    _free(prob, fits, max_iterations, tol, chunk)
+    p, c = fits.p, fits.cost
+    failed = (fits.status != CONVERGED) | ~np.isfinite(c)
+    return p[:, 0], p[:, 1], p[:, 2], c, fits.iterations, failed
 
 
 def _retry_candidates(c: np.ndarray, K: int) -> np.ndarray:

@@ -11,6 +11,10 @@ nothing, so the resident size grows by at most that much.
 
 Called once when ``analysis`` is imported. It does nothing off glibc, or when the user set
 MALLOC_TOP_PAD_ (glibc's own variable) in the environment, which then wins.
+
+``release_freed_memory`` is the other half, for a long job between two stages (the fit, then
+the evaluation): it hands every free page of the heap back to the kernel (``malloc_trim``),
+so that what one stage freed is not counted in the next stage's resident size.
 """
 
 from __future__ import annotations
@@ -24,18 +28,34 @@ _M_TOP_PAD = -2                    # glibc's mallopt parameter number (malloc.h)
 _done = False
 
 
+def _glibc():
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+    except OSError:
+        return None
+    return libc if libc is not None and hasattr(libc, "gnu_get_libc_version") else None
+
+
+def release_freed_memory() -> bool:
+    """Return the heap's free pages to the kernel (glibc's malloc_trim); True if it could."""
+    libc = _glibc()
+    trim = getattr(libc, "malloc_trim", None)
+    if trim is None:
+        return False
+    trim.argtypes = [ctypes.c_size_t]
+    trim.restype = ctypes.c_int
+    trim(0)
+    return True
+
+
 def keep_freed_memory(top_pad: int = TOP_PAD_BYTES) -> bool:
     """Set glibc's heap top pad to ``top_pad`` bytes; True if it was set."""
     global _done
     if _done or "MALLOC_TOP_PAD_" in os.environ:
         return False
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name) if name else None
-        mallopt = getattr(libc, "mallopt", None)
-        if mallopt is None or not hasattr(libc, "gnu_get_libc_version"):
-            return False
-    except OSError:
+    mallopt = getattr(_glibc(), "mallopt", None)
+    if mallopt is None:
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int

@@ -28,6 +28,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
+from analysis.allocator import release_freed_memory
 from analysis.errors import InputError
 from analysis.models import ModelSet, NoiseModel
 from analysis.platform import Platform
@@ -153,6 +154,7 @@ def _fit_pass(samples, keep, comps, sd, x0, loss, f_scale, fit_units, fixed_unit
     joint = JointModel(sub, S, E, amps, fit_units=fit_units, fixed_units=fixed_units, offset_gauge=gauge)
     start = joint.x0 if x0 is None else _start_for(joint, x0)
     sd_sub = np.broadcast_to(np.asarray(sd, dtype=float), samples.y.shape)[keep]
+    release_freed_memory()    # the previous pass's arrays, before this one's Jacobians
     res = fit_least_squares(joint, sub.y, sd_sub, start, loss=loss, f_scale=f_scale,
                             extra_params=extra_params)
     return joint, res
@@ -359,6 +361,7 @@ def _fit_runs(frames, platform, adc_ceiling, fit_units, offset_gauge, stand_ins,
     sat = cuts.saturated(y, lam1, top, sd1) | pole
     small = cuts.tiny(lam1, sd1)
     keep2 = clean & ~sat & ~small
+    del lam1, z1, expected_sat, considered     # every entry's: freed before the next pass
     joint, res = _fit_pass(samples, keep2, comps, sd1, x1, "huber", HUBER_SCALE_SD, fit_units, None,
                            offset_gauge)
     lam2 = joint.predict(res.values, samples)
@@ -377,9 +380,11 @@ def _fit_runs(frames, platform, adc_ceiling, fit_units, offset_gauge, stand_ins,
     inl = keep2 & ~outlier_entries & ~pole
     noise2 = fit_noise((y - lam2)[inl], lam2[inl])
     sd = noise2.sd_at(lam2)
+    del z2, expected_sat, considered
     sat = cuts.saturated(y, lam2, top, sd) & ~pole
     small = cuts.tiny(lam2, sd) & ~sat & ~pole
     used = clean & ~sat & ~small & ~pole & ~outlier_entries
+    del lam2
     joint, res = _fit_pass(samples, used, comps, sd, _by_name(joint, res), "linear", 1.0, fit_units,
                            None, offset_gauge)
     lam3 = joint.predict(res.values, samples)

@@ -28,18 +28,27 @@ from analysis.platform import wrap_angle  # noqa: E402
 FULL_POWER = 255
 
 
-def _factors(report):
+def _alpha(report, idx=slice(None)):
+    """The incidence angle alpha (rad) of entries ``idx``, the fitted sensor offsets removed."""
+    s = report.samples
+    return wrap_angle(s.alpha0[idx] - report.units.sensor_offset_rad[s.i[idx]])
+
+
+def _factors(report, idx):
+    """alpha, g h, S, E, A of the entries ``idx`` (indices into the samples): a figure needs a
+    few of the fit's million entries, so only those are computed."""
     s = report.samples
     m = report.models
     u = report.units
-    alpha = wrap_angle(s.alpha0 - u.sensor_offset_rad[s.i])
-    gh = u.sensor_gain[s.i] * u.emitter_gain[s.j]
+    alpha = _alpha(report, idx)
+    gh = u.sensor_gain[s.i[idx]] * u.emitter_gain[s.j[idx]]
     S = np.real(m.sensor(alpha))
-    E = np.real(m.emitter(s.beta))
-    A = np.empty(s.y.shape)
+    E = np.real(m.emitter(s.beta[idx]))
+    r, power = s.r[idx], s.power[idx]
+    A = np.empty(r.shape)
     for p in m.powers:
-        sel = s.power == p
-        A[sel] = np.real(m.amplitude(s.r[sel], p))
+        sel = power == p
+        A[sel] = np.real(m.amplitude(r[sel], p))
     return alpha, gh, S, E, A
 
 
@@ -49,13 +58,14 @@ def _rows_of(report, prefix):
 
 
 def _aligned(report, column, index, fallback):
-    """Entries whose sensor (or emitter) is the row's aligned one; ``fallback`` without the column."""
+    """Entries whose sensor (or emitter) is the row's aligned one; ``fallback()`` (a mask of
+    every entry) without the column."""
     s = report.samples
     rows = s.rows
     if column in rows.columns:
         a = rows[column].to_numpy()[s.row]
         return a == index
-    return fallback
+    return fallback()
 
 
 def binned(x, y, width):
@@ -74,28 +84,31 @@ def binned(x, y, width):
 
 def _angular_figure(report, which: str, bin_deg: float):
     s = report.samples
-    alpha, gh, S, E, A = _factors(report)
     m = report.models
     if which == "sensor":
         rows = _rows_of(report, "sensor")[s.row]
-        sel = rows & _aligned(report, "aligned_emitter", s.j, np.abs(s.beta) < np.deg2rad(15))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            proj = s.y / (gh * E * A)
-        x = alpha
-        model, label, title, sym = m.sensor_model, "sensor model S", "(a) sensor model", "\\alpha"
+        sel = rows & _aligned(report, "aligned_emitter", s.j, lambda: np.abs(s.beta) < np.deg2rad(15))
     else:
         rows = _rows_of(report, "emitter")[s.row]
-        sel = rows & _aligned(report, "aligned_sensor", s.i, np.abs(alpha) < np.deg2rad(15))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            proj = s.y / (gh * S * A)
-        x = s.beta
-        model, label, title, sym = m.emitter_model, "emitter model E", "(b) emitter model", "\\beta"
-    used = sel & report.used & np.isfinite(proj)
+        sel = rows & _aligned(report, "aligned_sensor", s.i,
+                              lambda: np.abs(_alpha(report)) < np.deg2rad(15))
+    idx = np.flatnonzero(sel)
+    alpha, gh, S, E, A = _factors(report, idx)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if which == "sensor":
+            proj = s.y[idx] / (gh * E * A)
+            x = alpha
+            model, label, title, sym = m.sensor_model, "sensor model S", "(a) sensor model", "\\alpha"
+        else:
+            proj = s.y[idx] / (gh * S * A)
+            x = s.beta[idx]
+            model, label, title, sym = m.emitter_model, "emitter model E", "(b) emitter model", "\\beta"
+    used = report.used[idx] & np.isfinite(proj)
     fig, ax = plt.subplots(figsize=(6.0, 4.0))
     xc, mean, sd = binned(np.rad2deg(x[used]), proj[used], bin_deg)
     ax.errorbar(xc, mean, yerr=sd, fmt="o", ms=2.5, lw=0.8, color="0.35", ecolor="0.6", capsize=0,
                 label=f"data, mean +- 1 sd ({int(used.sum())} entries)")
-    cut = sel & report.cut["saturated"] & np.isfinite(proj)
+    cut = report.cut["saturated"][idx] & np.isfinite(proj)
     if cut.any():
         ax.plot(np.rad2deg(x[cut]), proj[cut], "x", ms=2.5, color="0.8", label="cut: saturated")
     grid = np.linspace(-np.pi, np.pi, 1441)
@@ -128,29 +141,34 @@ def figure_4b(report, bin_deg: float = 1.8):
 def figure_4c(report, bin_cm: float = 0.2):
     """Fig. 4c: the amplitude model A(r) at full power, the low-power model, a 1/r^2 stand-in."""
     s = report.samples
-    alpha, gh, S, E, A = _factors(report)
     m = report.models
     rows = _rows_of(report, "amplitude")[s.row]
-    fallback = (np.abs(alpha) < np.deg2rad(5)) & (np.abs(s.beta) < np.deg2rad(5))
+    def fallback():
+        return (np.abs(_alpha(report)) < np.deg2rad(5)) & (np.abs(s.beta) < np.deg2rad(5))
+
     sel = rows & _aligned(report, "aligned_sensor", s.i, fallback) & \
         _aligned(report, "aligned_emitter", s.j, fallback)
+    idx = np.flatnonzero(sel)
+    alpha, gh, S, E, A = _factors(report, idx)
     with np.errstate(divide="ignore", invalid="ignore"):
-        proj = s.y / (gh * S * E)
+        proj = s.y[idx] / (gh * S * E)
+    r, power = s.r[idx], s.power[idx]
+    used_here = report.used[idx]
     fig, ax = plt.subplots(figsize=(6.0, 4.0))
     powers = m.powers
     full = FULL_POWER if FULL_POWER in powers else max(powers)
-    r_lo = float(s.r[sel].min()) if sel.any() else 2.0
-    r_hi = float(s.r[sel].max()) if sel.any() else 30.0
+    r_lo = float(r.min()) if idx.size else 2.0
+    r_hi = float(r.max()) if idx.size else 30.0
     for p in powers:
-        here = sel & (s.power == p) & np.isfinite(proj)
-        used = here & report.used
-        xc, mean, sd = binned(s.r[used], proj[used], bin_cm)
+        here = (power == p) & np.isfinite(proj)
+        used = here & used_here
+        xc, mean, sd = binned(r[used], proj[used], bin_cm)
         marker = "o" if p == full else "s"
         ax.errorbar(xc, mean, yerr=sd, fmt=marker, ms=2.5, lw=0.8, color="0.35" if p == full else "0.55",
                     ecolor="0.7", capsize=0, label=f"data, power {p}, mean +- 1 sd")
-        cut = here & report.cut["saturated"]
+        cut = here & report.cut["saturated"][idx]
         if cut.any():
-            ax.plot(s.r[cut], proj[cut], "x", ms=2.5, color="0.8",
+            ax.plot(r[cut], proj[cut], "x", ms=2.5, color="0.8",
                     label=f"cut: saturated (power {p})")
         grid = np.linspace(max(r_lo, m.amplitude_models[p].params.get("r0", 0.0) + 0.3), r_hi, 600)
         ax.plot(grid, np.real(m.amplitude(grid, p)), "-", color="k", lw=1.6 if p == full else 0.7,
@@ -158,13 +176,13 @@ def figure_4c(report, bin_cm: float = 0.2):
     try:
         inv = report.stand_in("amplitude", "inverse-square").params[str(full)]["a"]
     except KeyError:
-        inv = float(np.median(np.real(m.amplitude(s.r[sel & report.used], full)) * s.r[sel & report.used] ** 2)) \
-            if (sel & report.used).any() else 1.0
+        inv = float(np.median(np.real(m.amplitude(r[used_here], full)) * r[used_here] ** 2)) \
+            if used_here.any() else 1.0
     grid = np.linspace(r_lo, r_hi, 600)
     ax.plot(grid, InverseSquare(inv)(grid), "--", color="k", lw=1.0, label=r"$1/r^2$ stand-in")
     ceiling = m.adc_ceiling
     top = 1.3 * (ceiling / float(np.real(m.sensor(0.0) * m.emitter(0.0))) if ceiling else
-                 float(np.nanmax(proj[sel & report.used])) if (sel & report.used).any() else 1.0)
+                 float(np.nanmax(proj[used_here])) if used_here.any() else 1.0)
     ax.set_ylim(0, top)
     ax.set_xlim(max(0.0, r_lo - 0.5), r_hi + 0.5)
     ax.set_xlabel("$r$ (cm), sensor to emitter ($r = R - 2\\rho$ when aligned)")

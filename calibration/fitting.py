@@ -96,8 +96,18 @@ def fit_least_squares(model, y: np.ndarray, weight_sd: np.ndarray, x0=None, loss
     def fun(th):
         return (y - model.predict(th)) / w
 
+    held = []    # one (N, P) buffer for every Jacobian: scipy keeps a reference to the first
+
     def jac(th):
-        return -model.jacobian(th) / w[:, None]
+        J = model.jacobian(th)
+        np.divide(J, w[:, None], out=J)        # in place: the Jacobian is the fit's largest array
+        np.negative(J, out=J)
+        if not held:
+            held.append(J)
+        elif held[0].shape == J.shape:
+            held[0][...] = J
+            return held[0]
+        return J
 
     res = least_squares(fun, start, jac=jac, bounds=(model.lower, model.upper), method="trf",
                         loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=max_nfev,

@@ -31,7 +31,8 @@ class Samples:
     """Flattened entries (N,) and the rows they came from.
 
     y: measured intensity (counts); alpha0, beta: rad (signed); r: cm; i: RX sensor;
-    j: TX emitter; power: emitter power byte; row: index into ``rows``.
+    j: TX emitter; power: emitter power byte; row: index into ``rows`` (i, j, power int16,
+    row int32: a fit holds about a million entries).
     """
 
     platform: Platform
@@ -131,7 +132,11 @@ def build_samples(frames: list[pd.DataFrame], platform: Platform | None = None) 
     y = L.reshape(-1)
     finite = np.isfinite(y)
     totals["not_finite_entries"] = int((~finite).sum())
+    # indices in the narrowest integer types that hold them: a million entries a fit
+    small = np.int16 if n <= 32767 else np.int64
     s = Samples(platform, y, g.alpha.reshape(-1), g.beta.reshape(-1), g.r.reshape(-1),
-                np.tile(ii.reshape(-1), m), np.tile(jj.reshape(-1), m),
-                np.repeat(pw, n * n), np.repeat(np.arange(m), n * n), rows_df, totals)
+                np.tile(ii.reshape(-1).astype(small), m), np.tile(jj.reshape(-1).astype(small), m),
+                np.repeat(pw.astype(np.int16), n * n),
+                np.repeat(np.arange(m, dtype=np.int32 if m < 2 ** 31 else np.int64), n * n),
+                rows_df, totals)
     return s.subset(finite) if not finite.all() else s

@@ -429,11 +429,14 @@ def analyse(out: Path, *, quick: bool, seed: int | None, world: dict, rig: dict,
             reporter: Reporter) -> Result:
     """From the run directories in DIR/runs: fit (DIR/models.json), evaluate every estimator,
     and write DIR/report/index.html and DIR/summary.json."""
+    from analysis.allocator import release_freed_memory
     from analysis.evaluation import evaluate
     from analysis.report import ReportData, validation_parts, write_report
 
     reporter.line("reproduce: fitting the sensor, emitter, amplitude and noise models")
+    release_freed_memory()      # what the sweeps freed
     models, cal = fit_models(out, reporter)
+    release_freed_memory()      # the fit's million-entry arrays: not the evaluation's to carry
     reporter.line("reproduce: evaluating the estimators on the validation sweeps")
     runs = {name: load_run(out / "runs" / name) for name in VALIDATION_PLANS}
     ev = evaluate(runs, models)

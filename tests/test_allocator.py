@@ -53,3 +53,27 @@ def test_a_second_call_and_the_environment_are_respected(monkeypatch):
     monkeypatch.setattr(allocator, "_done", False)
     monkeypatch.setenv("MALLOC_TOP_PAD_", "131072")
     assert allocator.keep_freed_memory() is False
+
+
+TRIM = """
+import numpy as np
+import analysis
+from analysis.allocator import release_freed_memory
+
+def rss():
+    with open("/proc/self/status") as f:
+        return next(int(l.split()[1]) for l in f if l.startswith("VmRSS")) / 1024
+
+parts = [np.ones(8000) for _ in range(6000)]     # 64 KB each: heap, not mmap; 384 MB in all
+del parts[:-1]                                   # the last one pins the heap's top
+held = rss()
+print(release_freed_memory(), held - rss())
+"""
+
+
+@glibc
+def test_release_freed_memory_hands_the_heap_back():
+    out = subprocess.run([sys.executable, "-c", TRIM], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out[0] == "True"
+    assert float(out[1]) > 200            # MB given back of the ~384 MB freed

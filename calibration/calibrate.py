@@ -4,7 +4,7 @@
 lambda_ij = g_i h_j S(alpha_ij - o_i) E(beta_ij) A_p(r_ij) to every usable entry of every
 matrix of every run (sensor, emitter, amplitude, amplitude-low sweeps alike).
 
-Passes (each a ``scipy.optimize.least_squares`` run):
+Passes (each a ``calibration.fitting.fit_least_squares`` run):
 0. soft_l1 loss (scale 20 counts), unweighted, on a row subsample; generic starts; entries
    selected by their measured value (>= 6 counts, below the saturation cut);
 1. soft_l1 loss (scale 5 counts) from there; then the noise sd is the MAD of its
@@ -431,7 +431,8 @@ def _fit_runs(frames, platform, adc_ceiling, fit_units, offset_gauge, stand_ins,
 
     fit_info = {
         "method": "joint weighted least squares of lambda_ij = g_i h_j S(alpha_ij - o_i) E(beta_ij) "
-                  "A_p(r_ij) over every entry of every matrix (scipy.optimize.least_squares, trf); "
+                  "A_p(r_ij) over every entry of every matrix (calibration.fitting: bounded "
+                  "Levenberg-Marquardt on the normal equations, or scipy trf for small passes); "
                   "covariance = (J^T J)^-1 chi2/dof at the solution",
         "normalisation": NORMALISATION,
         "offset_gauge": ("sensor offsets have mean 0" if offset_gauge == "mean-zero"

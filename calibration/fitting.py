@@ -1,8 +1,15 @@
-"""Weighted nonlinear least squares (scipy.optimize.least_squares) and its statistics.
+"""Weighted nonlinear least squares and its statistics.
 
 ``fit_least_squares(model, y, weight_sd, ...)`` minimises the robust cost of the
 whitened residuals (y - lambda) / sd. The covariance comes from the Jacobian at
 the solution, scaled by the residual variance: cov = (J^T J)^-1 * chi2 / dof.
+
+Two solvers, one objective. Small problems go to scipy.optimize.least_squares (trf);
+tall ones (N * P >= LEAN_ELEMENTS: the joint fit's passes over every clean entry, about
+100,000 entries by 27 parameters) to ``lean_least_squares``, a bounded Levenberg-Marquardt on
+the normal equations that holds one Jacobian: trf keeps about six N x P arrays at once (the
+first Jacobian, the current one, the augmented matrix, the SVD's copy, U and its work space),
+which made the fit the peak of ``droplet-rig reproduce``'s memory (docs/performance.md).
 AIC and BIC count the noise scale as a parameter:
 AIC = N ln(chi2 / N) + 2 (p + 1), BIC = N ln(chi2 / N) + (p + 1) ln N.
 """
@@ -13,6 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
+
+#: Jacobians with at least this many elements go to lean_least_squares (8 MB of float64).
+LEAN_ELEMENTS = 1_000_000
+LOSSES = ("linear", "huber", "soft_l1")
 
 
 @dataclass
@@ -109,9 +120,13 @@ def fit_least_squares(model, y: np.ndarray, weight_sd: np.ndarray, x0=None, loss
             return held[0]
         return J
 
-    res = least_squares(fun, start, jac=jac, bounds=(model.lower, model.upper), method="trf",
-                        loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=max_nfev,
-                        xtol=1e-10, ftol=1e-10, gtol=1e-10)
+    if y.size * start.size >= LEAN_ELEMENTS and loss in LOSSES:
+        res = lean_least_squares(fun, jac, start, model.lower, model.upper, loss=loss,
+                                 f_scale=f_scale, max_nfev=max_nfev)
+    else:
+        res = least_squares(fun, start, jac=jac, bounds=(model.lower, model.upper), method="trf",
+                            loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=max_nfev,
+                            xtol=1e-10, ftol=1e-10, gtol=1e-10)
     r = res.fun
     lam = y - r * w
     chi2 = float(r @ r)
@@ -123,3 +138,109 @@ def fit_least_squares(model, y: np.ndarray, weight_sd: np.ndarray, x0=None, loss
     return FitResult(list(model.names), res.x, se, cov, int(y.size), chi2,
                      float(np.sqrt(np.mean((y - lam) ** 2))), bool(res.success), str(res.message),
                      int(res.nfev), r, lam, extra_params)
+
+
+@dataclass
+class LeanResult:
+    """What ``lean_least_squares`` found (the fields of scipy's OptimizeResult that are used)."""
+
+    x: np.ndarray
+    fun: np.ndarray       # residuals at x
+    jac: np.ndarray       # their Jacobian at x (unweighted by the loss)
+    nfev: int
+    success: bool
+    message: str
+
+
+def _loss_weights(r: np.ndarray, loss: str, f_scale: float):
+    """(cost, rho') of residuals r under ``loss`` with scale ``f_scale`` (scipy's convention:
+    cost = 1/2 f_scale^2 sum rho((r / f_scale)^2))."""
+    z = (r / f_scale) ** 2
+    if loss == "linear":
+        return 0.5 * float(r @ r), np.ones_like(r)
+    if loss == "huber":
+        big = z > 1
+        rho = np.where(big, 2 * np.sqrt(z) - 1, z)
+        d = np.where(big, 1 / np.sqrt(np.where(big, z, 1.0)), 1.0)
+    elif loss == "soft_l1":
+        t = np.sqrt(1 + z)
+        rho, d = 2 * (t - 1), 1 / t
+    else:
+        raise ValueError(f"loss must be one of {LOSSES}")
+    return 0.5 * f_scale ** 2 * float(rho.sum()), d
+
+
+def lean_least_squares(fun, jac, x0, lower, upper, loss: str = "linear", f_scale: float = 1.0,
+                       max_nfev: int = 200, ftol: float = 1e-10, xtol: float = 1e-10,
+                       mu0: float = 1e-3) -> LeanResult:
+    """Minimise the robust cost of ``fun(x)`` (N residuals) for lower <= x <= upper.
+
+    Levenberg-Marquardt on the normal equations (J^T D J + mu diag) delta = -J^T D r, with D the
+    loss's weights rho' (iteratively reweighted: the fixed point is the robust minimum) and
+    Nielsen's damping update; a step is projected onto the bounds, and a parameter on a bound
+    whose gradient points out of the box is held there for the step. ``jac(x)`` may return the
+    same array each call (it is scaled in place). Stops when a step changes the cost by less
+    than ``ftol`` relative or x by less than ``xtol`` relative, or after ``max_nfev`` residual
+    evaluations."""
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    x = np.clip(np.asarray(x0, float), lower, upper)
+    r = fun(x)
+    nfev = 1
+    cost, d = _loss_weights(r, loss, f_scale)
+    mu, nu = None, 2.0
+    message, success = f"the number of residual evaluations reached {max_nfev}", False
+    while nfev < max_nfev:
+        J = jac(x)
+        sd = np.sqrt(d)
+        J *= sd[:, None]
+        A = J.T @ J
+        g = J.T @ (sd * r)                      # the cost's gradient
+        diag = np.maximum(np.diag(A).copy(), 1e-300)
+        if mu is None:
+            mu = mu0
+        held = ((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))
+        free = ~held
+        if not free.any():
+            message, success = "every parameter is held on a bound", True
+            break
+        Af, gf = A[np.ix_(free, free)], g[free]
+        while nfev < max_nfev:
+            delta = np.zeros_like(x)
+            try:
+                delta[free] = np.linalg.solve(Af + mu * np.diag(diag[free]), -gf)
+            except np.linalg.LinAlgError:
+                delta[free] = np.nan
+            if not np.all(np.isfinite(delta)):   # singular: damp harder
+                mu *= nu
+                nu *= 2
+                if mu > 1e16:
+                    message, success = "the normal equations are singular", False
+                    break
+                continue
+            x_new = np.clip(x + delta, lower, upper)
+            step = x_new - x
+            r_new = fun(x_new)
+            nfev += 1
+            cost_new, d_new = _loss_weights(r_new, loss, f_scale)
+            predicted = -(step @ g) - 0.5 * step @ A @ step
+            if np.isfinite(cost_new) and cost_new < cost:
+                ratio = (cost - cost_new) / predicted if predicted > 0 else 0.0
+                mu *= max(1 / 3, 1 - (2 * ratio - 1) ** 3)
+                nu = 2.0
+                small_f = cost - cost_new <= ftol * cost
+                small_x = np.linalg.norm(step) <= xtol * (xtol + np.linalg.norm(x))
+                x, r, cost, d = x_new, r_new, cost_new, d_new
+                if small_f or small_x:
+                    message = ("the cost changed by less than ftol" if small_f else
+                               "the parameters changed by less than xtol")
+                    success = True
+                break
+            mu *= nu
+            nu *= 2
+            if not np.isfinite(mu) or mu > 1e16:
+                message, success = "no step lowers the cost: a minimum", True
+                break
+        if success or nfev >= max_nfev or message == "the normal equations are singular":
+            break
+    J = jac(x)
+    return LeanResult(x, r, J, nfev, success, message)

@@ -1,0 +1,102 @@
+"""calibration.fitting: the lean Levenberg-Marquardt agrees with scipy's trf, bounds included,
+and fit_least_squares gives the same fit through either."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from calibration import fitting
+from calibration.fitting import fit_least_squares, lean_least_squares
+
+
+class Decay:
+    """lambda = a exp(-x / b) + c over x (cm): three parameters with bounds."""
+
+    names = ["a", "b", "c"]
+
+    def __init__(self, x, lower=(0.0, 0.1, -50.0), upper=(1e4, 100.0, 50.0)):
+        self.x = x
+        self.x0 = np.array([500.0, 5.0, 0.0])
+        self.lower, self.upper = np.array(lower), np.array(upper)
+
+    def predict(self, th):
+        a, b, c = th
+        return a * np.exp(-self.x / b) + c
+
+    def jacobian(self, th):
+        a, b, c = th
+        e = np.exp(-self.x / b)
+        return np.stack([e, a * e * self.x / b ** 2, np.ones_like(self.x)], axis=-1)
+
+
+def _data(seed, n=40_000, outliers=0.0):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0, 30, n)
+    y = 800.0 * np.exp(-x / 7.0) + 12.0 + rng.normal(0, 2.0, n)
+    bad = rng.random(n) < outliers
+    y[bad] += rng.uniform(30, 200, bad.sum())
+    return x, y
+
+
+def _problem(model, y, sd=2.0):
+    def fun(th):
+        return (y - model.predict(th)) / sd
+
+    def jac(th):
+        return -model.jacobian(th) / sd
+    return fun, jac
+
+
+@pytest.mark.parametrize("loss, f_scale, outliers", [("linear", 1.0, 0.0), ("huber", 3.0, 0.05),
+                                                     ("soft_l1", 5.0, 0.05)])
+def test_lean_agrees_with_trf(loss, f_scale, outliers):
+    x, y = _data(1, outliers=outliers)
+    model = Decay(x)
+    fun, jac = _problem(model, y)
+    lean = lean_least_squares(fun, jac, model.x0, model.lower, model.upper, loss=loss, f_scale=f_scale)
+    ref = least_squares(fun, model.x0, jac=jac, bounds=(model.lower, model.upper), loss=loss,
+                        f_scale=f_scale, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10)
+    assert lean.success
+    se = np.sqrt(np.diag(np.linalg.inv(ref.jac.T @ ref.jac)))
+    assert np.all(np.abs(lean.x - ref.x) < 1e-3 * se)
+    np.testing.assert_allclose(lean.fun, ref.fun, atol=1e-6)
+    if outliers == 0.0:
+        np.testing.assert_allclose(lean.x, [800.0, 7.0, 12.0], rtol=0.02)
+
+
+def test_a_bound_active_at_the_solution():
+    """c is held at its upper bound 5 (the truth is 12); a and b are fitted with it held."""
+    x, y = _data(2)
+    model = Decay(x, upper=(1e4, 100.0, 5.0))
+    fun, jac = _problem(model, y)
+    lean = lean_least_squares(fun, jac, model.x0, model.lower, model.upper)
+    ref = least_squares(fun, model.x0, jac=jac, bounds=(model.lower, model.upper), x_scale="jac",
+                        xtol=1e-10, ftol=1e-10, gtol=1e-10)
+    assert lean.x[2] == pytest.approx(5.0)
+    np.testing.assert_allclose(lean.x, ref.x, rtol=1e-6)
+    assert lean.nfev <= 200
+
+
+def test_fit_least_squares_same_fit_through_either_solver(monkeypatch):
+    x, y = _data(3, n=5000)
+    sd = np.full(y.size, 2.0)
+    monkeypatch.setattr(fitting, "LEAN_ELEMENTS", 10 ** 12)
+    by_trf = fit_least_squares(Decay(x), y, sd)
+    monkeypatch.setattr(fitting, "LEAN_ELEMENTS", 0)
+    by_lean = fit_least_squares(Decay(x), y, sd)
+    np.testing.assert_allclose(by_lean.values, by_trf.values, rtol=1e-7)
+    np.testing.assert_allclose(by_lean.stderr, by_trf.stderr, rtol=1e-5)
+    assert by_lean.chi2 == pytest.approx(by_trf.chi2, rel=1e-9)
+    assert by_lean.success and by_trf.success
+
+
+def test_no_step_can_leave_the_box():
+    """From a start on the lower bound with every gradient pointing out: held, and done."""
+    x, y = _data(4, n=2000)
+    model = Decay(x, lower=(900.0, 9.0, 20.0), upper=(1e4, 100.0, 50.0))
+    fun, jac = _problem(model, y)
+    lean = lean_least_squares(fun, jac, model.lower, model.lower, model.upper)
+    assert np.all(lean.x >= model.lower) and np.all(lean.x <= model.upper)
+    assert lean.success

@@ -20,7 +20,7 @@ so that what one stage freed is not counted in the next stage's resident size.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
+import functools
 import os
 
 TOP_PAD_BYTES = 64 * 2 ** 20
@@ -28,13 +28,14 @@ _M_TOP_PAD = -2                    # glibc's mallopt parameter number (malloc.h)
 _done = False
 
 
+@functools.lru_cache(maxsize=1)
 def _glibc():
-    name = ctypes.util.find_library("c")
+    """The C library of this process when it is glibc, else None."""
     try:
-        libc = ctypes.CDLL(name) if name else None
+        libc = ctypes.CDLL(None)          # the symbols already loaded: libc among them
     except OSError:
         return None
-    return libc if libc is not None and hasattr(libc, "gnu_get_libc_version") else None
+    return libc if hasattr(libc, "gnu_get_libc_version") else None
 
 
 def release_freed_memory() -> bool:

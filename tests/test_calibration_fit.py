@@ -200,3 +200,19 @@ def test_explicit_ceiling_overrides_the_estimate():
     report = fit_runs(frames, stand_ins=False, adc_ceiling=150.0)
     assert report.models.adc_ceiling == 150.0
     assert report.samples.y[report.used].max() < 150.0 - 0.05 * 150.0
+
+
+def test_the_lean_solver_gives_the_same_fit(published_fit, monkeypatch):
+    """Every pass on calibration.fitting's lean Levenberg-Marquardt (at the paper's size only the
+    tall passes use it): the truth is recovered as well, and the parameters and their standard
+    errors agree with scipy trf's fit to 1e-3 standard errors."""
+    from calibration import fitting
+
+    truth, frames, by_trf = published_fit
+    monkeypatch.setattr(fitting, "LEAN_ELEMENTS", 0)
+    lean = fit_runs(frames)
+    assert_close_to_truth(lean, truth)
+    assert lean.fit.success
+    assert lean.fit.names == by_trf.fit.names
+    assert np.all(np.abs(lean.fit.values - by_trf.fit.values) < 1e-3 * by_trf.fit.stderr)
+    np.testing.assert_allclose(lean.fit.stderr, by_trf.fit.stderr, rtol=1e-4)

@@ -131,7 +131,8 @@ def fit_least_squares(model, y: np.ndarray, weight_sd: np.ndarray, x0=None, loss
     lam = y - r * w
     chi2 = float(r @ r)
     dof = max(y.size - res.x.size - extra_params, 1)
-    J = res.jac if loss == "linear" else jac(res.x)
+    # trf's jac is scaled by the robust loss; the lean solver's never is
+    J = res.jac if loss == "linear" or isinstance(res, LeanResult) else jac(res.x)
     cov = covariance(J, chi2 / dof)
     with np.errstate(invalid="ignore"):
         se = np.sqrt(np.diag(cov))
@@ -187,7 +188,7 @@ def lean_least_squares(fun, jac, x0, lower, upper, loss: str = "linear", f_scale
     r = fun(x)
     nfev = 1
     cost, d = _loss_weights(r, loss, f_scale)
-    mu, nu = None, 2.0
+    mu, nu = mu0, 2.0
     message, success = f"the number of residual evaluations reached {max_nfev}", False
     while nfev < max_nfev:
         J = jac(x)
@@ -196,8 +197,6 @@ def lean_least_squares(fun, jac, x0, lower, upper, loss: str = "linear", f_scale
         A = J.T @ J
         g = J.T @ (sd * r)                      # the cost's gradient
         diag = np.maximum(np.diag(A).copy(), 1e-300)
-        if mu is None:
-            mu = mu0
         held = ((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))
         free = ~held
         if not free.any():

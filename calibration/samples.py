@@ -101,8 +101,8 @@ def build_samples(frames: list[pd.DataFrame], platform: Platform | None = None) 
             raise InputError(f"{where}: {exc}") from None
         if "power" in use.columns:
             pw = pd.to_numeric(use["power"], errors="coerce").to_numpy(dtype=float)
-            if not np.all(np.isfinite(pw)):
-                raise InputError(f"{where}: column power must hold integer power bytes")
+            if not np.all(np.isfinite(pw) & (pw >= 0) & (pw <= 255) & (pw == np.round(pw))):
+                raise InputError(f"{where}: column power must hold integer power bytes (0-255)")
             pw = pw.astype(int)
         else:
             pw = np.full(len(use), DEFAULT_POWER)

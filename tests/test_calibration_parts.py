@@ -166,6 +166,11 @@ def test_samples_reject_bad_columns():
     frame = frame.assign(**{c: 1 for c in intensity_columns()}, theta_deg=["x"])
     with pytest.raises(InputError, match="theta_deg is not numeric"):
         build_samples([frame])
+    good = frame.assign(theta_deg=[0.0])
+    assert build_samples([good.assign(power=[250])]).powers == [250]
+    for bad in (70000, -1, 2.5, np.nan):     # entries keep the power in 16 bits: bytes only
+        with pytest.raises(InputError, match="integer power bytes"):
+            build_samples([good.assign(power=[bad])])
 
 
 def test_load_runs_errors(tmp_path):

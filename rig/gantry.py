@@ -205,14 +205,19 @@ class GrblClient:
             if reply.startswith("[MSG:"):
                 self.messages.append(reply)
 
-    def _wait_ok(self, line: str, timeout: float) -> list[str]:
+    def _replies(self, timeout: float, what: str):
+        """The lines that arrive within ``timeout`` wall seconds, one at a time; LinkTimeout
+        ("no <what> within ...") when the time is up before the caller has what it waits for."""
         deadline = time.monotonic() + timeout
-        lines: list[str] = []
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise LinkTimeout(f"{self.link.name}: no 'ok' for {line!r} within {timeout:g} s")
-            reply = self._readline(left)
+                raise LinkTimeout(f"{self.link.name}: no {what} within {timeout:g} s")
+            yield self._readline(left)
+
+    def _wait_ok(self, line: str, timeout: float) -> list[str]:
+        lines: list[str] = []
+        for reply in self._replies(timeout, f"'ok' for {line!r}"):
             if reply == "ok":
                 return lines
             if reply.startswith("error:"):
@@ -235,12 +240,7 @@ class GrblClient:
         """Send ``?`` and parse the report (ALARM lines seen meanwhile raise GrblAlarm)."""
         timeout = self.line_timeout if timeout is None else timeout
         self.link.write(b"?")
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise LinkTimeout(f"{self.link.name}: no status report within {timeout:g} s")
-            reply = self._readline(left)
+        for reply in self._replies(timeout, "status report"):
             if reply.startswith("<"):
                 st = parse_status(reply, self._wco)
                 if "WCO" in st.fields:
@@ -269,12 +269,7 @@ class GrblClient:
     def wait_banner(self, timeout: float | None = None) -> str:
         """Wait for ``Grbl 1.1h ['$' for help]`` (after a reset or a reconnect)."""
         timeout = self.reset_timeout if timeout is None else timeout
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise LinkTimeout(f"{self.link.name}: no GRBL banner within {timeout:g} s")
-            reply = self._readline(left)
+        for reply in self._replies(timeout, "GRBL banner"):
             if BANNER_RE.match(reply):
                 self.banner = reply
                 self._wco = None

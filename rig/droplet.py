@@ -172,6 +172,14 @@ def format_result_line(L: np.ndarray, range_cm: float, bearing_deg: float, headi
     return body + crc_suffix(body) if checksum else body
 
 
+def _expect(reply: str, pattern: str, command: str) -> re.Match:
+    """`reply` fully matched by `pattern`; a ParseError naming `command` when it is not."""
+    m = re.fullmatch(pattern, reply)
+    if m is None:
+        raise ParseError(f"unexpected reply to {command}: {reply!r}")
+    return m
+
+
 class DropletClient:
     """Talks to the RX Droplet's console over a Link (wall-second timeouts)."""
 
@@ -226,26 +234,17 @@ class DropletClient:
     # -- identity and settings -------------------------------------------------
     def get_id(self) -> int:
         """``get_id``: this Droplet's id (``My ID is: %04X``)."""
-        reply = self.query("get_id")
-        m = re.fullmatch(r"My ID is: ([0-9A-Fa-f]{1,4})", reply)
-        if m is None:
-            raise ParseError(f"unexpected reply to get_id: {reply!r}")
+        m = _expect(self.query("get_id"), r"My ID is: ([0-9A-Fa-f]{1,4})", "get_id")
         return int(m.group(1), 16)
 
     def set_tx(self, tx_id: int) -> int:
         """``rnb_tx <id>``: the Droplet to ask for blasts."""
-        reply = self.query(f"rnb_tx {tx_id:04X}")
-        m = re.fullmatch(r"TX ID: ([0-9A-Fa-f]{1,4})", reply)
-        if m is None:
-            raise ParseError(f"unexpected reply to rnb_tx: {reply!r}")
+        m = _expect(self.query(f"rnb_tx {tx_id:04X}"), r"TX ID: ([0-9A-Fa-f]{1,4})", "rnb_tx")
         return int(m.group(1), 16)
 
     def set_power(self, power: int) -> int:
         """``rnb_pw <power>``: the default emitter power byte (0..255)."""
-        reply = self.query(f"rnb_pw {int(power)}")
-        m = re.fullmatch(r"TX power: (\d+)", reply)
-        if m is None:
-            raise ParseError(f"unexpected reply to rnb_pw: {reply!r}")
+        m = _expect(self.query(f"rnb_pw {int(power)}"), r"TX power: (\d+)", "rnb_pw")
         return int(m.group(1))
 
     def enable_checksum(self, on: bool = True) -> bool:
@@ -269,18 +268,13 @@ class DropletClient:
         except UnknownCommand:
             self._has_clock = False
             return None
-        m = re.fullmatch(r"Clock: (-?\d+(?:\.\d+)?) s", reply)
-        if m is None:
-            raise ParseError(f"unexpected reply to sim_clock: {reply!r}")
+        m = _expect(reply, r"Clock: (-?\d+(?:\.\d+)?) s", "sim_clock")
         self._has_clock = True
         return float(m.group(1))
 
     def ir_read(self) -> list[int]:
         """``ir_read``: one raw ADC sample per sensor."""
-        reply = self.query("ir_read")
-        m = re.fullmatch(r"IR:((?: -?\d+)+)", reply)
-        if m is None:
-            raise ParseError(f"unexpected reply to ir_read: {reply!r}")
+        m = _expect(self.query("ir_read"), r"IR:((?: -?\d+)+)", "ir_read")
         return [int(v) for v in m.group(1).split()]
 
     # -- range and bearing -----------------------------------------------------

@@ -259,11 +259,17 @@ def _section_sweeps(d: ReportData) -> str:
     return text + html_table(d.sweeps, cols, fmts) + total
 
 
+def _gallery(figures: Mapping[str, Any], captions, css: str, empty: str) -> str:
+    """The figures in key order in a <div class=css>, or a note ``empty`` when there are none."""
+    if not figures:
+        return f'<p class="empty">{empty}</p>'
+    return f'<div class="{css}">' + "".join(_figure(k, f, captions)
+                                           for k, f in sorted(figures.items())) + "</div>"
+
+
 def _section_models(d: ReportData) -> str:
-    if not d.calibration_figures:
-        return '<p class="empty">No calibration figures (the calibration sweeps were not fitted).</p>'
-    return '<div class="figs">' + "".join(_figure(k, f, d.captions) for k, f in
-                                          sorted(d.calibration_figures.items())) + "</div>"
+    return _gallery(d.calibration_figures, d.captions, "figs",
+                    "No calibration figures (the calibration sweeps were not fitted).")
 
 
 def _section_fits(d: ReportData) -> str:
@@ -300,10 +306,7 @@ def _is_records(v: Any) -> bool:
 
 
 def _section_validation(d: ReportData) -> str:
-    if not d.error_figures:
-        return '<p class="empty">No validation figures.</p>'
-    return '<div class="figs wide">' + "".join(_figure(k, f, d.captions) for k, f in
-                                               sorted(d.error_figures.items())) + "</div>"
+    return _gallery(d.error_figures, d.captions, "figs wide", "No validation figures.")
 
 
 def _badge(c: Claim) -> str:

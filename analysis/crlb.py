@@ -1,15 +1,24 @@
-"""The Cramer-Rao bound on range, bearing and heading for any pose under a forward model.
+"""The Cramer-Rao bound on range, bearing and heading for any pose under a forward model and
+its observation model (``analysis.observation``).
 
-Fisher information of the n*n intensities about p = (R, theta, phi):
+Fisher information of the n*n reported entries about p = (R, theta, phi):
 
-    F = J^T W J,   J_ij = d lambda_ij / dp,   W = diag(w_ij),   w_ij = 1 / sigma_ij^2
+    F = J^T W J,   J_ij = d lambda_ij / dp,   W = diag(w_ij),
 
-with sigma_ij = noise_sigma(lambda_ij) at the predicted intensity. With an ADC ceiling c in the
-models (and ``censored=True``) an entry is a normal censored at c, whose information is
+w_ij the information of one entry about its noise-free intensity lambda_ij, at the predicted
+intensity:
 
-    w_ij = [Phi(z) - z phi(z) + phi(z)^2 / (1 - Phi(z))] / sigma_ij^2,   z = (c - lambda_ij) / sigma_ij
+- the firmware statistic (``FirmwareStatistic``): the exact information of its discrete
+  distribution, w = sum_d (dP_d / d lambda)^2 / P_d. It holds everything the entry's mean slope,
+  its sd and the sd's slope carry, and the clipping at the ADC's ceiling and floor, which is part
+  of that distribution (so ``models.adc_ceiling`` is not applied again);
+- the Gaussian entry (sd = noise_sigma(lambda)): 1 / sd^2 + 2 (d sd / d lambda)^2 / sd^2
+  (the second term is zero for constant noise). With an ADC ceiling c in the models (and
+  ``censored=True``) the entry is a normal censored at c, and its first term becomes
 
-(1 / sigma^2 far below the ceiling, 0 far above). Any unbiased estimator has cov >= F^-1; the
+    [Phi(z) - z phi(z) + phi(z)^2 / (1 - Phi(z))] / sd^2,   z = (c - lambda_ij) / sd
+
+  (1 / sd^2 far below the ceiling, 0 far above); the sd term is the uncensored normal's. Any unbiased estimator has cov >= F^-1; the
 bound on each standard deviation is sqrt(diag F^-1): cm for R, rad for theta and phi. A
 parameter that the intensities cannot determine (F singular along it) has an infinite bound.
 """
@@ -54,16 +63,33 @@ def entry_information(lam, sigma, ceiling=None) -> np.ndarray:
     return np.where(np.isfinite(z), factor, np.where(z > 0, 1.0, 0.0)) * w
 
 
+def observation_information(models, lam, censored: bool = True) -> np.ndarray:
+    """Fisher information (1/counts^2) of each reported entry about its intensity lam (counts)
+    under the models' observation model (see the module docstring); ``censored``: honour the
+    models' ADC ceiling for a Gaussian entry."""
+    lam = np.asarray(lam, dtype=float)
+    obs = getattr(models, "observation", None)
+    if obs is not None and getattr(obs, "censors_itself", False):
+        return np.asarray(obs.information(lam), dtype=float)
+    ceiling = getattr(models, "adc_ceiling", None) if censored else None
+    if obs is None:                     # a duck-typed model set with noise_sigma only
+        sigma = np.asarray(models.noise_sigma(lam), dtype=float)
+        return entry_information(lam, sigma, ceiling)
+    m = obs.moments(lam)
+    w = entry_information(lam, m.sd, ceiling) * m.mean_slope ** 2
+    return w + 2.0 * (m.sd_slope / m.sd) ** 2
+
+
 def fisher_information(models, R, theta, phi, power=255, censored: bool = True) -> np.ndarray:
     """F (..., 3, 3) for poses (R cm, theta, phi rad; broadcast together), in the order
-    (R, theta, phi); ``censored``: honour the models' ADC ceiling, if any."""
+    (R, theta, phi); ``censored``: honour the models' ADC ceiling, if any (Gaussian entries;
+    the firmware statistic's clipping is part of its distribution)."""
     lam, J = brightness_and_jacobian(models, R, theta, phi, power)
     batch = lam.shape[:-2]
     K = lam.shape[-1] * lam.shape[-2]
     with np.errstate(invalid="ignore"):
-        sigma = np.asarray(models.noise_sigma(np.where(np.isfinite(lam), lam, 0.0)), dtype=float)
-        ceiling = getattr(models, "adc_ceiling", None) if censored else None
-        w = np.broadcast_to(entry_information(lam, sigma, ceiling), lam.shape).reshape(batch + (K,))
+        w = observation_information(models, np.where(np.isfinite(lam), lam, 0.0), censored)
+        w = np.broadcast_to(w, lam.shape).reshape(batch + (K,))
         w = np.where(np.isfinite(lam.reshape(batch + (K,))), w, np.nan)
         J = J.reshape(batch + (K, 3))
         return np.einsum("...ka,...k,...kb->...ab", J, w, J)

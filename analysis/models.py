@@ -17,7 +17,14 @@ from typing import ClassVar
 import numpy as np
 
 from analysis.errors import InputError
+from analysis.observation import (EntryMoments, FirmwareStatistic, Gaussian, ObservationModel,
+                                  observation_from_dict)
 from analysis.platform import Platform
+
+__all__ = ["Model", "PaperSensor", "PaperEmitter", "Cosine", "SqrtCosine", "CosinePower",
+           "OffsetInverseSquare", "InverseSquare", "Exponential", "FAMILIES", "model_from_dict",
+           "NoiseModel", "Gaussian", "FirmwareStatistic", "ObservationModel", "EntryMoments",
+           "ModelSet"]
 
 
 def _re(x):
@@ -250,35 +257,10 @@ def model_from_dict(d: dict, where: str = "model") -> Model:
     return model
 
 
-# --- noise ---------------------------------------------------------------------------
+# --- noise: the observation model ----------------------------------------------------------
 
-@dataclass(frozen=True)
-class NoiseModel:
-    """Per-entry noise sd (counts): sqrt(sigma^2 + shot * lam), shot = 0 for constant noise."""
-
-    sigma: float = 2.0
-    shot: float = 0.0
-
-    @property
-    def kind(self) -> str:
-        return "constant" if self.shot == 0 else "shot"
-
-    def __call__(self, lam):
-        lam = np.clip(np.asarray(lam, dtype=float), 0.0, None)
-        return np.sqrt(self.sigma ** 2 + self.shot * lam)
-
-    def to_dict(self) -> dict:
-        return {"model": self.kind, "sigma": self.sigma, "shot": self.shot}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "NoiseModel":
-        try:
-            sigma, shot = float(d.get("sigma", 2.0)), float(d.get("shot", 0.0))
-        except (TypeError, ValueError, AttributeError):
-            raise InputError(f"noise: sigma and shot must be numbers, got {d!r}") from None
-        if not (np.isfinite(sigma) and sigma > 0 and np.isfinite(shot) and shot >= 0):
-            raise InputError(f"noise: need sigma > 0 and shot >= 0, got sigma={sigma}, shot={shot}")
-        return cls(sigma, shot)
+#: The paper's Gaussian entry model under its old name (``NoiseModel(sigma, shot)``).
+NoiseModel = Gaussian
 
 
 # --- the set of models an estimator uses -------------------------------------------------
@@ -298,13 +280,19 @@ def _per_unit(values, n: int, what: str, default: float):
 
 @dataclass(frozen=True)
 class ModelSet:
-    """Sensor, emitter, amplitude (per emitter power byte) and noise models of one platform."""
+    """Sensor, emitter, amplitude (per emitter power byte) and observation models of one
+    platform.
+
+    ``noise`` is the observation model, the distribution of a reported entry at noise-free
+    intensity lam (``analysis.observation``: `Gaussian`, the paper's entry model, or
+    `FirmwareStatistic`, the 2013 firmware's max - min of its readings).
+    """
 
     platform: Platform
     sensor_model: Model
     emitter_model: Model
     amplitude_models: dict[int, Model]
-    noise: NoiseModel = field(default_factory=NoiseModel)
+    noise: ObservationModel = field(default_factory=Gaussian)
     adc_ceiling: float | None = None
     sensor_gain: np.ndarray | None = None
     emitter_gain: np.ndarray | None = None
@@ -334,9 +322,24 @@ class ModelSet:
         """A^-1(lam) in cm; NaN where no distance gives lam."""
         return self._amp(power).inverse(lam)
 
+    @property
+    def observation(self) -> ObservationModel:
+        """The observation model (the same object as ``noise``)."""
+        return self.noise
+
     def noise_sigma(self, lam):
-        """Noise sd (counts) of an entry of expected intensity lam."""
-        return self.noise(lam)
+        """sd (counts) of a reported entry at noise-free intensity lam."""
+        return self.noise.sd(lam)
+
+    def entry_mean(self, lam):
+        """Mean (counts) of a reported entry at noise-free intensity lam (lam itself only for
+        the Gaussian model)."""
+        return self.noise.mean(lam)
+
+    def entry_moments(self, lam) -> EntryMoments:
+        """Mean, d mean / d lam, sd (= noise_sigma) and d sd / d lam of a reported entry at
+        noise-free intensity lam (arrays shaped like lam, counts)."""
+        return self.noise.moments(lam)
 
     @property
     def powers(self) -> list[int]:
@@ -350,9 +353,11 @@ class ModelSet:
             "sensor": self.sensor_model.to_dict(),
             "emitter": self.emitter_model.to_dict(),
             "amplitude": {str(p): m.to_dict() for p, m in sorted(self.amplitude_models.items())},
-            "noise": self.noise.to_dict(),
+            "observation": self.noise.to_dict(),
             "adc_ceiling": self.adc_ceiling,
         }
+        if isinstance(self.noise, Gaussian):
+            d["noise"] = self.noise.to_noise_dict()     # the table readers before "observation" know
         units = {}
         if self.sensor_gain is not None:
             units["sensor_gain"] = [float(x) for x in self.sensor_gain]
@@ -392,13 +397,17 @@ class ModelSet:
         units = d.get("units", {}) or {}
         offs = units.get("sensor_offset_deg")
         known = {"format", "version", "platform", "sensor", "emitter", "amplitude", "noise",
-                 "adc_ceiling", "units"}
+                 "observation", "adc_ceiling", "units"}
+        if "observation" in d:
+            observation = observation_from_dict(d["observation"], f"{where}: observation")
+        else:                                   # a file from before the observation model
+            observation = Gaussian.from_dict(d.get("noise", {}) or {}, f"{where}: noise")
         return cls(
             platform=platform,
             sensor_model=model_from_dict(d["sensor"], f"{where}: sensor"),
             emitter_model=model_from_dict(d["emitter"], f"{where}: emitter"),
             amplitude_models=amps,
-            noise=NoiseModel.from_dict(d.get("noise", {})),
+            noise=observation,
             adc_ceiling=None if ceiling is None else float(ceiling),
             sensor_gain=_per_unit(units.get("sensor_gain"), platform.n, "sensor_gain", 1.0),
             emitter_gain=_per_unit(units.get("emitter_gain"), platform.n, "emitter_gain", 1.0),

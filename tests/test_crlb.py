@@ -19,7 +19,8 @@ def published():
 
 
 def _direct_information(models, R, theta, phi, h=1e-6):
-    """J^T J / sigma^2 with J from central differences of analysis.forward.brightness."""
+    """J^T W J with J from central differences of analysis.forward.brightness and the Gaussian
+    entry's information w = (1 + 2 (d sigma / d lambda)^2) / sigma^2 (sigma's slope by differences)."""
     p = np.array([R, theta, phi], dtype=float)
     cols = []
     for k in range(3):
@@ -28,8 +29,12 @@ def _direct_information(models, R, theta, phi, h=1e-6):
         down[k] -= h
         cols.append(((brightness(models, *up) - brightness(models, *down)) / (2 * h)).reshape(-1))
     J = np.stack(cols, axis=-1)
-    sigma = models.noise_sigma(brightness(models, *p)).reshape(-1)
-    return J.T @ (J / sigma[:, None] ** 2)
+    lam = brightness(models, *p).reshape(-1)
+    sigma = models.noise_sigma(lam)
+    slope = (models.noise_sigma(lam + 1e-4) - models.noise_sigma(np.maximum(lam - 1e-4, 0))) / (
+        lam + 1e-4 - np.maximum(lam - 1e-4, 0))
+    w = (1 + 2 * slope ** 2) / sigma ** 2
+    return J.T @ (J * w[:, None])
 
 
 @pytest.mark.parametrize("pose", [(9.0, 0.3, -1.0), (13.0, -2.0, 2.5), (25.0, 1.2, 0.1)])
@@ -128,3 +133,34 @@ def test_design_quick_check_bound_at_13_cm(published):
     th, ph = rng.uniform(-np.pi, np.pi, 2000), rng.uniform(-np.pi, np.pi, 2000)
     rms_deg = np.rad2deg(np.sqrt(np.mean(bound(published, 13.0, th, ph).bearing ** 2)))
     assert 0.45 < rms_deg < 0.7
+
+
+def test_firmware_statistic_information_is_the_exact_pmf_information(published):
+    """Under the firmware statistic each entry's weight is its discrete distribution's Fisher
+    information, the ADC's clipping included (so the models' adc_ceiling is not applied again)."""
+    from analysis.observation import FirmwareStatistic
+
+    fw = FirmwareStatistic(sigma=1.5, ambient=20.0)
+    models = dataclasses.replace(published, noise=fw, adc_ceiling=179.0)
+    pose = (10.5, 0.4, 2.9)                       # near range: some entries clip at the ceiling
+    lam = brightness(models, *pose).reshape(-1)
+    assert lam.max() > 180
+    p, dp = fw.pmf(lam), fw.pmf_slope(lam)
+    keep = p > 1e-12
+    w = np.sum(np.where(keep, dp ** 2 / np.where(keep, p, 1.0), 0.0), axis=-1)
+    gauss = _direct_information(dataclasses.replace(published, noise=NoiseModel(1.0)), *pose)
+    F = fisher_information(models, *pose)
+    # J^T diag(w) J, J recovered from the unit-sigma Gaussian information's construction
+    h = 1e-6
+    cols = []
+    for k in range(3):
+        up, down = np.array(pose, float), np.array(pose, float)
+        up[k] += h
+        down[k] -= h
+        cols.append(((brightness(models, *up) - brightness(models, *down)) / (2 * h)).reshape(-1))
+    J = np.stack(cols, axis=-1)
+    np.testing.assert_allclose(F, J.T @ (J * w[:, None]), rtol=2e-2)
+    np.testing.assert_allclose(gauss, J.T @ J, rtol=1e-5)
+    # the saturated entries carry (almost) nothing, unlike an uncensored normal of the same sd
+    sd_only = dataclasses.replace(published, noise=NoiseModel(float(fw.sd(60.0))), adc_ceiling=None)
+    assert bound(models, *pose).range_cm > 1.2 * bound(sd_only, *pose).range_cm

@@ -12,7 +12,7 @@ import json
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
@@ -337,6 +337,26 @@ class ModelSet:
     def noise_sigma(self, lam):
         """Noise sd (counts) of an entry of expected intensity lam."""
         return self.noise(lam)
+
+    # --- the reported entry at noise-free intensity lam (the observation model's block) -------
+    class EntryMoments(NamedTuple):
+        """Of a reported entry at noise-free intensity lam (counts), arrays shaped like lam: its
+        mean (counts), d mean / d lam, its sd (counts: ``noise_sigma(lam)``), d sd / d lam."""
+
+        mean: np.ndarray
+        mean_slope: np.ndarray
+        sd: np.ndarray
+        sd_slope: np.ndarray
+
+    def entry_moments(self, lam) -> "ModelSet.EntryMoments":
+        """Mean and sd of a reported entry, and their slopes, at noise-free intensity lam
+        (counts). The paper's Gaussian entry: mean lam, sd sqrt(sigma^2 + shot lam) (lam
+        clipped at 0, where the slope is one-sided: 0 below)."""
+        lam = np.asarray(lam, dtype=float)
+        sd = np.broadcast_to(np.asarray(self.noise(lam), dtype=float), lam.shape)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sd_slope = np.where(lam > 0, 0.5 * self.noise.shot / sd, 0.0)
+        return ModelSet.EntryMoments(lam, np.ones_like(lam), sd, sd_slope)
 
     @property
     def powers(self) -> list[int]:

@@ -311,6 +311,95 @@ def test_signal_dependent_noise(published):
         assert _rms(err) <= 1.2 * _rms(sd)
 
 
+# --- a reported entry whose mean is not the noise-free intensity ---------------------------------
+
+OFFSET, DECAY = 3.0, 20.0     # mean = lam + OFFSET exp(-lam / DECAY): more offset near zero
+
+
+@dataclasses.dataclass(frozen=True)
+class _OffsetEntries(ModelSet):
+    """The published models with a reported entry offset from lam (as a max - min statistic is)
+    and an sd that grows with it: mean = lam + 3 exp(-lam / 20), sd = sigma (1 + 0.1 sqrt(lam))."""
+
+    def entry_moments(self, lam):
+        lam = np.asarray(lam, dtype=float)
+        bump = OFFSET * np.exp(-lam / DECAY)
+        root = np.sqrt(np.maximum(lam, 0.0))
+        sd = self.noise.sigma * (1 + 0.1 * root)
+        with np.errstate(divide="ignore"):
+            sd_slope = np.where(lam > 0, self.noise.sigma * 0.05 / np.where(lam > 0, root, 1.0), 0.0)
+        return ModelSet.EntryMoments(lam + bump, 1 - bump / DECAY, sd, sd_slope)
+
+    def noise_sigma(self, lam):
+        return self.entry_moments(lam).sd
+
+
+def _offset_models(published):
+    return _OffsetEntries(**{f.name: getattr(published, f.name) for f in dataclasses.fields(published)})
+
+
+def test_entry_moments_of_the_gaussian_entry(published):
+    """The paper's entry: mean lam, slope 1, sd noise_sigma(lam), sd slope its derivative."""
+    from analysis.models import NoiseModel
+    lam = np.array([[0.0, 0.5, 12.0], [80.0, 150.0, 999.0]])
+    for noise in (NoiseModel(2.0, 0.0), NoiseModel(1.0, 0.5)):
+        models = dataclasses.replace(published, noise=noise)
+        m = models.entry_moments(lam)
+        assert isinstance(m, ModelSet.EntryMoments)
+        for x in m:
+            assert np.shape(x) == lam.shape
+        np.testing.assert_array_equal(m.mean, lam)
+        np.testing.assert_array_equal(m.mean_slope, 1.0)
+        np.testing.assert_array_equal(m.sd, models.noise_sigma(lam))
+        h = 1e-6
+        inner = lam > h
+        fd = (models.noise_sigma(lam + h) - models.noise_sigma(lam - h)) / (2 * h)
+        np.testing.assert_allclose(m.sd_slope[inner], fd[inner], rtol=1e-6, atol=1e-9)
+
+
+def test_the_jacobian_chains_the_entry_mean(published):
+    """With a mean other than lam, weigh's J = -de/dp matches central differences of the
+    residuals (weights held), for exact and censored entries."""
+    models = dataclasses.replace(_offset_models(published), adc_ceiling=150.0)
+    rng = np.random.default_rng(44)
+    R, th, ph = rng.uniform(8, 26, 50), rng.uniform(-np.pi, np.pi, 50), rng.uniform(-np.pi, np.pi, 50)
+    L = np.clip(brightness(published, R, th, ph) + rng.normal(0, SIGMA, (50, 6, 6)), 0, 150).reshape(50, 36)
+    prob = ml._Problem(PoseJacobian(models), models, L, ml._censoring(L, 150.0, 0.0), 255, 4.0)
+    p = np.stack([R, th, ph], -1) + rng.normal(0, 0.05, (50, 3))
+    lam, d = prob.predict(p)
+    sigma = prob.sigma(lam)
+    _, J, _ = prob.weigh(lam, d, sigma)
+    h = 1e-6
+    for k in range(3):
+        step = np.zeros_like(p)
+        step[:, k] = h
+        fd = (prob.residuals(prob.predict(p - step)[0], sigma)
+              - prob.residuals(prob.predict(p + step)[0], sigma)) / (2 * h)
+        err = np.abs(fd - J[k]) / np.maximum(1.0, np.abs(J[k]))
+        assert np.median(err) < 1e-6 and np.mean(err < 1e-4) > 0.99
+
+
+def test_ml_fits_the_entry_mean_not_lam(published):
+    """Entries whose mean is lam + an offset: ML with that entry model converges everywhere, is
+    unbiased in range and its cost is chi-square-like (K - 3 = 33 dof); ML that takes the
+    entry's mean to be lam explains them far worse."""
+    models = _offset_models(published)
+    rng = np.random.default_rng(45)
+    R, th, ph = _poses(rng, 400, 26.0)
+    lam = brightness(published, R, th, ph)
+    mom = models.entry_moments(lam)
+    L = np.maximum(mom.mean + rng.normal(0, 1, lam.shape) * mom.sd, 0)
+    right = ml.estimate(L, models)
+    wrong = ml.estimate(L, published)
+    assert np.all(right.flag == Flag.OK)
+    assert abs(np.mean(right.range_cm - R)) < 0.1
+    assert 30 < np.median(right.cost) < 37
+    ok = wrong.flag == Flag.OK
+    assert np.median(wrong.cost[ok]) > 2.5 * np.median(right.cost)
+    np.testing.assert_allclose(ml.cost(L, models, right.range_cm, right.bearing, right.heading),
+                               right.cost, rtol=1e-9)
+
+
 # --- censoring at the ADC ceiling --------------------------------------------------------------
 
 @pytest.mark.parametrize("r", [10.0, 12.0])

@@ -1,15 +1,17 @@
 """Maximum-likelihood range, bearing and heading: weighted nonlinear least squares over all n*n
-intensities under a forward model (a ModelSet) and its Gaussian noise model.
+intensities under a forward model (a ModelSet) and its entry model.
 
 The objective (the negative log-likelihood times two, up to a constant) is
 
-    C(R, theta, phi) = sum_ij e_ij^2,   e_ij = (L_ij - lambda_ij) / sigma_ij
+    C(R, theta, phi) = sum_ij e_ij^2,   e_ij = (L_ij - m_ij) / sigma_ij
 
-with sigma_ij = noise_sigma(lambda_ij) at the predicted intensity. Censored entries contribute
+with m_ij and sigma_ij the mean and sd of a reported entry at the predicted noise-free
+intensity lambda_ij (``models.entry_moments``; for the paper's Gaussian entry m = lambda and
+sigma = noise_sigma(lambda)); the Jacobian chains d m / d lambda. Censored entries contribute
 Tobit terms instead: one at or above the ADC ceiling c (``models.adc_ceiling``) says only that
-the truth is >= c, e_ij^2 = -2 log Phi((lambda_ij - c) / sigma_ij); one at or below the reading
-floor f (0 counts: readings cannot go negative) says the truth is <= f,
-e_ij^2 = -2 log Phi((f - lambda_ij) / sigma_ij).
+the entry is >= c, e_ij^2 = -2 log Phi((m_ij - c) / sigma_ij); one at or below the reading
+floor f (0 counts: readings cannot go negative) says it is <= f,
+e_ij^2 = -2 log Phi((f - m_ij) / sigma_ij).
 
 The minimiser is a batched Levenberg-Marquardt in numpy: every matrix iterates at once with its
 own damping, and converged ones drop out. It starts from the paper's estimate and from the
@@ -106,20 +108,20 @@ def _take_censoring(cens, idx):
     return None if cens is None else cens.take(idx)
 
 
-def _residuals(L, cens, lam, sigma):
-    """e (M, K) and w = -de/d lambda (M, K) per entry; censored entries as Tobit terms.
-    sigma: (1,) for a constant noise model, else (M, K)."""
+def _residuals(L, cens, mean, sigma):
+    """e (M, K) and w = -de/d mean (M, K) per entry, for entry means ``mean`` (M, K); censored
+    entries as Tobit terms. sigma: (1,) for a constant sd, else (M, K)."""
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         inv = 1.0 / sigma
-        e = np.multiply(L - lam, inv, order="C")    # C order: written through reshape(-1)
+        e = np.multiply(L - mean, inv, order="C")    # C order: written through reshape(-1)
         w = inv
         if cens is not None:
             flat, sg = cens.flat, cens.sign
             invc = inv[0] if inv.size == 1 else inv.ravel()[flat]
-            z = sg * (lam.ravel()[flat] - cens.level) * invc
+            z = sg * (mean.ravel()[flat] - cens.level) * invc
             logcdf = log_ndtr(z)
             ec = np.sqrt(np.maximum(-2.0 * logcdf, 0.0))
-            # d e / d lambda = -sign phi(z) / (Phi(z) sigma e); zero where e vanished (z >> 0)
+            # d e / d mean = -sign phi(z) / (Phi(z) sigma e); zero where e vanished (z >> 0)
             ratio = np.exp(-0.5 * z * z - 0.5 * _LOG_2PI - logcdf)
             live = ec > 1e-150
             wc = np.where(live, sg * ratio * invc / np.where(live, ec, 1.0), 0.0)
@@ -136,23 +138,52 @@ def _cost_of(e):
 
 # --- batched Levenberg-Marquardt ---------------------------------------------------------------
 
+#: Noise-free intensities (counts) at which ``_EntryModel`` looks at the models' entry moments.
+_PROBE = np.array([0.0, 0.37, 1.0, 2.5, 10.0, 61.3, 400.0, 1e4])
+
+
+class _EntryModel:
+    """The models' reported entry (``entry_moments``) as the objective uses it: ``mean_is_lam``
+    when its mean is the noise-free intensity with slope 1 (the paper's Gaussian entry: no mean
+    to compute), ``sigma0`` its sd when that is constant (else False: computed per entry)."""
+
+    def __init__(self, models):
+        self.models = models
+        m = models.entry_moments(_PROBE)
+        self.mean_is_lam = bool(np.array_equal(m.mean, _PROBE) and np.all(m.mean_slope == 1.0))
+        sd = np.asarray(m.sd, dtype=float)
+        constant = np.all(sd == sd[0]) and np.all(np.asarray(m.sd_slope) == 0.0)
+        self.sigma0 = float(sd[0]) if constant else False
+
+    def mean(self, lam):
+        """Entry means (M, K) and d mean / d lambda (None: 1) at predictions lam (M, K)."""
+        if self.mean_is_lam:
+            return lam, None
+        m = self.models.entry_moments(np.where(np.isfinite(lam), lam, 0.0))
+        return np.where(np.isfinite(lam), m.mean, lam), np.asarray(m.mean_slope, dtype=float)
+
+    def sigma(self, lam):
+        """The entries' sd at predictions lam (M, K): (1,) when constant, else (M, K)."""
+        if self.sigma0 is not False:
+            return np.full(1, self.sigma0)
+        s = self.models.entry_moments(np.where(np.isfinite(lam), lam, 0.0)).sd
+        return np.array(np.broadcast_to(np.asarray(s, dtype=float), lam.shape))
+
+
 class _Problem:
     """Flat data of a batch: L (M, K) counts, its censoring (see ``_censoring``) or None,
     power (M,) or a scalar, the least range r_min (cm)."""
 
-    def __init__(self, fwd: PoseJacobian, models, L, cens, power, r_min, sigma0=None):
+    def __init__(self, fwd: PoseJacobian, models, L, cens, power, r_min, entries=None):
         self.fwd, self.models = fwd, models
         self.L, self.cens, self.power = L, cens, power
         self.r_min = r_min
-        if sigma0 is None:   # a constant noise model needs its sigma only once
-            s = np.asarray(models.noise_sigma(np.array([0.0, 1.0, 1e4])), dtype=float)
-            sigma0 = float(s[0]) if s.ndim == 1 and np.all(s == s[0]) else False
-        self.sigma0 = sigma0
+        self.entries = _EntryModel(models) if entries is None else entries
 
     def take(self, idx):
         pw = self.power if np.ndim(self.power) == 0 else self.power[idx]
         return _Problem(self.fwd, self.models, self.L[idx], _take_censoring(self.cens, idx), pw,
-                        self.r_min, self.sigma0)
+                        self.r_min, self.entries)
 
     def predict(self, p):
         """lambda (M, K) and its derivatives (3 x (M, K)) at poses p (M, 3)."""
@@ -160,11 +191,12 @@ class _Problem:
             return self.fwd.evaluate(p[:, 0], p[:, 1], p[:, 2], self.power)
 
     def sigma(self, lam):
-        """noise_sigma at the prediction: (1,) for a constant model, else (M, K)."""
-        if self.sigma0 is not False:
-            return np.full(1, self.sigma0)
-        s = self.models.noise_sigma(np.where(np.isfinite(lam), lam, 0.0))
-        return np.array(np.broadcast_to(np.asarray(s, dtype=float), lam.shape))
+        """The entries' sd at the prediction: (1,) when constant, else (M, K)."""
+        return self.entries.sigma(lam)
+
+    def residuals(self, lam, sigma):
+        """e (M, K) at predictions lam for weights sigma, without the Jacobian."""
+        return _residuals(self.L, self.cens, self.entries.mean(lam)[0], sigma)[0]
 
     def cost_at(self, p):
         """The objective at poses p (M, 3), without the Jacobian."""
@@ -174,12 +206,15 @@ class _Problem:
 
     def cost_of_prediction(self, lam):
         """The objective of predictions lam (M, K)."""
-        return _cost_of(_residuals(self.L, self.cens, lam, self.sigma(lam))[0])
+        return _cost_of(self.residuals(lam, self.sigma(lam)))
 
     def weigh(self, lam, d, sigma):
         """Residuals e, weighted Jacobian columns J = -de/dp and the cost, for weights sigma."""
-        e, w = _residuals(self.L, self.cens, lam, sigma)
+        mean, slope = self.entries.mean(lam)
+        e, w = _residuals(self.L, self.cens, mean, sigma)
         with np.errstate(invalid="ignore", over="ignore"):
+            if slope is not None:
+                w = w * slope
             J = [w * dk for dk in d]
         return e, J, _cost_of(e)
 
@@ -256,7 +291,8 @@ def _minimise(prob: _Problem, p0, max_iterations: int, tol: float, group=None, p
     live = np.flatnonzero(np.isfinite(c))     # rows still iterating
     sub = prob.take(live)
     e, J = e[live], [j[live] for j in J]
-    if sigma.shape[0] > 1:
+    varying = prob.entries.sigma0 is False     # sd per entry (else one constant sd)
+    if varying:
         sigma = sigma[live]
     pl, cl = p[live], c[live]
     if damping is None:
@@ -272,7 +308,7 @@ def _minimise(prob: _Problem, p0, max_iterations: int, tol: float, group=None, p
     def drop(keep):
         nonlocal live, pl, cl, mul, nul, e, sigma, J, sub
         live, pl, cl, mul, nul, e = live[keep], pl[keep], cl[keep], mul[keep], nul[keep], e[keep]
-        if sigma.shape[0] > 1:
+        if varying:
             sigma = sigma[keep]
         J = [j[keep] for j in J]
         sub = sub.take(np.flatnonzero(keep))
@@ -319,7 +355,7 @@ def _minimise(prob: _Problem, p0, max_iterations: int, tol: float, group=None, p
         iters[live] += 1
         if ok.any():
             acc = np.flatnonzero(ok)
-            if sigma.shape[0] > 1:   # refresh the weights at the new prediction
+            if varying:   # refresh the weights at the new prediction
                 sa = sub.take(acc).sigma(lt[acc])
                 ea, Ja, ca = sub.take(acc).weigh(lt[acc], [x[acc] for x in dt], sa)
                 sigma[acc] = sa
@@ -369,7 +405,7 @@ def _unstick(prob: _Problem, p0, tol: float, iterations: int):
 
     def residuals(q):
         lq = sub.fwd.evaluate(q[:, 0], q[:, 1], q[:, 2], sub.power, jacobian=False)
-        return _residuals(sub.L, sub.cens, lq, sig)[0]
+        return sub.residuals(lq, sig)
 
     e = residuals(p)
     for _ in range(iterations):
@@ -396,7 +432,7 @@ def _unstick(prob: _Problem, p0, tol: float, iterations: int):
             keep = np.flatnonzero(~done)
             live, mu, nu, e, hl = live[keep], mu[keep], nu[keep], e[keep], hl[keep]
             sub = sub.take(keep)
-            if sig.shape[0] > 1:
+            if prob.entries.sigma0 is False:
                 sig = sig[keep]
     return p, cost
 
@@ -623,7 +659,7 @@ def _retry_candidates(c: np.ndarray, K: int) -> np.ndarray:
 
 def cost(L, models, R, theta, phi, power=255, floor: float | None = FLOOR) -> np.ndarray:
     """The objective C (dimensionless, 2 x negative log-likelihood up to a constant) of poses
-    (R cm, theta, phi rad) for matrices L (..., n, n), with noise_sigma at the prediction and
+    (R cm, theta, phi rad) for matrices L (..., n, n), with the entry moments at the prediction and
     censored entries (at or above the ADC ceiling, at or below ``floor``) as Tobit terms."""
     n = models.platform.n
     L = as_matrices(L, n)

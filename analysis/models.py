@@ -12,7 +12,7 @@ import json
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
-from typing import ClassVar, NamedTuple
+from typing import ClassVar
 
 import numpy as np
 
@@ -322,6 +322,9 @@ class ModelSet:
         """A^-1(lam) in cm; NaN where no distance gives lam."""
         return self._amp(power).inverse(lam)
 
+    #: The moments' type (``analysis.observation.EntryMoments``), also reachable from here.
+    EntryMoments: ClassVar[type] = EntryMoments
+
     @property
     def observation(self) -> ObservationModel:
         """The observation model (the same object as ``noise``)."""
@@ -340,26 +343,6 @@ class ModelSet:
         """Mean, d mean / d lam, sd (= noise_sigma) and d sd / d lam of a reported entry at
         noise-free intensity lam (arrays shaped like lam, counts)."""
         return self.noise.moments(lam)
-
-    # --- the reported entry at noise-free intensity lam (the observation model's block) -------
-    class EntryMoments(NamedTuple):
-        """Of a reported entry at noise-free intensity lam (counts), arrays shaped like lam: its
-        mean (counts), d mean / d lam, its sd (counts: ``noise_sigma(lam)``), d sd / d lam."""
-
-        mean: np.ndarray
-        mean_slope: np.ndarray
-        sd: np.ndarray
-        sd_slope: np.ndarray
-
-    def entry_moments(self, lam) -> "ModelSet.EntryMoments":
-        """Mean and sd of a reported entry, and their slopes, at noise-free intensity lam
-        (counts). The paper's Gaussian entry: mean lam, sd sqrt(sigma^2 + shot lam) (lam
-        clipped at 0, where the slope is one-sided: 0 below)."""
-        lam = np.asarray(lam, dtype=float)
-        sd = np.broadcast_to(np.asarray(self.noise(lam), dtype=float), lam.shape)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sd_slope = np.where(lam > 0, 0.5 * self.noise.shot / sd, 0.0)
-        return ModelSet.EntryMoments(lam, np.ones_like(lam), sd, sd_slope)
 
     @property
     def powers(self) -> list[int]:

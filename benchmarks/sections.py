@@ -438,4 +438,5 @@ SECTIONS = {
     "sweep-scaling": sweep_scaling,
     "fit": fit,
     "reproduce": reproduce,
+    "observation": __import__("benchmarks.observation", fromlist=["x"]).observation_targets,
 }

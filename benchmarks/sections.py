@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks.common import Results, best_time
+from benchmarks.observation import observation_targets
 
 
 def _poses(rng, N, rmin=6.0, rmax=30.0):
@@ -438,5 +439,5 @@ SECTIONS = {
     "sweep-scaling": sweep_scaling,
     "fit": fit,
     "reproduce": reproduce,
-    "observation": __import__("benchmarks.observation", fromlist=["x"]).observation_targets,
+    "observation": observation_targets,
 }

@@ -195,3 +195,40 @@ def test_models_file_round_trip_and_old_files(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps(bad))
     with pytest.raises(InputError, match="observation: sigma"):
         load_models(tmp_path / "bad.json")
+
+
+def test_ml_reaches_the_bound_on_firmware_readings_only_with_the_observation_model():
+    """Fresh readings of the default world's firmware pipeline at 20 cm: ML under the firmware
+    statistic sits at the bound (under it) in range, bearing and heading; ML that takes an entry
+    for lambda + Gaussian noise of the same sd does not (the issue's 2-3 count offset)."""
+    import dataclasses
+
+    from analysis import crlb
+    from analysis.estimators import ml, paper
+    from analysis.platform import wrap_angle
+    from benchmarks.observation import readings, world_models
+
+    world = load_world()
+    models = world_models(world)
+    assert isinstance(models.observation, FirmwareStatistic)
+    rng = np.random.default_rng(20)
+    N = 150
+    R = np.full(N, 20.0)
+    th, ph = rng.uniform(-np.pi, np.pi, N), rng.uniform(-np.pi, np.pi, N)
+    L, _ = readings(world, R, th, ph, rng)
+    b = crlb.bound(models, R, th, ph)
+
+    def ratios(m):
+        e = ml.estimate(L, m)
+        errs = (e.range_cm - R, wrap_angle(e.bearing - th), wrap_angle(e.heading - ph))
+        return [np.sqrt(np.mean(x ** 2)) / np.sqrt(np.mean(s ** 2))
+                for x, s in zip(errs, (b.range_cm, b.bearing, b.heading))], errs
+
+    good, errs = ratios(models)
+    assert max(good) < 1.3, good
+    pp = paper.estimate(L, models)
+    for x, y in zip(errs, (pp.range_cm - R, wrap_angle(pp.bearing - th), wrap_angle(pp.heading - ph))):
+        assert np.sqrt(np.mean(x ** 2)) < np.sqrt(np.mean(y ** 2))
+    gauss = dataclasses.replace(models, noise=Gaussian(float(models.noise_sigma(50.0))))
+    bad, _ = ratios(gauss)
+    assert bad[0] > 1.5, bad

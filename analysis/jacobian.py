@@ -5,88 +5,24 @@ The geometry is differentiated by hand: with r_ij = R (cos theta, sin theta) + r
 
     dz / z = dr / r + i dd,   d alpha = dd,   d beta = dd - d phi,
 
-and the models S, E, A by their closed-form slopes for the published families (paper
-sensor and emitter, offset inverse square, cosine) or, for any other model, by a complex step,
-S'(a) = Im S(a + ih) / h, exact to rounding (a model that refuses complex input falls back
-to a central difference). Then d lambda = g_i h_j (S' E A d alpha + S E' A d beta + S E A' dr).
-Values agree with ``analysis.forward.brightness``.
+and the models S, E, A by their own ``value_and_slope`` (closed form for the published
+families, a complex step S'(a) = Im S(a + ih) / h for the others: ``analysis.models``).
+Then d lambda = g_i h_j (S' E A d alpha + S E' A d beta + S E A' dr). Values agree with ``analysis.forward.brightness``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from analysis.models import Cosine, OffsetInverseSquare, PaperEmitter, PaperSensor
-
-#: Complex-step size: small enough that h^2 vanishes against any value, large enough not to underflow.
-COMPLEX_STEP = 1e-20
+from analysis.models import complex_step
 
 
-def value_and_slope(f, x: np.ndarray):
-    """f(x) and f'(x) elementwise for a real model f of one real argument."""
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        y = f(x + 1j * COMPLEX_STEP)
-        if np.iscomplexobj(y):
-            return np.real(y), np.imag(y) / COMPLEX_STEP
-        h = 1e-6 * np.maximum(1.0, np.abs(x))
-        return np.real(f(x)), (np.real(f(x + h)) - np.real(f(x - h))) / (2 * h)
-
-
-def _paper_sensor(m: PaperSensor):
-    bp2 = m.breakpoint ** 2
-
-    def f(a):
-        a2 = a * a
-        inside = a2 < bp2
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / np.where(inside, 1.0, a2 * a2)
-            return (np.where(inside, m.c0 - m.c4 * a2 * a2, m.k * inv),
-                    np.where(inside, -4.0 * m.c4 * a2 * a, -4.0 * m.k * inv / a))
-    return f
-
-
-def _paper_emitter(m: PaperEmitter):
-    bp2 = m.breakpoint ** 2
-
-    def f(b):
-        b2 = b * b
-        inside = b2 < bp2
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / np.where(inside, 1.0, b2 * b2)
-            return (np.where(inside, m.c0 + (m.c2 - m.c4 * b2) * b2, m.k * inv),
-                    np.where(inside, (2.0 * m.c2 - 4.0 * m.c4 * b2) * b, -4.0 * m.k * inv / b))
-    return f
-
-
-def _offset_inverse_square(m: OffsetInverseSquare):
-    def f(r):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / (r - m.r0)
-            q = m.a * inv * inv
-            return q + m.c, -2.0 * q * inv
-    return f
-
-
-def _cosine(m: Cosine):
-    def f(x):
-        c = np.cos(x)
-        front = c > 0
-        return np.where(front, m.scale * c, 0.0), np.where(front, -m.scale * np.sin(x), 0.0)
-    return f
-
-
-#: Closed-form (value, slope) for model families whose form is fixed; others use the complex step.
-_CLOSED_FORM = {PaperSensor: _paper_sensor, PaperEmitter: _paper_emitter,
-                OffsetInverseSquare: _offset_inverse_square, Cosine: _cosine}
-
-
-def slope_function(model, call=None):
-    """A function x -> (model(x), model'(x)): closed form when known, else the complex step."""
-    make = _CLOSED_FORM.get(type(model))
-    if make is not None:
-        return make(model)
-    call = model if call is None else call
-    return lambda x: value_and_slope(call, x)
+def _slopes(model, call):
+    """x -> (f(x), f'(x)): the model's own ``value_and_slope``, or a complex step through
+    ``call`` for a stand-in without a model object."""
+    if model is not None and hasattr(model, "value_and_slope"):
+        return model.value_and_slope
+    return lambda x: complex_step(call, x)
 
 
 class PoseJacobian:
@@ -118,8 +54,8 @@ class PoseJacobian:
         if eg is not None:
             gain = gain * np.asarray(eg, dtype=float)[None, :]
         self.gain = None if sg is None and eg is None else gain.reshape(1, self.n * self.n)
-        self._sensor = slope_function(getattr(models, "sensor_model", None), models.sensor)
-        self._emitter = slope_function(getattr(models, "emitter_model", None), models.emitter)
+        self._sensor = _slopes(getattr(models, "sensor_model", None), models.sensor)
+        self._emitter = _slopes(getattr(models, "emitter_model", None), models.emitter)
         self._amps = {}
         self.turns = _turn_permutations(psi)
 
@@ -131,7 +67,7 @@ class PoseJacobian:
             models = self.models
             if model is None:   # let the ModelSet raise its own error for an unknown power
                 models.amplitude(np.ones(1), p)
-            f = slope_function(model, lambda x: models.amplitude(x, p))
+            f = _slopes(model, lambda x: models.amplitude(x, p))
             self._amps[p] = f
         return f
 

@@ -2,14 +2,19 @@
 
 Every model is a small frozen value with named parameters and a ``__call__``
 that takes numpy arrays (real or complex: branch tests use the real part and no
-``abs``, so a complex-step derivative through any model is exact). Angles in
-rad, distances in cm, intensities in ADC counts.
+``abs``, so a complex-step derivative through any model is exact), and a
+``value_and_slope(x)`` that gives f(x) and f'(x) together: in closed form for the
+published families, by a complex step through ``__call__`` for the others (and for
+any subclass that changes ``__call__`` without giving its own slope). The paper
+families' breakpoints are solved once per model, on first use. Angles in rad,
+distances in cm, intensities in ADC counts.
 """
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field, fields
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import ClassVar, NamedTuple
@@ -24,12 +29,35 @@ def _re(x):
     return np.real(x)
 
 
-def _smallest_positive_root(coeffs_high_first, what: str) -> float:
+def smallest_positive_root(coeffs_high_first) -> float | None:
+    """The smallest positive real root of a polynomial (coefficients highest power first), or
+    None when it has none."""
     roots = np.roots(np.asarray(coeffs_high_first, dtype=float))
     real = roots[(np.abs(roots.imag) < 1e-9) & (roots.real > 1e-12)].real
-    if real.size == 0:
+    return float(real.min()) if real.size else None
+
+
+def _meeting(root, what: str) -> float:
+    if root is None:
         raise InputError(f"{what}: the two branches never meet, so there is no breakpoint")
-    return float(real.min())
+    return root
+
+
+#: Complex-step size: small enough that h^2 vanishes against any value, large enough not to underflow.
+COMPLEX_STEP = 1e-20
+
+
+def complex_step(f, x):
+    """f(x) and f'(x) elementwise for a real function f of one real argument: by a complex
+    step, Im f(x + ih) / h, exact to rounding; by a central difference when f refuses complex
+    input."""
+    x = np.asarray(x)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        y = f(x + 1j * COMPLEX_STEP)
+        if np.iscomplexobj(y):
+            return np.real(y), np.imag(y) / COMPLEX_STEP
+        h = 1e-6 * np.maximum(1.0, np.abs(x))
+        return np.real(f(x)), (np.real(f(x + h)) - np.real(f(x - h))) / (2 * h)
 
 
 class Model:
@@ -38,6 +66,12 @@ class Model:
     family: ClassVar[str]
     kind: ClassVar[str]  # "angular" or "amplitude"
 
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        # a subclass that changes the function but not its slope gets the complex step
+        if "__call__" in cls.__dict__ and "value_and_slope" not in cls.__dict__:
+            cls.value_and_slope = Model.value_and_slope
+
     @property
     def params(self) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)) for f in fields(self)}
@@ -45,8 +79,9 @@ class Model:
     def to_dict(self) -> dict:
         return {"family": self.family, "params": self.params}
 
-    def with_params(self, values) -> "Model":
-        return type(self)(*[float(v) for v in values])
+    def value_and_slope(self, x):
+        """The model and its derivative at real x (arrays shaped like x): a complex step."""
+        return complex_step(self, x)
 
 
 # --- angular models: S(alpha), E(beta) -------------------------------------------------
@@ -61,11 +96,11 @@ class PaperSensor(Model):
     family: ClassVar[str] = "paper-sensor"
     kind: ClassVar[str] = "angular"
 
-    @property
+    @cached_property
     def breakpoint(self) -> float:
-        """|a| (rad) where c0 - c4 a^4 = k / a^4 (smallest positive solution)."""
+        """|a| (rad) where c0 - c4 a^4 = k / a^4 (smallest positive solution; solved once)."""
         # in u = a^4: c4 u^2 - c0 u + k = 0
-        u = _smallest_positive_root([self.c4, -self.c0, self.k], "sensor model")
+        u = _meeting(smallest_positive_root([self.c4, -self.c0, self.k]), "sensor model")
         return float(u ** 0.25)
 
     def __call__(self, a):
@@ -75,6 +110,15 @@ class PaperSensor(Model):
         with np.errstate(divide="ignore", invalid="ignore"):
             outer = self.k / np.where(inside, 1.0, a4)
         return np.where(inside, self.c0 - self.c4 * a4, outer)
+
+    def value_and_slope(self, a):
+        """S(a) and S'(a) for real a (rad): -4 c4 a^3 inside, -4 k / a^5 outside."""
+        a2 = a * a
+        inside = a2 < self.breakpoint ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / np.where(inside, 1.0, a2 * a2)
+            return (np.where(inside, self.c0 - self.c4 * a2 * a2, self.k * inv),
+                    np.where(inside, -4.0 * self.c4 * a2 * a, -4.0 * self.k * inv / a))
 
 
 @dataclass(frozen=True)
@@ -88,11 +132,12 @@ class PaperEmitter(Model):
     family: ClassVar[str] = "paper-emitter"
     kind: ClassVar[str] = "angular"
 
-    @property
+    @cached_property
     def breakpoint(self) -> float:
-        """|b| (rad) where the branches meet (smallest positive solution)."""
+        """|b| (rad) where the branches meet (smallest positive solution; solved once)."""
         # in v = b^2: -c4 v^4 + c2 v^3 + c0 v^2 - k = 0
-        v = _smallest_positive_root([-self.c4, self.c2, self.c0, 0.0, -self.k], "emitter model")
+        v = _meeting(smallest_positive_root([-self.c4, self.c2, self.c0, 0.0, -self.k]),
+                     "emitter model")
         return float(v ** 0.5)
 
     def __call__(self, b):
@@ -102,6 +147,15 @@ class PaperEmitter(Model):
         with np.errstate(divide="ignore", invalid="ignore"):
             outer = self.k / np.where(inside, 1.0, b2 * b2)
         return np.where(inside, self.c0 + self.c2 * b2 - self.c4 * b2 * b2, outer)
+
+    def value_and_slope(self, b):
+        """E(b) and E'(b) for real b (rad): (2 c2 - 4 c4 b^2) b inside, -4 k / b^5 outside."""
+        b2 = b * b
+        inside = b2 < self.breakpoint ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / np.where(inside, 1.0, b2 * b2)
+            return (np.where(inside, self.c0 + (self.c2 - self.c4 * b2) * b2, self.k * inv),
+                    np.where(inside, (2.0 * self.c2 - 4.0 * self.c4 * b2) * b, -4.0 * self.k * inv / b))
 
 
 def _cos_lobe(x):
@@ -121,6 +175,12 @@ class Cosine(Model):
 
     def __call__(self, x):
         return self.scale * _cos_lobe(x)
+
+    def value_and_slope(self, x):
+        """scale cos(x) and -scale sin(x) in front, 0 behind (real x, rad)."""
+        c = np.cos(x)
+        front = c > 0
+        return np.where(front, self.scale * c, 0.0), np.where(front, -self.scale * np.sin(x), 0.0)
 
 
 @dataclass(frozen=True)
@@ -173,6 +233,14 @@ class OffsetInverseSquare(Model):
         with np.errstate(divide="ignore", invalid="ignore"):
             value = self.a / ((np.where(outside, r, self.r0 + 1.0) - self.r0) ** 2) + self.c
         return np.where(outside, value, np.inf)
+
+    def value_and_slope(self, r):
+        """A(r) and A'(r) = -2 a / (r - r0)^3 for real r (cm); the law's expression also inside
+        r0 (finite there, where ``__call__`` says +inf), so that a step may cross the pole."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / (r - self.r0)
+            q = self.a * inv * inv
+            return q + self.c, -2.0 * q * inv
 
     def inverse(self, lam):
         """r (cm) for intensity lam; NaN where lam <= c (no distance gives it)."""

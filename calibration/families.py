@@ -12,11 +12,13 @@ Angles in rad, distances in cm, intensities in counts.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
 from analysis.models import (FAMILIES, Cosine, CosinePower, Exponential, InverseSquare, Model,
-                             OffsetInverseSquare, PaperEmitter, PaperSensor, SqrtCosine)
+                             OffsetInverseSquare, PaperEmitter, PaperSensor, SqrtCosine,
+                             smallest_positive_root)
 
 #: The paper's normalisation (eqs. 19-20): S(0) = 1 and E(0) = 0.9375; A carries the scale.
 SENSOR_AT_ZERO = 1.0
@@ -35,19 +37,16 @@ def sensor_breakpoint(c0: float, c4: float, k: float) -> float:
 
 def emitter_breakpoint(c0: float, c2: float, c4: float, k: float) -> float:
     """|b| (rad) where c0 + c2 b^2 - c4 b^4 meets k / b^4; where they never meet, closest approach."""
-    roots = np.roots([-c4, c2, c0, 0.0, -k])       # in v = b^2
-    real = roots[(np.abs(roots.imag) < 1e-9) & (roots.real > 1e-12)].real
-    if real.size:
-        return float(np.sqrt(real.min()))
-    crit = np.roots([2.0 * c4, -c2, 0.0, 0.0, -2.0 * k])   # d/dv of the gap k/v^2 - inner = 0
-    real = crit[(np.abs(crit.imag) < 1e-9) & (crit.real > 1e-12)].real
-    return float(np.sqrt(real.min())) if real.size else 1.0
+    v = smallest_positive_root([-c4, c2, c0, 0.0, -k])          # in v = b^2
+    if v is None:
+        v = smallest_positive_root([2.0 * c4, -c2, 0.0, 0.0, -2.0 * k])  # d/dv of the gap = 0
+    return float(np.sqrt(v)) if v is not None else 1.0
 
 
 class _FitSensor(PaperSensor):
     """PaperSensor whose breakpoint never raises (for use inside a fit only)."""
 
-    @property
+    @cached_property
     def breakpoint(self) -> float:
         return sensor_breakpoint(self.c0, self.c4, self.k)
 
@@ -55,7 +54,7 @@ class _FitSensor(PaperSensor):
 class _FitEmitter(PaperEmitter):
     """PaperEmitter whose breakpoint never raises (for use inside a fit only)."""
 
-    @property
+    @cached_property
     def breakpoint(self) -> float:
         return emitter_breakpoint(self.c0, self.c2, self.c4, self.k)
 
@@ -66,7 +65,8 @@ POLE_HOLD_CM = 0.05
 
 
 class _FitOffsetInverseSquare(OffsetInverseSquare):
-    """OffsetInverseSquare held constant inside r0 + POLE_HOLD_CM (for use inside a fit only)."""
+    """OffsetInverseSquare held constant inside r0 + POLE_HOLD_CM (for use inside a fit only;
+    its ``value_and_slope`` is the complex step through this ``__call__``)."""
 
     def __call__(self, r):
         gap = np.maximum(np.real(np.asarray(r)) - self.r0, POLE_HOLD_CM)

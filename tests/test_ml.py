@@ -12,10 +12,9 @@ import pytest
 from analysis.crlb import bound
 from analysis.estimators import ESTIMATORS, Flag, ml, paper
 from analysis.forward import brightness
-from analysis.jacobian import (PoseJacobian, brightness_and_jacobian, slope_function,
-                               value_and_slope)
+from analysis.jacobian import PoseJacobian, brightness_and_jacobian
 from analysis.models import (Cosine, CosinePower, Exponential, ModelSet, OffsetInverseSquare,
-                             PaperEmitter, PaperSensor, SqrtCosine)
+                             PaperEmitter, PaperSensor, SqrtCosine, complex_step)
 from analysis.platform import Platform, wrap_angle
 from analysis.table import frame_from_matrices, write_table
 from rig.cli import main
@@ -81,8 +80,8 @@ def test_jacobian_with_units_and_other_families():
                                    Cosine(0.8)])
 def test_closed_form_slopes_match_complex_step(model):
     x = np.linspace(-3.0, 3.0, 2001) if model.kind == "angular" else np.linspace(4.5, 40.0, 2001)
-    v, d = slope_function(model)(x)
-    v2, d2 = value_and_slope(model, x)
+    v, d = model.value_and_slope(x)
+    v2, d2 = complex_step(model, x)
     np.testing.assert_allclose(v, v2, rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(d, d2, rtol=1e-10, atol=1e-10)
 

@@ -142,3 +142,49 @@ def test_unreadable_model_file(tmp_path):
     p.write_text("{not json")
     with pytest.raises(InputError, match="not valid JSON"):
         ModelSet.load(p)
+
+
+def test_breakpoints_are_solved_once_per_model(monkeypatch):
+    calls = []
+    roots = np.roots
+
+    def counted(c):
+        calls.append(1)
+        return roots(c)
+
+    monkeypatch.setattr(np, "roots", counted)
+    s, e = PaperSensor(1.0, 1.2, 0.1), PaperEmitter()
+    x = np.linspace(-2, 2, 101)
+    for _ in range(5):
+        s(x), e(x), s.value_and_slope(x), e.value_and_slope(x)
+    assert len(calls) == 2
+    assert s.breakpoint == pytest.approx(((1 - np.sqrt(1 - 4 * 1.2 * 0.1)) / 2.4) ** 0.25, rel=1e-12)
+
+
+def test_a_subclass_that_changes_the_function_gets_the_complex_step_slope():
+    """value_and_slope follows __call__: a subclass with its own __call__ and no slope of its
+    own is differentiated through that __call__, never by the parent's closed form."""
+    from dataclasses import dataclass
+
+    @dataclass(frozen=True)
+    class Held(OffsetInverseSquare):
+        def __call__(self, r):
+            return self.a / np.maximum(np.real(np.asarray(r)) - self.r0, 2.0) ** 2 + self.c
+
+    m = Held(1000.0, 3.0, 0.0)
+    r = np.array([4.0, 4.5, 6.0, 10.0])
+    v, d = m.value_and_slope(r)
+    np.testing.assert_allclose(v, m(r))
+    np.testing.assert_allclose(d, [0.0, 0.0, -2000.0 / 27, -2000.0 / 343], rtol=1e-9, atol=1e-12)
+    v, d = OffsetInverseSquare(1000.0, 3.0, 0.0).value_and_slope(r)
+    np.testing.assert_allclose(d, -2000.0 / (r - 3.0) ** 3, rtol=1e-12)
+
+
+@pytest.mark.parametrize("model", [SqrtCosine(0.9), CosinePower(1.1, 2.5), InverseSquare(900.0),
+                                   Exponential(500.0, 4.0)])
+def test_stand_in_slopes_by_complex_step(model):
+    x = np.linspace(-1.2, 1.2, 9) if model.kind == "angular" else np.linspace(4.0, 30.0, 9)
+    v, d = model.value_and_slope(x)
+    h = 1e-6
+    np.testing.assert_allclose(v, model(x), rtol=1e-14)
+    np.testing.assert_allclose(d, (model(x + h) - model(x - h)) / (2 * h), rtol=1e-6, atol=1e-8)

@@ -303,13 +303,16 @@ def _check_firmware(m: FirmwareStatistic, where: str) -> None:
 
     for key in ("ceiling", "floor", "conversions", "baseline", "pre", "on", "post"):
         v = getattr(m, key)
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(v) or v != int(v):
             bad(key, f"must be an integer, got {v!r}")
+        object.__setattr__(m, key, int(v))          # 199.0 is 199
     for key in ("sigma", "ambient"):
         v = getattr(m, key)
         if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
                 or not math.isfinite(v):
             bad(key, f"must be a finite number, got {v!r}")
+        object.__setattr__(m, key, float(v))
     if not 1 <= m.ceiling <= 255:
         bad("ceiling", f"must be in 1-255, got {m.ceiling}")
     if not 0 <= m.floor < m.ceiling:

@@ -232,3 +232,12 @@ def test_ml_reaches_the_bound_on_firmware_readings_only_with_the_observation_mod
     gauss = dataclasses.replace(models, noise=Gaussian(float(models.noise_sigma(50.0))))
     bad, _ = ratios(gauss)
     assert bad[0] > 1.5, bad
+
+
+def test_integral_floats_are_integers_and_others_are_refused():
+    m = FirmwareStatistic(ceiling=199.0, floor=np.int64(0), sigma=np.float32(1.5))
+    assert m == FirmwareStatistic() and isinstance(m.ceiling, int)
+    with pytest.raises(InputError, match="observation: ceiling must be an integer"):
+        FirmwareStatistic(ceiling=198.5)
+    with pytest.raises(InputError, match="observation: sigma"):
+        FirmwareStatistic(sigma=float("nan"))

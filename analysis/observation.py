@@ -361,26 +361,41 @@ def _distribution(key, lam, chunk: int = 64):
     # where the minimum can be: the off-readings' support (the on-readings sit above it)
     mass = np.nonzero((Fa[1:] > _NEGLIGIBLE) & (Fa[:-1] < 1.0 - _NEGLIGIBLE))[0]
     lo, hi = (int(mass[0]), int(mass[-1])) if mass.size else (0, K - 1)
-    l = np.arange(lo, hi + 1)                            # index of the minimum (0 = floor)
-    d = np.arange(K)
-    u = np.minimum(l[:, None] + d[None, :], K - 1)       # (W, K): the maximum's bound
-    Wa = [Fa[u + 1] - Fa[l[:, None] + s] for s in (0, 1)]   # P(an off reading in [l+s, u])
-    Wa = [np.clip(w, 0.0, 1.0) ** n_off for w in Wa]
-    P, dP = np.empty((lam.size, K)), np.empty((lam.size, K))
+    l = np.arange(lo, hi + 1)[None, :, None]             # index of the minimum (0 = floor)
+    W = hi - lo + 1
+    # the entry lies within min(lam, ceiling - ambient) +- (W + 4): the off- and on-readings'
+    # supports are W wide
+    j = np.arange(min(K, 2 * W + 10))
+    P, dP = np.zeros((lam.size, K)), np.zeros((lam.size, K))
     for a in range(0, lam.size, chunk):
-        Fb, dFb = _reading_cdf(key, ambient + lam[a:a + chunk])     # (n, K + 1)
-        cdf = np.zeros((Fb.shape[0], K))
+        x = lam[a:a + chunk]
+        n = x.size
+        centre = np.floor(np.minimum(x, ceiling - ambient)).astype(np.intp)   # on-readings clip
+        d0 = np.clip(centre - W - 4, 0, K - j.size)                           # window start
+        d = d0[:, None] + j[None, :]                                          # (n, J)
+        u = np.minimum(l + d[:, None, :], K - 1)                              # (n, W, J)
+        rows = np.arange(n)[:, None, None]
+        Fb, dFb = _reading_cdf(key, ambient + x)                              # (n, K + 1)
+        cdf = np.zeros((n, j.size))
         dcdf = np.zeros_like(cdf)
         for s, sign in ((0, 1.0), (1, -1.0)):
-            wb = np.clip(Fb[:, u + 1] - Fb[:, l[:, None] + s], 0.0, 1.0)     # (n, W, K)
-            dwb = dFb[:, u + 1] - dFb[:, l[:, None] + s]
-            cdf += sign * np.einsum("nwk,wk->nk", wb ** n_on, Wa[s])
-            dcdf += sign * np.einsum("nwk,wk->nk", n_on * wb ** (n_on - 1) * dwb, Wa[s])
+            wa = np.clip(Fa[u + 1] - Fa[l + s], 0.0, 1.0) ** n_off            # off readings in [l+s, u]
+            wb = np.clip(Fb[rows, u + 1] - Fb[rows, l + s], 0.0, 1.0)         # on readings
+            dwb = dFb[rows, u + 1] - dFb[rows, l + s]
+            wbn = wb ** (n_on - 1)
+            cdf += sign * np.sum(wbn * wb * wa, axis=1)
+            dcdf += sign * np.sum(n_on * wbn * dwb * wa, axis=1)
         cdf = np.clip(np.maximum.accumulate(cdf, axis=-1), 0.0, 1.0)
-        cdf[:, -1] = 1.0
-        dcdf[:, -1] = 0.0
-        P[a:a + chunk] = np.diff(cdf, axis=-1, prepend=0.0)
-        dP[a:a + chunk] = np.diff(dcdf, axis=-1, prepend=0.0)
+        full = np.ones((n, K))
+        dfull = np.zeros((n, K))
+        below = np.arange(K)[None, :] < d0[:, None]
+        full[below] = 0.0
+        np.put_along_axis(full, d, cdf, axis=1)
+        np.put_along_axis(dfull, d, dcdf, axis=1)
+        full[:, -1] = 1.0
+        dfull[:, -1] = 0.0
+        P[a:a + chunk] = np.diff(full, axis=-1, prepend=0.0)
+        dP[a:a + chunk] = np.diff(dfull, axis=-1, prepend=0.0)
     return P, dP
 
 

@@ -20,7 +20,8 @@ from firmware_sim.sensing import measure_matrix
 from firmware_sim.world import load_world
 
 # (conversion sigma, ambient, ADC offset, ceiling); the floor is max(0, offset - 128)
-WORLDS = [(1.5, 20.0, 72, 199), (0.7, 9.3, 72, 199), (2.6, 41.55, 60, 187), (1.1, 15.2, 140, 240)]
+WORLDS = [(1.5, 20.0, 72, 199), (0.7, 9.3, 72, 199), (2.6, 41.55, 60, 187), (1.1, 15.2, 140, 240),
+          (2.0, 120.4, 72, 199)]
 
 
 def _samples(world, lams, draws, seed):
@@ -47,8 +48,8 @@ def test_mean_sd_and_pmf_match_the_emulated_pipeline(sigma, ambient, offset, cei
     model = _model_of(world)
     assert model.floor == max(0, offset - 128)
     top = world.adc.ceiling - ambient
-    lams = np.array([0.0, 0.4, 1.5, 37.2, top - 2.0, top + 0.6])
-    x = _samples(world, lams, 4000, seed=int(10 * sigma))          # 24,000 entries a lam
+    lams = np.array([0.0, 0.4, 1.5, 6.0, 37.2, top - 2.0, top - 0.4, top + 0.6, top + 30.0])
+    x = _samples(world, lams, 5000, seed=int(10 * sigma))          # 20,000 entries a lam
     m = model.moments(lams)
     mc_mean, mc_sd = x.mean(axis=1), x.std(axis=1)
     np.testing.assert_allclose(m.mean, mc_mean, rtol=0.02)

@@ -18,9 +18,11 @@ intensity:
 
     [Phi(z) - z phi(z) + phi(z)^2 / (1 - Phi(z))] / sd^2,   z = (c - lambda_ij) / sd
 
-  (1 / sd^2 far below the ceiling, 0 far above); the sd term is the uncensored normal's. Any unbiased estimator has cov >= F^-1; the
-bound on each standard deviation is sqrt(diag F^-1): cm for R, rad for theta and phi. A
-parameter that the intensities cannot determine (F singular along it) has an infinite bound.
+  (1 / sd^2 far below the ceiling, 0 far above); the sd term is the uncensored normal's.
+
+Any unbiased estimator has cov >= F^-1; the bound on each standard deviation is
+sqrt(diag F^-1): cm for R, rad for theta and phi. A parameter that the intensities cannot
+determine (F singular along it) has an infinite bound.
 """
 
 from __future__ import annotations

@@ -232,23 +232,24 @@ class FirmwareStatistic(ObservationModel):
 
     def moments(self, lam) -> EntryMoments:
         """mean, d mean/d lam, sd, d sd/d lam at lam (any shape): the tabulated exact values,
-        cubic Hermite between the grid's nodes (exact at them), constant beyond saturation."""
+        cubic Hermite between the grid's nodes (exact at them), constant below 0 and beyond
+        saturation; NaN where lam is NaN."""
         t = _table(self._key)
         raw = np.asarray(lam, dtype=float)
-        x = np.clip(raw, 0.0, t.top) / t.step
-        i = np.minimum(x.astype(np.intp), t.grid.size - 2)
-        u = x - i
-        u2 = u * u
-        u3 = u2 * u
-        h00, h10, h01, h11 = 2 * u3 - 3 * u2 + 1, u3 - 2 * u2 + u, 3 * u2 - 2 * u3, u3 - u2
-        d00, d10, d11 = 6 * (u2 - u), 3 * u2 - 4 * u + 1, 3 * u2 - 2 * u
-        h = t.step
-        inside = (raw > 0) & (raw < t.top)
+        x = np.clip(raw, -t.step, t.top) / t.step          # -1 .. number of intervals
+        bad = np.isnan(x)
+        if bad.any():
+            x = np.where(bad, 0.0, x)
+        k = np.floor(x)
+        u = x - k
+        row = k.astype(np.intp) + 1
         out = []
-        for y, s in ((t.mean, t.mean_slope), (t.sd, t.sd_slope)):
-            y0, y1, s0, s1 = y[i], y[i + 1], s[i], s[i + 1]
-            out.append(h00 * y0 + h * (h10 * s0 + h11 * s1) + h01 * y1)
-            out.append(np.where(inside, d00 * (y0 - y1) / h + d10 * s0 + d11 * s1, 0.0))
+        for q in (0, 1):                                   # mean, then sd
+            c0, c1, c2, c3 = (t.coef[q, j].take(row) for j in range(4))
+            out.append(((c3 * u + c2) * u + c1) * u + c0)
+            out.append((c1 + u * (2.0 * c2 + 3.0 * u * c3)) / t.step)
+        if bad.any():
+            out = tuple(np.where(bad, np.nan, o) for o in out)
         return EntryMoments(*out)
 
     def sd(self, lam) -> np.ndarray:
@@ -424,6 +425,14 @@ class _Table(NamedTuple):
     sd: np.ndarray
     sd_slope: np.ndarray
     information: np.ndarray
+    coef: np.ndarray          # (2, 4, intervals + 2): mean's and sd's cubics in u, flat at the ends
+
+
+def _hermite(y, s, h):
+    """Cubic coefficients (c0..c3 in u = (lam - node) / h) of each interval, (4, n - 1)."""
+    dy = y[1:] - y[:-1]
+    return np.stack([y[:-1], h * s[:-1], 3.0 * dy - h * (2.0 * s[:-1] + s[1:]),
+                     -2.0 * dy + h * (s[:-1] + s[1:])])
 
 
 @lru_cache(maxsize=32)
@@ -439,7 +448,11 @@ def _table(key) -> _Table:
     top = float(grid[-1])
     for arr in (mean_slope, sd_slope):
         arr[-1] = 0.0
-    return _Table(grid, step, top, mean, mean_slope, sd, sd_slope, info)
+    coef = np.zeros((2, 4, grid.size + 1))                # rows contiguous: take() per row
+    for q, (y, sl) in enumerate(((mean, mean_slope), (sd, sd_slope))):
+        coef[q, 0, 0], coef[q, 0, -1] = y[0], y[-1]      # below 0 and beyond saturation: flat
+        coef[q, :, 1:-1] = _hermite(y, sl, step)
+    return _Table(grid, step, top, mean, mean_slope, sd, sd_slope, info, coef)
 
 
 # --- the models file's "observation" table ---------------------------------------------------

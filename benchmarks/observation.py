@@ -18,7 +18,7 @@ import dataclasses
 
 import numpy as np
 
-from benchmarks.common import Results
+from benchmarks.common import Results, best_time
 
 RANGES_CM = (14.0, 17.0, 20.0, 23.0, 26.0)
 
@@ -115,11 +115,11 @@ def measure_world(world, models, *, n_poses: int, seed: int, gaussian_models=Non
         b = crlb.bound(models, R, th, ph)
         row = {"R": R0, "bound": (_rms(b.range_cm), np.rad2deg(_rms(b.bearing)),
                                   np.rad2deg(_rms(b.heading)))}
-        for name, est in (("ml", lambda: ml.estimate(L, models)), ("paper", lambda: paper.estimate(L, models)),
-                          ("ml_gauss", (lambda: ml.estimate(L, gaussian_models)) if gaussian_models else None)):
-            if est is None:
-                continue
-            e = est()
+        runs = {"ml": (ml.estimate, models), "paper": (paper.estimate, models)}
+        if gaussian_models is not None:
+            runs["ml_gauss"] = (ml.estimate, gaussian_models)
+        for name, (method, m) in runs.items():
+            e = method(L, m)
             row[name] = (_rms(e.range_cm - R), np.rad2deg(_rms(wrap_angle(e.bearing - th))),
                          np.rad2deg(_rms(wrap_angle(e.heading - ph))))
             row[name + "_failed"] = int(np.sum(~np.isfinite(e.range_cm)))
@@ -146,13 +146,56 @@ def _report(res: Results, label: str, rows, *, firmware: bool, n_poses: int) -> 
             res.add(f"{label}: ML failures at {row['R']:g} cm", failed, f"of {n_poses}")
 
 
+def observation_speed(res: Results, quick: bool = False) -> None:
+    """What the observation model costs: a table (per parameter set), moments in the ML's inner
+    loop, and ML under the firmware statistic beside ML under the Gaussian entry."""
+    import time
+
+    from analysis.estimators import ml
+    from analysis.models import FirmwareStatistic, Gaussian
+    from analysis.observation import _table
+    from firmware_sim.world import load_world
+
+    for sigma in (0.5, 1.5, 3.0):
+        fw = FirmwareStatistic(sigma=sigma)
+        _table.cache_clear()
+        t0 = time.perf_counter()
+        fw.moments(0.0)
+        res.add(f"observation: firmware-statistic table, sigma {sigma:g}", time.perf_counter() - t0, "s",
+                note=f"{_table(fw._key).grid.size} exact nodes, once per parameter set")
+    fw = FirmwareStatistic()
+    lam = np.random.default_rng(5).uniform(0.0, 200.0, (2048, 36))
+    t = best_time(lambda: fw.moments(lam), repeat=5)
+    res.add("observation: firmware-statistic moments, 2048 x 36 entries", lam.size / t / 1e6,
+            "M entries/s", note=f"{1e3 * t:.1f} ms a batch of 2048 matrices")
+    world = load_world()
+    models = world_models(world)
+    gauss = dataclasses.replace(models, noise=Gaussian(float(models.noise_sigma(50.0))))
+    rng = np.random.default_rng(6)
+    N = 1000 if quick else 5000
+    R = rng.uniform(14.0, 26.0, N)
+    th, ph = rng.uniform(-np.pi, np.pi, N), rng.uniform(-np.pi, np.pi, N)
+    L, _ = readings(world, R, th, ph, rng)
+    rates = {}
+    for label, m in (("firmware statistic", models), ("Gaussian entry", gauss)):
+        ml.estimate(L[:10], m)
+        t = best_time(lambda: ml.estimate(L, m), repeat=1 if quick else 2)
+        rates[label] = N / t
+        res.add(f"observation: ML on firmware readings, {label} models", N / t, "matrices/s",
+                note=f"{N} matrices, R 14-26 cm")
+    res.add("observation: ML rate, firmware statistic / Gaussian entry",
+            rates["firmware statistic"] / rates["Gaussian entry"], "ratio")
+
+
 def observation_targets(res: Results, quick: bool = False) -> None:
     """ML at the bound on fresh firmware readings, R 14-26 cm, several worlds (issue 15), and
-    the Gaussian worlds beside them."""
+    the Gaussian worlds beside them; then what the observation model costs."""
     from importlib import resources
 
     from analysis.models import Gaussian
     from firmware_sim.world import load_world
+
+    observation_speed(res, quick)
 
     n_poses = 100 if quick else 400
     worlds = dict(list(FIRMWARE_WORLDS.items())[:2]) if quick else FIRMWARE_WORLDS

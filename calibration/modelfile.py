@@ -48,7 +48,7 @@ def _plain(obj):
     return obj
 
 
-_CORE_KEYS = ("platform", "sensor", "emitter", "amplitude", "noise", "adc_ceiling", "units")
+_CORE_KEYS = ("platform", "sensor", "emitter", "amplitude", "noise", "observation", "adc_ceiling", "units")
 
 
 def models_dict(models) -> dict:

@@ -6,8 +6,8 @@ the solution, scaled by the residual variance: cov = (J^T J)^-1 * chi2 / dof.
 
 Two solvers, one objective. Small problems go to scipy.optimize.least_squares (trf);
 tall ones (N * P >= LEAN_ELEMENTS: the joint fit's passes over every clean entry, about
-100,000 entries by 27 parameters) to ``lean_least_squares``, a bounded Levenberg-Marquardt on
-the normal equations that holds one Jacobian: trf keeps about six N x P arrays at once (the
+100,000 entries by 27 parameters) to ``lean_least_squares``, the project's one bounded
+Levenberg-Marquardt (``analysis.lm``) run on the normal equations, holding one Jacobian: trf keeps about six N x P arrays at once (the
 first Jacobian, the current one, the augmented matrix, the SVD's copy, U and its work space),
 which made the fit the peak of ``droplet-rig reproduce``'s memory (docs/performance.md).
 AIC and BIC count the noise scale as a parameter:
@@ -21,9 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
+from analysis.lm import CONVERGED, MU0, STUCK, Linear, minimise
+
 #: Jacobians with at least this many elements go to lean_least_squares (8 MB of float64).
 LEAN_ELEMENTS = 1_000_000
 LOSSES = ("linear", "huber", "soft_l1")
+_MU_MAX = 1e16     # the lean solver's damping past which no step lowers the cost
 
 
 @dataclass
@@ -171,75 +174,83 @@ def _loss_weights(r: np.ndarray, loss: str, f_scale: float):
     return 0.5 * f_scale ** 2 * float(rho.sum()), d
 
 
+class _Tall:
+    """One tall least-squares problem as the single row of ``analysis.lm.minimise``: residuals
+    ``fun(x)`` (N,), their Jacobian ``jac(x)`` (N, P), the robust loss's weights rho'
+    (iteratively reweighted: the fixed point is the robust minimum). The row's cost is twice
+    scipy's, f_scale^2 sum rho((r / f_scale)^2)."""
+
+    def __init__(self, fun, jac, loss: str, f_scale: float):
+        self.fun, self.jac, self.loss, self.f_scale = fun, jac, loss, f_scale
+        self.x = self.r = self.J = None      # the last linearisation's point, residuals, Jacobian
+        self._trial = None
+
+    def take(self, rows):
+        return self
+
+    def _linear(self, x, r, d):
+        J = self.jac(x)
+        if self.loss == "linear":
+            A, g = J.T @ J, -(J.T @ r)          # g: minus half the gradient of the cost
+        else:
+            sd = np.sqrt(d)
+            J *= sd[:, None]                     # in place: jac may hand back one buffer each call
+            A, g = J.T @ J, -(J.T @ (sd * r))
+            J /= sd[:, None]                     # back to the residuals' own Jacobian
+        self.x, self.r, self.J = x, r, J
+        return Linear(np.array([self._cost(r)[0]]), A[None], g[None])
+
+    def _cost(self, r):
+        cost, d = _loss_weights(r, self.loss, self.f_scale)
+        return 2.0 * cost, d
+
+    def linearise(self, x):
+        r = self.fun(x[0])
+        return self._linear(x[0], r, self._cost(r)[1])
+
+    def trial(self, x):
+        r = self.fun(x[0])
+        cost, d = self._cost(r)
+        self._trial = x[0], r, d
+        return np.array([cost if np.isfinite(cost) else np.inf])
+
+    def accept(self, rows):
+        return self._linear(*self._trial)
+
+    def cost(self, x):
+        return np.array([self._cost(self.fun(x[0]))[0]])
+
+
 def lean_least_squares(fun, jac, x0, lower, upper, loss: str = "linear", f_scale: float = 1.0,
                        max_nfev: int = 200, ftol: float = 1e-10, xtol: float = 1e-10,
-                       mu0: float = 1e-3) -> LeanResult:
+                       mu0: float = MU0) -> LeanResult:
     """Minimise the robust cost of ``fun(x)`` (N residuals) for lower <= x <= upper.
 
-    Levenberg-Marquardt on the normal equations (J^T D J + mu diag) delta = -J^T D r, with D the
-    loss's weights rho' (iteratively reweighted: the fixed point is the robust minimum) and
-    Nielsen's damping update; a step is projected onto the bounds, and a parameter on a bound
-    whose gradient points out of the box is held there for the step. ``jac(x)`` may return the
-    same array each call (it is scaled in place). Stops when a step changes the cost by less
-    than ``ftol`` relative or x by less than ``xtol`` relative, or after ``max_nfev`` residual
-    evaluations."""
+    ``analysis.lm.minimise`` on one tall row: Levenberg-Marquardt on the normal equations
+    (J^T D J + mu diag) delta = -J^T D r, with D the loss's weights rho' (iteratively
+    reweighted: the fixed point is the robust minimum) and Nielsen's damping update; a step is
+    projected onto the bounds, and a parameter on a bound whose gradient points out of the box
+    is held there for the step. ``jac(x)`` may return the same array each call (it is scaled in
+    place). Stops when a step changes the cost by less than ``ftol`` relative or x by less than
+    ``xtol`` relative, or after ``max_nfev`` residual evaluations."""
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}")
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
-    x = np.clip(np.asarray(x0, float), lower, upper)
-    r = fun(x)
-    nfev = 1
-    cost, d = _loss_weights(r, loss, f_scale)
-    mu, nu = mu0, 2.0
-    message, success = f"the number of residual evaluations reached {max_nfev}", False
-    while nfev < max_nfev:
-        J = jac(x)
-        sd = np.sqrt(d)
-        J *= sd[:, None]
-        A = J.T @ J
-        g = J.T @ (sd * r)                      # the cost's gradient
-        diag = np.maximum(np.diag(A).copy(), 1e-300)
-        held = ((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))
-        free = ~held
-        if not free.any():
-            message, success = "every parameter is held on a bound", True
-            break
-        Af, gf = A[np.ix_(free, free)], g[free]
-        while nfev < max_nfev:
-            delta = np.zeros_like(x)
-            try:
-                delta[free] = np.linalg.solve(Af + mu * np.diag(diag[free]), -gf)
-            except np.linalg.LinAlgError:
-                delta[free] = np.nan
-            if not np.all(np.isfinite(delta)):   # singular: damp harder
-                mu *= nu
-                nu *= 2
-                if mu > 1e16:
-                    message, success = "the normal equations are singular", False
-                    break
-                continue
-            x_new = np.clip(x + delta, lower, upper)
-            step = x_new - x
-            r_new = fun(x_new)
-            nfev += 1
-            cost_new, d_new = _loss_weights(r_new, loss, f_scale)
-            predicted = -(step @ g) - 0.5 * step @ A @ step
-            if np.isfinite(cost_new) and cost_new < cost:
-                ratio = (cost - cost_new) / predicted if predicted > 0 else 0.0
-                mu *= max(1 / 3, 1 - (2 * ratio - 1) ** 3)
-                nu = 2.0
-                small_f = cost - cost_new <= ftol * cost
-                small_x = np.linalg.norm(step) <= xtol * (xtol + np.linalg.norm(x))
-                x, r, cost, d = x_new, r_new, cost_new, d_new
-                if small_f or small_x:
-                    message = ("the cost changed by less than ftol" if small_f else
-                               "the parameters changed by less than xtol")
-                    success = True
-                break
-            mu *= nu
-            nu *= 2
-            if not np.isfinite(mu) or mu > 1e16:
-                message, success = "no step lowers the cost: a minimum", True
-                break
-        if success or nfev >= max_nfev or message == "the normal equations are singular":
-            break
-    J = jac(x)
-    return LeanResult(x, r, J, nfev, success, message)
+    row = _Tall(fun, jac, loss, f_scale)
+    fit = minimise(row, np.asarray(x0, float)[None, :], max_iterations=max(max_nfev - 1, 0),
+                   ftol=ftol, xtol=xtol, lower=lower, upper=upper, mu0=mu0, mu_max=_MU_MAX)
+    nfev = 1 + int(fit.iterations[0])
+    status = int(fit.status[0])
+    x = fit.x[0]
+    if row.x is None or not np.array_equal(row.x, x):
+        row.r, row.J = fun(x), jac(x)
+    if status == CONVERGED:
+        message = "converged: the cost or the parameters stopped changing (ftol, xtol), or every " \
+                  "parameter is held on a bound"
+    elif status == STUCK:
+        message = "no step lowers the cost: a minimum"
+    elif nfev >= max_nfev:
+        message = f"the number of residual evaluations reached {max_nfev}"
+    else:
+        message = "the normal equations are singular"
+    return LeanResult(x, row.r, row.J, nfev, status in (CONVERGED, STUCK), message)

@@ -30,11 +30,11 @@ squares): the fixed point is the quasi-likelihood estimate whose covariance is t
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 from scipy.special import chdtri, log_ndtr
 
+from analysis import lm
 from analysis.estimators import paper
 from analysis.estimators.common import Estimate, Flag, as_matrices, finish, powers_for, screen
 from analysis.jacobian import PoseJacobian
@@ -55,14 +55,12 @@ STEPS_BEFORE_PRUNING = 2  # iterations both take before each matrix keeps its be
 FLOOR = 0.0               # counts: an entry at or below it is censored below
 CHUNK = 2048              # matrices per batch (keeps the working set in cache)
 
-CONVERGED, STUCK, PAUSED = 1, 2, 3    # row status of _minimise
+CONVERGED, STUCK, PAUSED = lm.CONVERGED, lm.STUCK, lm.PAUSED    # row status of the fits
 PAUSE_AT = 12             # iterations after which the stragglers of a batch wait for the others
 UNSTICK_STEP = 0.1         # standard deviations: the difference step across a kink
 UNSTICK_ITERATIONS = 10
 UNSTICK_GAIN = 1e-3        # stop freeing a row when its step is predicted to gain less (cost)
-_MU0 = 1e-3               # initial damping (relative to the diagonal of J^T W J)
-_MU0_FAR, _FAR = 0.1, 20  # ... and where the start's cost is above _FAR per entry
-_MU_MAX = 1e10            # damping past which no step can lower the cost: a minimum
+_MU0_FAR, _FAR = 0.1, 20  # initial damping where the start's cost is above _FAR per entry
 _LOG_2PI = np.log(2 * np.pi)
 
 
@@ -136,7 +134,7 @@ def _cost_of(e):
     return np.where(np.isfinite(c), c, np.inf)
 
 
-# --- batched Levenberg-Marquardt ---------------------------------------------------------------
+# --- the objective of a batch ----------------------------------------------------------------
 
 #: Noise-free intensities (counts) at which ``_EntryModel`` looks at the models' entry moments.
 _PROBE = np.array([0.0, 0.37, 1.0, 2.5, 10.0, 61.3, 400.0, 1e4])
@@ -219,227 +217,124 @@ class _Problem:
         return e, J, _cost_of(e)
 
 
-def _solve3(J, e, mu):
-    """The damped Gauss-Newton step (A + mu diag A) delta = g, A = J^T J, g = J^T e, batched.
+# --- the fit as rows of the batched Levenberg-Marquardt (analysis.lm) -------------------------------
 
-    Returns delta (M, 3), delta . g and delta^T A delta (the step's squared length in standard
-    deviations of the Fisher metric)."""
-    a = [[None] * 3 for _ in range(3)]
-    for i in range(3):
-        for k in range(i, 3):
-            a[i][k] = a[k][i] = np.einsum("mk,mk->m", J[i], J[k])
-    g = [np.einsum("mk,mk->m", J[i], e) for i in range(3)]
-    # scale to a unit diagonal so that the Cholesky factorisation below is well conditioned
-    s = [1.0 / np.sqrt(np.maximum(a[i][i], 1e-300)) for i in range(3)]
-    b = [[a[i][k] * s[i] * s[k] for k in range(3)] for i in range(3)]
-    g = [g[i] * s[i] for i in range(3)]
-    d = [b[i][i] * (1.0 + mu) + 1e-12 for i in range(3)]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        l00 = np.sqrt(d[0])
-        l10 = b[1][0] / l00
-        l20 = b[2][0] / l00
-        l11 = np.sqrt(d[1] - l10 * l10)
-        l21 = (b[2][1] - l20 * l10) / l11
-        l22 = np.sqrt(d[2] - l20 * l20 - l21 * l21)
-        y0 = g[0] / l00
-        y1 = (g[1] - l10 * y0) / l11
-        y2 = (g[2] - l20 * y0 - l21 * y1) / l22
-        x2 = y2 / l22
-        x1 = (y1 - l21 * x2) / l11
-        x0 = (y0 - l10 * x1 - l20 * x2) / l00
-        x = (x0, x1, x2)
-        dg = x0 * g[0] + x1 * g[1] + x2 * g[2]
-        dAd = sum(b[i][k] * x[i] * x[k] for i in range(3) for k in range(3))
-    return np.stack([x0 * s[0], x1 * s[1], x2 * s[2]], axis=-1), dg, dAd
+class _Weighted:
+    """Rows of a ``_Problem`` for ``lm.minimise``, with their weights: the entries' sd at the
+    last kept prediction (iteratively reweighted least squares: a trial is compared with the
+    weights held, and a kept one refreshes them). The Jacobian is exact (``PoseJacobian``)."""
+
+    def __init__(self, prob: _Problem, sigma=None):
+        self.prob, self.sigma = prob, sigma
+        self.varying = prob.entries.sigma0 is False     # sd per entry (else one constant sd)
+        self._trial = None
+
+    def take(self, rows):
+        sigma = self.sigma[rows] if self.varying and self.sigma is not None else self.sigma
+        return _Weighted(self.prob.take(rows), sigma)
+
+    def linearise(self, p):
+        lam, d = self.prob.predict(p)
+        self.sigma = self.prob.sigma(lam)
+        e, J, c = self.prob.weigh(lam, d, self.sigma)
+        return lm.Linear(c, *lm.normal_equations(J, e))
+
+    def trial(self, p):
+        lam, d = self.prob.predict(p)
+        e, J, c = self.prob.weigh(lam, d, self.sigma)
+        self._trial = lam, d, e, J, c
+        return c
+
+    def accept(self, rows):
+        lam, d, e, J, c = self._trial
+        if self.varying:   # refresh the weights at the new prediction
+            sub = self.prob.take(rows)
+            sa = sub.sigma(lam[rows])
+            e, J, c = sub.weigh(lam[rows], [x[rows] for x in d], sa)
+            self.sigma[rows] = sa
+        else:
+            e, J, c = e[rows], [j[rows] for j in J], c[rows]
+        return lm.Linear(c, *lm.normal_equations(J, e))
+
+    def cost(self, p):
+        return self.prob.cost_at(p)
 
 
-class _Fits(NamedTuple):
-    """Per row: pose p (M, 3), cost, status (0, CONVERGED, STUCK, PAUSED), iterations (trial
-    evaluations), and damping (M, 2): the (mu, nu) a PAUSED row resumes with."""
+class _AcrossKinks(_Weighted):
+    """Rows of a ``_Problem`` whose Jacobian is a central difference with steps ``h`` (M, 3)
+    (UNSTICK_STEP standard deviations) that straddle a kink: there the one-sided derivatives
+    give no descent direction, the differences across it do. Weights held throughout."""
 
-    p: np.ndarray
-    cost: np.ndarray
-    status: np.ndarray
-    iterations: np.ndarray
-    damping: np.ndarray
+    def __init__(self, prob: _Problem, sigma, h):
+        super().__init__(prob, sigma)
+        self.h = h
+
+    def take(self, rows):
+        sigma = self.sigma[rows] if self.varying else self.sigma
+        return _AcrossKinks(self.prob.take(rows), sigma, self.h[rows])
+
+    def _residuals(self, q):
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            lq = self.prob.fwd.evaluate(q[:, 0], q[:, 1], q[:, 2], self.prob.power, jacobian=False)
+        return self.prob.residuals(lq, self.sigma)
+
+    def _linear(self, p, e):
+        J = []
+        for k in range(3):
+            step = np.zeros_like(p)
+            step[:, k] = self.h[:, k]
+            J.append((self._residuals(p - step) - self._residuals(p + step)) / (2 * self.h[:, k:k + 1]))
+        return lm.Linear(_cost_of(e), *lm.normal_equations(J, e))
+
+    def linearise(self, p):
+        return self._linear(p, self._residuals(p))
+
+    def trial(self, p):
+        e = self._residuals(p)
+        self._trial = p, e
+        return _cost_of(e)
+
+    def accept(self, rows):
+        p, e = self._trial
+        return self.take(rows)._linear(p[rows], e[rows])
+
+    def cost(self, p):
+        return _cost_of(self._residuals(p))
+
+
+def _mu0(cost, K: int):
+    """The initial damping: far from a minimum (a cost far above its degrees of freedom) the
+    linearisation is poor, so start damped there instead of spending the first evaluations on
+    rejected steps."""
+    return np.where(cost > _FAR * K, _MU0_FAR, lm.MU0)
 
 
 def _minimise(prob: _Problem, p0, max_iterations: int, tol: float, group=None, prune_at=0,
-              pause_at=None, damping=None) -> _Fits:
-    """Levenberg-Marquardt (Nielsen's damping update) from p0 (M, 3), all rows at once.
+              pause_at=None, damping=None) -> lm.Fits:
+    """``lm.minimise`` of rows of ``prob`` from poses p0 (M, 3) with R >= r_min: converged at a
+    step shorter than ``tol`` standard deviations; STUCK on a kink; ``group``, ``prune_at``,
+    ``pause_at``, ``damping`` as there."""
+    K = prob.L.shape[1]
+    return lm.minimise(_Weighted(prob), p0, max_iterations=max_iterations, step_tol=tol,
+                       lower=(prob.r_min, -np.inf, -np.inf), mu0=lambda c: _mu0(c, K),
+                       damping=damping, pause_at=pause_at, group=group, prune_at=prune_at)
 
-    A row has converged (status CONVERGED) when its step is shorter than ``tol`` standard
-    deviations (Fisher metric); it is STUCK when no damping lowers its cost (a kink of a
-    piecewise model). ``group`` (M,) sorted: rows that are starts of the same matrix; after
-    ``prune_at`` iterations only the best row of each group goes on. Rows still iterating after
-    ``pause_at`` iterations stop as PAUSED with their damping; ``_minimise`` from their p with
-    that ``damping`` (M, 2) goes on exactly where they stopped (the stragglers of many batches
-    can so finish together, instead of each batch paying numpy's per-call cost for a few rows)."""
-    M = p0.shape[0]
-    p = p0.copy()
-    p[:, 0] = np.maximum(p[:, 0], prob.r_min)
-    cost = np.full(M, np.inf)
-    status = np.zeros(M, np.int8)
-    iters = np.zeros(M, np.int32)
-    damping_out = np.full((M, 2), np.nan)
-    if M == 0:
-        return _Fits(p, cost, status, iters, damping_out)
-    lam, d = prob.predict(p)
+
+def _step_across_kinks(prob: _Problem, p0, tol: float, iterations: int) -> lm.Fits:
+    """Rows stuck on a kink, moved off it: ``lm.minimise`` with the central-difference Jacobian
+    of ``_AcrossKinks``, stopping when a step is predicted to gain less than UNSTICK_GAIN."""
+    lam, d = prob.predict(p0)
     sigma = prob.sigma(lam)
-    e, J, c = prob.weigh(lam, d, sigma)
-    cost[:] = c
-    live = np.flatnonzero(np.isfinite(c))     # rows still iterating
-    sub = prob.take(live)
-    e, J = e[live], [j[live] for j in J]
-    varying = prob.entries.sigma0 is False     # sd per entry (else one constant sd)
-    if varying:
-        sigma = sigma[live]
-    pl, cl = p[live], c[live]
-    if damping is None:
-        # far from a minimum (a cost far above its degrees of freedom) the linearisation is
-        # poor: start damped there, instead of spending the first evaluations on rejected steps
-        mul = np.where(cl > _FAR * e.shape[1], _MU0_FAR, _MU0)
-        nul = np.full(live.size, 2.0)
-    else:
-        mul, nul = damping[live, 0].copy(), damping[live, 1].copy()
-    tol2 = tol * tol
-    last = np.full((M, 3), np.nan)
-
-    def drop(keep):
-        nonlocal live, pl, cl, mul, nul, e, sigma, J, sub
-        live, pl, cl, mul, nul, e = live[keep], pl[keep], cl[keep], mul[keep], nul[keep], e[keep]
-        if varying:
-            sigma = sigma[keep]
-        J = [j[keep] for j in J]
-        sub = sub.take(np.flatnonzero(keep))
-
-    for it in range(max_iterations + 1):
-        if live.size == 0:
-            break
-        delta, dg, dAd = _solve3(J, e, mul)
-        # a step shorter than tol standard deviations: a minimum when the damping is light (the
-        # step is close to Gauss-Newton's), a kink when only heavy damping made it short (more
-        # damping would only shorten it). Decided before the trial evaluation, which it saves.
-        small = dAd < tol2
-        converged = small & (mul < 1.0)
-        status[live[converged]] = CONVERGED
-        status[live[small & ~converged]] = STUCK
-        if converged.any():   # its last step, taken below without the Jacobian
-            last[live[converged]] = pl[converged] + delta[converged]
-        stop = small | ~np.isfinite(dAd)
-        if group is not None and it == prune_at:
-            # each matrix keeps its best start: drop every row but the group's least cost
-            order = np.lexsort((cost, group))
-            first = np.r_[True, group[order][1:] != group[order][:-1]]
-            loser = np.ones(M, bool)
-            loser[order[first]] = False
-            stop |= loser[live]
-        if it == max_iterations:
-            break
-        if it == pause_at:
-            going = live[~stop]
-            status[going] = PAUSED
-            damping_out[going, 0], damping_out[going, 1] = mul[~stop], nul[~stop]
-            break
-        if stop.any():
-            keep = ~stop
-            delta, dg, dAd = delta[keep], dg[keep], dAd[keep]
-            drop(keep)
-            if live.size == 0:
-                break
-        trial = pl + delta
-        trial[:, 0] = np.maximum(trial[:, 0], prob.r_min)
-        lt, dt = sub.predict(trial)
-        et, Jt, ct = sub.weigh(lt, dt, sigma)           # weights frozen for the comparison
-        ok = ct < cl
-        iters[live] += 1
-        if ok.any():
-            acc = np.flatnonzero(ok)
-            if varying:   # refresh the weights at the new prediction
-                sa = sub.take(acc).sigma(lt[acc])
-                ea, Ja, ca = sub.take(acc).weigh(lt[acc], [x[acc] for x in dt], sa)
-                sigma[acc] = sa
-            else:
-                ea, Ja, ca = et[acc], [j[acc] for j in Jt], ct[acc]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                rho = (cl[acc] - ct[acc]) / (2 * dg[acc] - dAd[acc])
-            mul[acc] *= np.clip(1 - (2 * rho - 1) ** 3, 1 / 3, None)
-            nul[acc] = 2.0
-            pl[acc], cl[acc], e[acc] = trial[acc], ca, ea
-            for j, ja in zip(J, Ja):
-                j[acc] = ja
-            p[live[acc]], cost[live[acc]] = pl[acc], cl[acc]
-        rej = ~ok
-        mul[rej] *= nul[rej]
-        nul[rej] *= 2.0
-        hopeless = mul > _MU_MAX     # no damping lowers the cost: a kink
-        if hopeless.any():
-            status[live[hopeless]] = STUCK
-            drop(~hopeless)
-    # the converged rows' last (Gauss-Newton, shorter than tol) step: kept where it lowers the cost
-    done = np.flatnonzero(np.isfinite(last[:, 0]))
-    if done.size:
-        q = last[done]
-        q[:, 0] = np.maximum(q[:, 0], prob.r_min)
-        cq = prob.take(done).cost_at(q)
-        better = cq <= cost[done]
-        p[done[better]], cost[done[better]] = q[better], cq[better]
-    return _Fits(p, cost, status, iters, damping_out)
-
-
-def _unstick(prob: _Problem, p0, tol: float, iterations: int):
-    """Levenberg-Marquardt with a central-difference Jacobian whose steps (UNSTICK_STEP standard
-    deviations) straddle a kink, for rows stuck on one: the one-sided derivatives there give
-    no descent direction, the differences across the kink do. Returns p, cost."""
-    M = p0.shape[0]
-    p = p0.copy()
-    lam, d = prob.predict(p)
-    sigma = prob.sigma(lam)
-    _, J, cost = prob.weigh(lam, d, sigma)
+    _, J, _ = prob.weigh(lam, d, sigma)
     h = UNSTICK_STEP / np.sqrt(np.maximum(np.stack([np.einsum("mk,mk->m", j, j) for j in J], -1),
                                           1e-300))
-    mu = np.full(M, _MU0)
-    nu = np.full(M, 2.0)
-    live = np.arange(M)               # rows still iterating; each stops on its own
-    sub, sig, hl = prob, sigma, h
-
-    def residuals(q):
-        lq = sub.fwd.evaluate(q[:, 0], q[:, 1], q[:, 2], sub.power, jacobian=False)
-        return sub.residuals(lq, sig)
-
-    e = residuals(p)
-    for _ in range(iterations):
-        pl = p[live]
-        J = []
-        for k in range(3):
-            step = np.zeros_like(pl)
-            step[:, k] = hl[:, k]
-            J.append((residuals(pl - step) - residuals(pl + step)) / (2 * hl[:, k:k + 1]))
-        delta, dg, dAd = _solve3(J, e, mu)
-        trial = pl + delta
-        trial[:, 0] = np.maximum(trial[:, 0], prob.r_min)
-        et = residuals(trial)
-        ct = _cost_of(et)
-        ok = ct < cost[live]
-        p[live[ok]], cost[live[ok]], e[ok] = trial[ok], ct[ok], et[ok]
-        mu = np.where(ok, mu / 3, mu * nu)
-        nu = np.where(ok, 2.0, nu * 2)
-        # done: a short step, no damping that helps, or too little left to gain
-        done = ~ok & (mu > _MU_MAX) | ok & (dAd < tol * tol) | (2 * dg - dAd < UNSTICK_GAIN)
-        if done.all():
-            break
-        if done.any():
-            keep = np.flatnonzero(~done)
-            live, mu, nu, e, hl = live[keep], mu[keep], nu[keep], e[keep], hl[keep]
-            sub = sub.take(keep)
-            if prob.entries.sigma0 is False:
-                sig = sig[keep]
-    return p, cost
+    return lm.minimise(_AcrossKinks(prob, sigma, h), p0, max_iterations=iterations, step_tol=tol,
+                       gain_tol=UNSTICK_GAIN, lower=(prob.r_min, -np.inf, -np.inf))
 
 
-# --- the estimator -----------------------------------------------------------------------------
+# --- the estimator's strategy: starts, stragglers, retry, kinks ----------------------------------
 
-def _starts(models, L, power):
+def _paper_start(models, L, power):
     """The paper's estimate on L and a finite range to start from."""
     est = paper.estimate(L, models, power)
     R0 = est.range_cm
@@ -455,6 +350,173 @@ def _starts(models, L, power):
         R0 = np.where(bad, np.where(np.isfinite(guess), guess, 3 * models.platform.body_diameter_cm), R0)
     return R0, est
 
+
+def _rotation_scores(prob: _Problem, p0):
+    """The objective at the n rotations phi0 + 2 pi k / n of each start p0 (m, 3): (m, n), from
+    one evaluation of the forward model (``PoseJacobian.evaluate_turns``), or None when the
+    platform's channels are not evenly spaced."""
+    R = np.maximum(p0[:, 0], prob.r_min)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        lam = prob.fwd.evaluate_turns(R, p0[:, 1], p0[:, 2], prob.power)
+    if lam is None:
+        return None
+    m, n, K = lam.shape
+    lam = lam.reshape(m * n, K)
+    return prob.take(np.repeat(np.arange(m), n)).cost_of_prediction(lam).reshape(m, n)
+
+
+def _multistart(prob: _Problem, starts, keep: int, close: float, max_iterations: int, tol: float,
+                scores=None, free: bool = True, pause_at=None) -> lm.Fits:
+    """Starts (m, S, 3) per matrix of ``prob``: all are scored (or ``scores`` (m, S) are their
+    costs), the ``keep`` best (those within ``close`` times the best cost) take
+    STEPS_BEFORE_PRUNING steps, the best of them goes on to convergence (or to ``pause_at``,
+    see ``lm.minimise``); with ``free``, rows that end on a kink are moved off it
+    (``_move_off_kinks``)."""
+    m, S = starts.shape[:2]
+    starts = starts.reshape(m * S, 3).copy()
+    starts[:, 0] = np.maximum(starts[:, 0], prob.r_min)
+    rep = np.repeat(np.arange(m), S)
+    if S > 1:
+        c0 = prob.take(rep).cost_at(starts).reshape(m, S) if scores is None else scores
+        order = np.argsort(c0, axis=-1, kind="stable")[:, :keep]
+        c_kept = np.take_along_axis(c0, order, -1)
+        take = c_kept <= close * c_kept[:, :1]
+        take[:, 0] = True
+        rows = (order + S * np.arange(m)[:, None])[take]        # sorted by matrix
+    else:
+        rows = np.arange(m)
+    group = rep[rows]
+    fits = _minimise(prob.take(group), starts[rows], max_iterations, tol, group,
+                     STEPS_BEFORE_PRUNING, pause_at)
+    best = np.lexsort((fits.cost, group))
+    best = best[np.r_[True, group[best][1:] != group[best][:-1]]]
+    fits = lm.Fits(*(x[best] for x in fits))
+    if free:
+        _move_off_kinks(prob, fits, max_iterations, tol)
+    return fits
+
+
+def _finish_stragglers(prob: _Problem, fits: lm.Fits, max_iterations: int, tol: float,
+                       chunk: int) -> None:
+    """Rows of ``fits`` PAUSED at PAUSE_AT iterations (the stragglers of every batch) go on,
+    together, in batches of ``chunk``, to ``max_iterations`` in all, exactly where they
+    stopped; ``fits`` is updated in place."""
+    rows = np.flatnonzero(fits.status == lm.PAUSED)
+    for lo in range(0, rows.size, chunk):
+        r = rows[lo:lo + chunk]
+        done = fits.iterations[r]
+        left = max_iterations - int(done.max())
+        more = _minimise(prob.take(r), fits.x[r], left, tol, damping=fits.damping[r])
+        fits.x[r], fits.cost[r], fits.status[r] = more.x, more.cost, more.status
+        fits.iterations[r] = done + more.iterations
+
+
+def _retry_improbable(prob: _Problem, fits: lm.Fits, p0, max_iterations: int, tol: float,
+                      pause_at, chunk: int) -> None:
+    """Fits the noise cannot explain (``_retry_candidates``) may sit in a wrong basin: refit them
+    from RETRY_GRID about the paper's estimate p0 (m, 3), keeping a refit where it lowers the
+    cost; ``fits`` is updated in place."""
+    bad = _retry_candidates(fits.cost, prob.L.shape[1])
+    if bad.size == 0:
+        return
+    again = _empty_fits(bad.size)
+    sub = prob.take(bad)
+    for lo in range(0, bad.size, RETRY_BLOCK):
+        idx = np.arange(lo, min(lo + RETRY_BLOCK, bad.size))
+        grid = np.repeat(p0[bad[idx], None, :], RETRY_GRID.shape[0], axis=1)
+        grid[:, :, 0] *= RETRY_GRID[:, 0]
+        grid[:, :, 1:] += RETRY_GRID[:, 1:]
+        _put(again, idx, _multistart(sub.take(idx), grid, RETRY_KEPT, np.inf, max_iterations, tol,
+                                     free=False, pause_at=pause_at))
+    _finish_stragglers(sub, again, max_iterations, tol, chunk)
+    better = (again.cost < fits.cost[bad]) & (again.status != 0)
+    sel = bad[better]
+    fits.x[sel], fits.cost[sel], fits.status[sel] = (again.x[better], again.cost[better],
+                                                     again.status[better])
+    fits.iterations[bad] += again.iterations
+
+
+def _move_off_kinks(prob: _Problem, fits: lm.Fits, max_iterations: int, tol: float,
+                    chunk: int = CHUNK) -> None:
+    """Rows stuck on a kink (not CONVERGED, finite cost): off it by differences that straddle it
+    (``_step_across_kinks``), then converged again with the exact Jacobian; ``fits`` is updated
+    in place (a row that ends on the kink again is taken as converged: that kink is the
+    minimum)."""
+    stuck = np.flatnonzero((fits.status != lm.CONVERGED) & np.isfinite(fits.cost))
+    for lo in range(0, stuck.size, chunk):
+        r = stuck[lo:lo + chunk]
+        sub = prob.take(r)
+        off = _step_across_kinks(sub, fits.x[r], tol, UNSTICK_ITERATIONS)
+        more = _minimise(sub, off.x, max_iterations, tol)
+        fits.x[r], fits.cost[r] = more.x, more.cost
+        fits.iterations[r] += more.iterations + off.iterations
+        fits.status[r] = np.where(more.status == 0, 0, lm.CONVERGED)
+
+
+def _empty_fits(m: int) -> lm.Fits:
+    return lm.Fits(np.full((m, 3), np.nan), np.full(m, np.inf), np.zeros(m, np.int8),
+                   np.zeros(m, np.int32), np.full((m, 2), np.nan))
+
+
+def _put(fits: lm.Fits, rows, part: lm.Fits) -> None:
+    for whole, x in zip(fits, part):
+        whole[rows] = x
+
+
+def _estimate_usable(fwd, models, L, power, ceiling, floor, max_iterations, tol, rotations,
+                     retry, chunk):
+    """ML for usable matrices L (m, K), in stages over the whole batch (each in batches of
+    ``chunk``): the n rotation starts, the stragglers together, the chi-square retry, the rows
+    stuck on a kink. Returns (R, theta, phi, cost, iterations, failed)."""
+    m, K = L.shape
+    n = models.platform.n
+    pw = power if np.unique(power).size > 1 else int(power[0])
+    prob = _Problem(fwd, models, L, _censoring(L, ceiling, floor), pw,
+                    float(models.platform.body_diameter_cm))
+    R0, est0 = _paper_start(models, L.reshape(m, n, n), power)
+    th0 = np.where(np.isfinite(est0.bearing), est0.bearing, 0.0)
+    ph0 = np.where(np.isfinite(est0.heading), est0.heading, 0.0)
+    p0 = np.stack([R0, th0, ph0], axis=-1)
+    pause = PAUSE_AT if PAUSE_AT < max_iterations else None
+    # the paper's estimate and the n - 1 other rotations of its heading; a runner-up within
+    # STARTS_CLOSE of the best start's cost gets a head start too
+    turns = 2 * np.pi * np.arange(n if rotations else 1) / n
+    fits = _empty_fits(m)
+    for lo in range(0, m, chunk):
+        idx = np.arange(lo, min(lo + chunk, m))
+        sub = prob.take(idx)
+        starts = np.repeat(p0[idx, None, :], turns.size, axis=1)
+        starts[:, :, 2] += turns
+        scores = _rotation_scores(sub, p0[idx]) if rotations else None
+        _put(fits, idx, _multistart(sub, starts, 2, STARTS_CLOSE, max_iterations, tol, scores,
+                                    free=False, pause_at=pause))
+    _finish_stragglers(prob, fits, max_iterations, tol, chunk)
+    if retry:
+        # rows stuck on a kink are moved off it after the retry, so that a wrong basin is not
+        # freed first and then left
+        _retry_improbable(prob, fits, p0, max_iterations, tol, pause, chunk)
+    _move_off_kinks(prob, fits, max_iterations, tol, chunk)
+    p, c = fits.x, fits.cost
+    failed = (fits.status != lm.CONVERGED) | ~np.isfinite(c)
+    return p[:, 0], p[:, 1], p[:, 2], c, fits.iterations, failed
+
+
+def _retry_candidates(c: np.ndarray, K: int) -> np.ndarray:
+    """Indices of fits whose cost the noise model cannot explain: above the chi-square
+    (K - 3 dof) quantile 1 - RETRY_P, and, when the batch is large enough to tell, above that
+    quantile's multiple of the batch's median cost. On data whose noise the model understates
+    (every cost inflated alike), the second test keeps the retry for the outliers, the wrong
+    basins, instead of refitting every matrix."""
+    dof = K - 3
+    threshold = chdtri(dof, RETRY_P)
+    finite = np.isfinite(c)
+    if finite.sum() >= RETRY_MIN_BATCH:
+        inflation = np.median(c[finite]) / chdtri(dof, 0.5)
+        threshold *= max(1.0, float(inflation))
+    return np.flatnonzero(finite & (c > threshold))
+
+
+# --- the estimator -----------------------------------------------------------------------------
 
 def estimate(L, models, power=255, *, max_iterations: int = MAX_ITERATIONS,
              tolerance: float = TOLERANCE, rotations: bool = True, retry: bool = True,
@@ -503,158 +565,6 @@ def estimate(L, models, power=255, *, max_iterations: int = MAX_ITERATIONS,
     return MLEstimate(est.range_cm, est.bearing, est.heading, est.pair_sensor, est.pair_emitter,
                       est.flag, np.where(est.flag == Flag.OK, cost.reshape(batch), np.nan),
                       iters.reshape(batch))
-
-
-def _multistart(prob: _Problem, starts, keep: int, close: float, max_iterations: int, tol: float,
-                scores=None, free: bool = True, pause_at=None) -> _Fits:
-    """Starts (m, S, 3) per matrix of ``prob``: all are scored (or ``scores`` (m, S) are their
-    costs), the ``keep`` best (those within ``close`` times the best cost) take
-    STEPS_BEFORE_PRUNING steps, the best of them goes on to convergence (or to ``pause_at``,
-    see ``_minimise``); with ``free``, rows that end on a kink are freed (``_free``)."""
-    m, S = starts.shape[:2]
-    starts = starts.reshape(m * S, 3).copy()
-    starts[:, 0] = np.maximum(starts[:, 0], prob.r_min)
-    rep = np.repeat(np.arange(m), S)
-    if S > 1:
-        c0 = prob.take(rep).cost_at(starts).reshape(m, S) if scores is None else scores
-        order = np.argsort(c0, axis=-1, kind="stable")[:, :keep]
-        c_kept = np.take_along_axis(c0, order, -1)
-        take = c_kept <= close * c_kept[:, :1]
-        take[:, 0] = True
-        rows = (order + S * np.arange(m)[:, None])[take]        # sorted by matrix
-    else:
-        rows = np.arange(m)
-    group = rep[rows]
-    fits = _minimise(prob.take(group), starts[rows], max_iterations, tol, group,
-                     STEPS_BEFORE_PRUNING, pause_at)
-    best = np.lexsort((fits.cost, group))
-    best = best[np.r_[True, group[best][1:] != group[best][:-1]]]
-    fits = _Fits(*(x[best] for x in fits))
-    if free:
-        _free(prob, fits, max_iterations, tol)
-    return fits
-
-
-def _resume(prob: _Problem, fits: _Fits, max_iterations: int, tol: float, chunk: int) -> None:
-    """Rows of ``fits`` PAUSED after ``pause`` iterations go on, together, in batches of
-    ``chunk``, to ``max_iterations`` in all; ``fits`` is updated in place."""
-    rows = np.flatnonzero(fits.status == PAUSED)
-    for lo in range(0, rows.size, chunk):
-        r = rows[lo:lo + chunk]
-        done = fits.iterations[r]
-        left = max_iterations - int(done.max())
-        more = _minimise(prob.take(r), fits.p[r], left, tol, damping=fits.damping[r])
-        fits.p[r], fits.cost[r], fits.status[r] = more.p, more.cost, more.status
-        fits.iterations[r] = done + more.iterations
-
-
-def _free(prob: _Problem, fits: _Fits, max_iterations: int, tol: float, chunk: int = CHUNK) -> None:
-    """Rows stuck on a kink (status STUCK, finite cost): off it by differences (``_unstick``),
-    then converged again with the exact Jacobian; ``fits`` is updated in place (a row that ends
-    on the kink again is taken as converged: that kink is the minimum)."""
-    stuck = np.flatnonzero((fits.status != CONVERGED) & np.isfinite(fits.cost))
-    for lo in range(0, stuck.size, chunk):
-        r = stuck[lo:lo + chunk]
-        sub = prob.take(r)
-        q, _ = _unstick(sub, fits.p[r], tol, UNSTICK_ITERATIONS)
-        more = _minimise(sub, q, max_iterations, tol)
-        fits.p[r], fits.cost[r] = more.p, more.cost
-        fits.iterations[r] += more.iterations + UNSTICK_ITERATIONS
-        fits.status[r] = np.where(more.status == 0, 0, CONVERGED)
-
-
-def _turn_scores(prob: _Problem, p0):
-    """The objective at the n rotations phi0 + 2 pi k / n of each start p0 (m, 3): (m, n), from
-    one evaluation of the forward model (``PoseJacobian.evaluate_turns``), or None when the
-    platform's channels are not evenly spaced."""
-    R = np.maximum(p0[:, 0], prob.r_min)
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        lam = prob.fwd.evaluate_turns(R, p0[:, 1], p0[:, 2], prob.power)
-    if lam is None:
-        return None
-    m, n, K = lam.shape
-    lam = lam.reshape(m * n, K)
-    return prob.take(np.repeat(np.arange(m), n)).cost_of_prediction(lam).reshape(m, n)
-
-
-def _empty_fits(m: int) -> _Fits:
-    return _Fits(np.full((m, 3), np.nan), np.full(m, np.inf), np.zeros(m, np.int8),
-                 np.zeros(m, np.int32), np.full((m, 2), np.nan))
-
-
-def _put(fits: _Fits, rows, part: _Fits) -> None:
-    for whole, x in zip(fits, part):
-        whole[rows] = x
-
-
-def _estimate_usable(fwd, models, L, power, ceiling, floor, max_iterations, tol, rotations,
-                     retry, chunk):
-    """ML for usable matrices L (m, K), in stages over the whole batch (each in batches of
-    ``chunk``): the n rotation starts, the stragglers together, the chi-square retry, the rows
-    stuck on a kink. Returns (R, theta, phi, cost, iterations, failed)."""
-    m, K = L.shape
-    n = models.platform.n
-    pw = power if np.unique(power).size > 1 else int(power[0])
-    prob = _Problem(fwd, models, L, _censoring(L, ceiling, floor), pw,
-                    float(models.platform.body_diameter_cm))
-    R0, est0 = _starts(models, L.reshape(m, n, n), power)
-    th0 = np.where(np.isfinite(est0.bearing), est0.bearing, 0.0)
-    ph0 = np.where(np.isfinite(est0.heading), est0.heading, 0.0)
-    p0 = np.stack([R0, th0, ph0], axis=-1)
-    pause = PAUSE_AT if PAUSE_AT < max_iterations else None
-    # the paper's estimate and the n - 1 other rotations of its heading; a runner-up within
-    # STARTS_CLOSE of the best start's cost gets a head start too
-    turns = 2 * np.pi * np.arange(n if rotations else 1) / n
-    fits = _empty_fits(m)
-    for lo in range(0, m, chunk):
-        idx = np.arange(lo, min(lo + chunk, m))
-        sub = prob.take(idx)
-        starts = np.repeat(p0[idx, None, :], turns.size, axis=1)
-        starts[:, :, 2] += turns
-        scores = _turn_scores(sub, p0[idx]) if rotations else None
-        _put(fits, idx, _multistart(sub, starts, 2, STARTS_CLOSE, max_iterations, tol, scores,
-                                    free=False, pause_at=pause))
-    _resume(prob, fits, max_iterations, tol, chunk)
-    if retry:
-        # a fit the noise cannot explain (chi-square tail below RETRY_P) may be a wrong basin:
-        # try a grid of bearings and headings around the paper's estimate. Rows stuck on a kink
-        # are freed after the retry, so that a wrong basin is not freed first and then left.
-        bad = _retry_candidates(fits.cost, K)
-        again = _empty_fits(bad.size)
-        sub = prob.take(bad) if bad.size else None
-        for lo in range(0, bad.size, RETRY_BLOCK):
-            idx = np.arange(lo, min(lo + RETRY_BLOCK, bad.size))
-            grid = np.repeat(p0[bad[idx], None, :], RETRY_GRID.shape[0], axis=1)
-            grid[:, :, 0] *= RETRY_GRID[:, 0]
-            grid[:, :, 1:] += RETRY_GRID[:, 1:]
-            _put(again, idx, _multistart(sub.take(idx), grid, RETRY_KEPT, np.inf,
-                                         max_iterations, tol, free=False, pause_at=pause))
-        if bad.size:
-            _resume(sub, again, max_iterations, tol, chunk)
-            better = (again.cost < fits.cost[bad]) & (again.status != 0)
-            sel = bad[better]
-            fits.p[sel], fits.cost[sel], fits.status[sel] = (again.p[better], again.cost[better],
-                                                             again.status[better])
-            fits.iterations[bad] += again.iterations
-    _free(prob, fits, max_iterations, tol, chunk)
-    p, c = fits.p, fits.cost
-    failed = (fits.status != CONVERGED) | ~np.isfinite(c)
-    return p[:, 0], p[:, 1], p[:, 2], c, fits.iterations, failed
-
-
-def _retry_candidates(c: np.ndarray, K: int) -> np.ndarray:
-    """Indices of fits whose cost the noise model cannot explain: above the chi-square
-    (K - 3 dof) quantile 1 - RETRY_P, and, when the batch is large enough to tell, above that
-    quantile's multiple of the batch's median cost. On data whose noise the model understates
-    (every cost inflated alike), the second test keeps the retry for the outliers, the wrong
-    basins, instead of refitting every matrix."""
-    dof = K - 3
-    threshold = chdtri(dof, RETRY_P)
-    finite = np.isfinite(c)
-    if finite.sum() >= RETRY_MIN_BATCH:
-        inflation = np.median(c[finite]) / chdtri(dof, 0.5)
-        threshold *= max(1.0, float(inflation))
-    return np.flatnonzero(finite & (c > threshold))
 
 
 def cost(L, models, R, theta, phi, power=255, floor: float | None = FLOOR) -> np.ndarray:

@@ -13,15 +13,17 @@ the entry is >= c, e_ij^2 = -2 log Phi((m_ij - c) / sigma_ij); one at or below t
 floor f (0 counts: readings cannot go negative) says it is <= f,
 e_ij^2 = -2 log Phi((f - m_ij) / sigma_ij).
 
-The minimiser is a batched Levenberg-Marquardt in numpy: every matrix iterates at once with its
-own damping, and converged ones drop out. It starts from the paper's estimate and from the
-n - 1 other rotations phi0 + 2 pi k / n of its heading (the matrix is nearly n-fold symmetric):
-all n are scored from one forward evaluation (a rotation permutes the emitter columns), the best
-(and a close runner-up) take a few steps, then each matrix keeps its best and runs to
-convergence; rows still iterating after PAUSE_AT steps finish together with those of the other
-batches. R is kept >= the body diameter. A matrix stuck on a crease of a piecewise model
-(one-sided slopes give no descent) is moved off it with central differences; a fit whose
-chi-square is improbable is refitted from a grid of starts (docs/estimators.md). With a
+The minimiser is ``analysis.lm.minimise`` (batched Levenberg-Marquardt: every matrix iterates
+at once with its own damping, and finished ones drop out); this module is the strategy around
+it. ML starts from the paper's estimate and from the n - 1 other rotations phi0 + 2 pi k / n of
+its heading (the matrix is nearly n-fold symmetric): all n are scored from one forward
+evaluation (a rotation permutes the emitter columns), the best (and a close runner-up) take a
+few steps, then each matrix keeps its best and runs to convergence; rows still iterating after
+PAUSE_AT steps finish together with those of the other batches (``_finish_stragglers``). R is
+kept >= the body diameter. A fit whose chi-square is improbable is refitted from a grid of
+starts (``_retry_improbable``); a matrix stuck on a crease of a piecewise model (one-sided
+slopes give no descent) is moved off it with central differences (``_move_off_kinks``;
+docs/estimators.md). With a
 signal-dependent sigma the weights are refreshed every step (iteratively reweighted least
 squares): the fixed point is the quasi-likelihood estimate whose covariance is the inverse of
 ``analysis.crlb.fisher_information``.

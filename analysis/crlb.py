@@ -12,11 +12,12 @@ intensity:
   distribution, w = sum_d (dP_d / d lambda)^2 / P_d. It holds everything the entry's mean slope,
   its sd and the sd's slope carry, and the clipping at the ADC's ceiling and floor, which is part
   of that distribution (so ``models.adc_ceiling`` is not applied again);
-- the Gaussian entry (sd = noise_sigma(lambda)): 1 / sd^2 + 2 (d sd / d lambda)^2 / sd^2
-  (the second term is zero for constant noise). With an ADC ceiling c in the models (and
-  ``censored=True``) the entry is a normal censored at c, and its first term becomes
+- a normal entry (the Gaussian member; ``models.entry_moments``: mean m(lambda), sd):
+  m'^2 / sd^2 + 2 (d sd / d lambda)^2 / sd^2 (m = lambda and the second term zero for the
+  paper's constant noise). With an ADC ceiling c in the models (and ``censored=True``) the
+  entry is a normal censored at c, and its first term becomes
 
-    [Phi(z) - z phi(z) + phi(z)^2 / (1 - Phi(z))] / sd^2,   z = (c - lambda_ij) / sd
+    m'^2 [Phi(z) - z phi(z) + phi(z)^2 / (1 - Phi(z))] / sd^2,   z = (c - m_ij) / sd
 
   (1 / sd^2 far below the ceiling, 0 far above); the sd term is the uncensored normal's.
 
@@ -74,12 +75,13 @@ def observation_information(models, lam, censored: bool = True) -> np.ndarray:
     if obs is not None and getattr(obs, "censors_itself", False):
         return np.asarray(obs.information(lam), dtype=float)
     ceiling = getattr(models, "adc_ceiling", None) if censored else None
-    if obs is None:                     # a duck-typed model set with noise_sigma only
+    if not hasattr(models, "entry_moments"):    # a duck-typed model set with noise_sigma only
         sigma = np.asarray(models.noise_sigma(lam), dtype=float)
         return entry_information(lam, sigma, ceiling)
-    m = obs.moments(lam)
-    w = entry_information(lam, m.sd, ceiling) * m.mean_slope ** 2
-    return w + 2.0 * (m.sd_slope / m.sd) ** 2
+    m = models.entry_moments(lam)               # a normal entry about its mean m(lam)
+    sd = np.asarray(m.sd, dtype=float)
+    w = entry_information(m.mean, sd, ceiling) * np.asarray(m.mean_slope, dtype=float) ** 2
+    return w + 2.0 * (np.asarray(m.sd_slope, dtype=float) / sd) ** 2
 
 
 def fisher_information(models, R, theta, phi, power=255, censored: bool = True) -> np.ndarray:

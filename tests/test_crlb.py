@@ -164,3 +164,21 @@ def test_firmware_statistic_information_is_the_exact_pmf_information(published):
     # the saturated entries carry (almost) nothing, unlike an uncensored normal of the same sd
     sd_only = dataclasses.replace(published, noise=NoiseModel(float(fw.sd(60.0))), adc_ceiling=None)
     assert bound(models, *pose).range_cm > 1.2 * bound(sd_only, *pose).range_cm
+
+
+class _DoubledEntries(ModelSet):
+    """An entry whose mean grows twice as fast as lambda (same sd): four times the information."""
+
+    def entry_moments(self, lam):
+        lam = np.asarray(lam, dtype=float)
+        sd = np.full_like(lam, 2.0)
+        return ModelSet.EntryMoments(2 * lam, np.full_like(lam, 2.0), sd, np.zeros_like(lam))
+
+
+def test_the_bound_asks_the_models_for_the_entry_moments(published):
+    doubled = _DoubledEntries(**{f.name: getattr(published, f.name)
+                                 for f in dataclasses.fields(published)})
+    pose = (15.0, 0.3, -2.0)
+    np.testing.assert_allclose(fisher_information(doubled, *pose), 4 * fisher_information(published, *pose),
+                               rtol=1e-12)
+    np.testing.assert_allclose(bound(doubled, *pose).range_cm, 0.5 * bound(published, *pose).range_cm)

@@ -234,26 +234,13 @@ class FirmwareStatistic(ObservationModel):
         """mean, d mean/d lam, sd, d sd/d lam at lam (any shape): the tabulated exact values,
         cubic Hermite between the grid's nodes (exact at them), constant below 0 and beyond
         saturation; NaN where lam is NaN."""
-        t = _table(self._key)
-        raw = np.asarray(lam, dtype=float)
-        x = np.clip(raw, -t.step, t.top) / t.step          # -1 .. number of intervals
-        bad = np.isnan(x)
-        if bad.any():
-            x = np.where(bad, 0.0, x)
-        k = np.floor(x)
-        u = x - k
-        row = k.astype(np.intp) + 1
-        out = []
-        for q in (0, 1):                                   # mean, then sd
-            c0, c1, c2, c3 = (t.coef[q, j].take(row) for j in range(4))
-            out.append(((c3 * u + c2) * u + c1) * u + c0)
-            out.append((c1 + u * (2.0 * c2 + 3.0 * u * c3)) / t.step)
-        if bad.any():
-            out = tuple(np.where(bad, np.nan, o) for o in out)
-        return EntryMoments(*out)
+        return EntryMoments(*_interpolate(_table(self._key), lam, (0, 1), slopes=True))
+
+    def mean(self, lam) -> np.ndarray:
+        return _interpolate(_table(self._key), lam, (0,), slopes=False)[0]
 
     def sd(self, lam) -> np.ndarray:
-        return self.moments(lam).sd
+        return _interpolate(_table(self._key), lam, (1,), slopes=False)[0]
 
     def information(self, lam) -> np.ndarray:
         """Fisher information of one entry about lam, sum_d (dP_d/d lam)^2 / P_d (1/counts^2):
@@ -433,6 +420,28 @@ def _hermite(y, s, h):
     dy = y[1:] - y[:-1]
     return np.stack([y[:-1], h * s[:-1], 3.0 * dy - h * (2.0 * s[:-1] + s[1:]),
                      -2.0 * dy + h * (s[:-1] + s[1:])])
+
+
+def _interpolate(t: _Table, lam, quantities, *, slopes: bool) -> list:
+    """The tabulated cubics at lam: per quantity (0 mean, 1 sd) its value and, with ``slopes``,
+    its d/d lam; flat below 0 and beyond the table; NaN where lam is NaN."""
+    raw = np.asarray(lam, dtype=float)
+    x = np.clip(raw, -t.step, t.top) / t.step          # -1 .. number of intervals
+    bad = np.isnan(x)
+    if bad.any():
+        x = np.where(bad, 0.0, x)
+    k = np.floor(x)
+    u = x - k
+    row = k.astype(np.intp) + 1
+    out = []
+    for q in quantities:
+        c0, c1, c2, c3 = (t.coef[q, j].take(row) for j in range(4))
+        out.append(((c3 * u + c2) * u + c1) * u + c0)
+        if slopes:
+            out.append((c1 + u * (2.0 * c2 + 3.0 * u * c3)) / t.step)
+    if bad.any():
+        out = [np.where(bad, np.nan, o) for o in out]
+    return out
 
 
 @lru_cache(maxsize=32)

@@ -104,6 +104,8 @@ def test_slopes_are_the_derivatives(model):
     lo, hi, mid = model.moments(lam - h), model.moments(lam + h), model.moments(lam)
     np.testing.assert_allclose(mid.mean_slope, (hi.mean - lo.mean) / (2 * h), atol=1e-5)
     np.testing.assert_allclose(mid.sd_slope, (hi.sd - lo.sd) / (2 * h), atol=1e-5)
+    np.testing.assert_array_equal(model.mean(lam), mid.mean)       # the one-quantity paths
+    np.testing.assert_array_equal(model.sd(lam), mid.sd)
     if isinstance(model, FirmwareStatistic):       # the exact pmf's slope, too
         p_lo, p_hi = model.pmf(lam[:20] - h), model.pmf(lam[:20] + h)
         np.testing.assert_allclose(model.pmf_slope(lam[:20]), (p_hi - p_lo) / (2 * h), atol=1e-6)

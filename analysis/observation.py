@@ -271,7 +271,10 @@ class FirmwareStatistic(ObservationModel):
             pre=p.integer("pre", dflt.pre, lo=0, hi=64),
             on=p.integer("on", dflt.on, lo=1, hi=64),
             post=p.integer("post", dflt.post, lo=0, hi=64))
-        return cls(**values)
+        try:
+            return cls(**values)
+        except InputError as exc:              # the checks across keys, named from ``where``
+            raise InputError(where + str(exc)[len("observation"):]) from None
 
     @property
     def _key(self) -> tuple:

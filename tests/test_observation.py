@@ -194,10 +194,12 @@ def test_models_file_round_trip_and_old_files(tmp_path):
     gd = json.loads(g.read_text())
     assert gd["observation"] == {"model": "gaussian", "sigma": 2.0, "shot": 0.0}
     assert gd["noise"] == {"model": "constant", "sigma": 2.0, "shot": 0.0}
-    bad = dict(d, observation={"model": "firmware-statistic", "sigma": 0})
-    (tmp_path / "bad.json").write_text(json.dumps(bad))
-    with pytest.raises(InputError, match="observation: sigma"):
-        load_models(tmp_path / "bad.json")
+    for obs, key in (({"model": "firmware-statistic", "sigma": 0}, "sigma"),
+                     ({"model": "firmware-statistic", "conversions": 2}, "conversions"),
+                     ({"model": "firmware-statistic", "baseline": 0, "pre": 0, "post": 0}, "baseline")):
+        (tmp_path / "bad.json").write_text(json.dumps(dict(d, observation=obs)))
+        with pytest.raises(InputError, match=f"^models file bad.json: observation: {key}"):
+            load_models(tmp_path / "bad.json")
 
 
 def test_ml_reaches_the_bound_on_firmware_readings_only_with_the_observation_model():

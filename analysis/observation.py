@@ -162,8 +162,9 @@ class FirmwareStatistic(ObservationModel):
 
     sigma: conversion noise sd (counts); ambient: the background level (counts, before
     rounding); ceiling, floor: the highest and lowest reading (counts, integers; 127 + the
-    differential offset and max(0, offset - 128) on the Droplet). A truncating rather than
-    rounding ADC is the same model with ambient lowered by 1/2.
+    differential offset and max(0, offset - 128) on the Droplet); rounding: "nearest" (the
+    emulator's, and an ADC whose code is centred on its step) or "truncate" (floor(level +
+    noise): the same distribution as "nearest" with ambient lowered by 1/2).
     """
 
     sigma: float = 1.5
@@ -175,6 +176,7 @@ class FirmwareStatistic(ObservationModel):
     pre: int = 2
     on: int = 3
     post: int = 2
+    rounding: str = "nearest"
     name: ClassVar[str] = "firmware-statistic"
     censors_itself: ClassVar[bool] = True
 
@@ -197,10 +199,15 @@ class FirmwareStatistic(ObservationModel):
         return np.arange(self.n_values, dtype=float)
 
     @property
+    def level_offset(self) -> float:
+        """What the ADC's rounding adds to the ambient level (0 nearest, -1/2 truncate)."""
+        return ROUNDING[self.rounding]
+
+    @property
     def saturation(self) -> float:
         """lam (counts) beyond which every on-conversion is at the ceiling (to 1e-23): the
         distribution no longer changes."""
-        return float(self.ceiling - self.ambient + 0.5 + 10.0 * self.sigma)
+        return float(self.ceiling - self.ambient - self.level_offset + 0.5 + 10.0 * self.sigma)
 
     def pmf(self, lam) -> np.ndarray:
         """P(entry = d) for d = 0 .. ceiling - floor, shape lam.shape + (n_values,); exact."""
@@ -254,7 +261,8 @@ class FirmwareStatistic(ObservationModel):
         return {"model": self.name, "sigma": float(self.sigma), "ambient": float(self.ambient),
                 "ceiling": int(self.ceiling), "floor": int(self.floor),
                 "conversions": int(self.conversions), "baseline": int(self.baseline),
-                "pre": int(self.pre), "on": int(self.on), "post": int(self.post)}
+                "pre": int(self.pre), "on": int(self.on), "post": int(self.post),
+                "rounding": self.rounding}
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "observation") -> "FirmwareStatistic":
@@ -270,7 +278,8 @@ class FirmwareStatistic(ObservationModel):
             baseline=p.integer("baseline", dflt.baseline, lo=0, hi=64),
             pre=p.integer("pre", dflt.pre, lo=0, hi=64),
             on=p.integer("on", dflt.on, lo=1, hi=64),
-            post=p.integer("post", dflt.post, lo=0, hi=64))
+            post=p.integer("post", dflt.post, lo=0, hi=64),
+            rounding=p.choice("rounding", dflt.rounding, tuple(ROUNDING)))
         try:
             return cls(**values)
         except InputError as exc:              # the checks across keys, named from ``where``
@@ -278,9 +287,12 @@ class FirmwareStatistic(ObservationModel):
 
     @property
     def _key(self) -> tuple:
-        return (float(self.sigma), float(self.ambient), int(self.ceiling), int(self.floor),
-                int(self.conversions), int(self.n_off), int(self.on))
+        return (float(self.sigma), float(self.ambient) + self.level_offset, int(self.ceiling),
+                int(self.floor), int(self.conversions), int(self.n_off), int(self.on))
 
+
+#: The ADC's rounding of a conversion: what it adds to the level before rounding to nearest.
+ROUNDING = {"nearest": 0.0, "truncate": -0.5}
 
 #: Smallest conversion sigma (counts) the statistic accepts: below it the entry is a staircase in
 #: lam whose tabulation would need an ever finer grid.
@@ -319,6 +331,8 @@ def _check_firmware(m: FirmwareStatistic, where: str) -> None:
             bad(key, f"must be in 0-64, got {getattr(m, key)}")
     if not 1 <= m.on <= 64:
         bad("on", f"must be in 1-64, got {m.on}")
+    if not isinstance(m.rounding, str) or m.rounding not in ROUNDING:
+        bad("rounding", f"must be one of {', '.join(ROUNDING)}, got {m.rounding!r}")
     if m.n_off < 1:
         bad("baseline", "+ pre + post must be at least 1 (an entry needs an emitter-off reading)")
 
@@ -508,6 +522,12 @@ class _Params:
             raise self._err(key, f"must be {'>' if lo_open else '>='} {lo:g}, got {v:g}")
         if hi is not None and (v > hi or (hi_open and v == hi)):
             raise self._err(key, f"must be {'<' if hi_open else '<='} {hi:g}, got {v:g}")
+        return v
+
+    def choice(self, key, default, choices) -> str:
+        v = self.d.get(key, default)
+        if v not in choices:
+            raise self._err(key, f"must be one of {', '.join(choices)}, got {v!r}")
         return v
 
     def integer(self, key, default, *, lo, hi) -> int:

@@ -141,6 +141,19 @@ def test_order_of_the_readings_does_not_matter_only_their_counts():
     assert not np.allclose(a.pmf(np.array([4.0])), c.pmf(np.array([4.0])))
 
 
+def test_a_truncating_adc_is_a_rounding_one_half_a_count_lower():
+    """floor(x) = round(x - 1/2): the same entries as a rounding ADC at ambient - 1/2."""
+    lam = np.array([0.0, 0.7, 3.0, 90.0, 178.8])
+    trunc = FirmwareStatistic(ambient=20.3, rounding="truncate")
+    np.testing.assert_allclose(trunc.pmf(lam), FirmwareStatistic(ambient=19.8).pmf(lam), atol=1e-15)
+    # and it is not the rounding ADC at the same ambient (the fractional level matters at small
+    # sigma, the saturation point always)
+    assert not np.allclose(trunc.moments(lam).mean, FirmwareStatistic(ambient=20.3, sigma=1.5).moments(lam).mean,
+                           atol=1e-3)
+    assert trunc.saturation == pytest.approx(FirmwareStatistic(ambient=19.8).saturation)
+    assert observation_from_dict(trunc.to_dict()) == trunc
+
+
 def test_gaussian_member_is_the_old_noise_model():
     g = Gaussian(2.0, 0.5)
     lam = np.array([0.0, 8.0, 100.0])
@@ -161,6 +174,8 @@ def test_gaussian_member_is_the_old_noise_model():
     ({"model": "firmware-statistic", "on": 0}, "on"),
     ({"model": "firmware-statistic", "baseline": 0, "pre": 0, "post": 0}, "baseline"),
     ({"model": "firmware-statistic", "gain": 2}, "gain"),
+    ({"model": "firmware-statistic", "rounding": "up"}, "rounding"),
+    ({"model": "firmware-statistic", "rounding": ["nearest"]}, "rounding"),
     ({"model": "gaussian", "sigma": 0}, "sigma"),
     ({"model": "gaussian", "shot": float("nan")}, "shot"),
     ({"model": "poisson"}, "model"),

@@ -1,8 +1,11 @@
-"""The plain-text fit report: parameters +- standard errors, goodness of fit, stand-ins, noise, cuts."""
+"""The fit's reports: the plain-text one (parameters +- standard errors, goodness of fit,
+stand-ins, noise, cuts) and the HTML report's calibration parts (its fit tables, goodness of
+fit, noise model and Fig. 4), both from one ``FitReport``."""
 
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 
 
 def _pm(v, e, digits=5):
@@ -105,3 +108,55 @@ def _fmt_params(params: dict) -> str:
         else:
             parts.append(f"{k}={v:.5g}")
     return " ".join(parts)
+
+
+# -- the HTML report's calibration sections (analysis.report.ReportData fields) ---------
+
+_GROUP_TITLES = {
+    "sensor": "sensor model S(\u03b1) (eq. 19 family)",
+    "emitter": "emitter model E(\u03b2) (eq. 20 family)",
+    "units.sensor_gain": "per-sensor gain g_i",
+    "units.emitter_gain": "per-emitter gain h_j",
+    "units.sensor_offset_deg": "per-sensor angular offset o_i",
+}
+
+
+def _group_of(name: str) -> str:
+    """The report table a fitted or derived parameter belongs to (by its dotted name)."""
+    parts = name.split(".")
+    key = parts[0] if parts[0] in ("sensor", "emitter") else ".".join(parts[:2])
+    if key.startswith("amplitude."):
+        p = key.split(".")[1]
+        return f"amplitude model A(r), power {p}" + (" (eq. 21 family)" if p == "255" else "")
+    return _GROUP_TITLES.get(key, key)
+
+
+def fit_tables(report) -> dict[str, pd.DataFrame]:
+    """Model name -> (parameter, value, stderr, unit): the fitted parameters of S, E and each
+    A_p, the derived breakpoints, and the per-unit gains and offsets (derived, natural units)."""
+    rows = [(n, float(v), float(e), "") for n, v, e in zip(report.fit.names, report.fit.values,
+                                                          report.fit.stderr)
+            if not n.startswith("units.")]
+    for n, d in report.derived.items():
+        if isinstance(d, dict) and "value" in d and (n.startswith("units.") or "breakpoint" in n):
+            rows.append((n, float(d["value"]), float(d.get("stderr", float("nan"))),
+                         str(d.get("unit", ""))))
+    out: dict[str, list] = {}
+    for n, v, e, u in rows:
+        out.setdefault(_group_of(n), []).append({"parameter": n, "value": v, "stderr": e, "unit": u})
+    return {k: pd.DataFrame(v) for k, v in out.items()}
+
+
+def calibration_parts(report) -> dict:
+    """The ReportData fields of a FitReport: fits (the fit tables with standard errors),
+    fit_stats (goodness of fit and each stand-in's deltas), fit_text (the text report), noise
+    (the noise model) and calibration_figures (Figs. 4a-4c, calibration.figures)."""
+    from calibration.figures import figures as figure_4
+
+    stats = {"joint fit": report.fit.summary()}
+    for s in report.stand_ins:
+        stats[f"stand-in for {s.factor}: {s.family}"] = {
+            "delta AIC": s.delta_aic, "delta BIC": s.delta_bic,
+            "delta rms (counts)": s.delta_rms_counts}
+    return {"fits": fit_tables(report), "fit_stats": stats, "noise": report.noise.to_dict(),
+            "fit_text": fit_report_text(report), "calibration_figures": figure_4(report)}

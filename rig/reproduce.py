@@ -8,12 +8,19 @@ estimator against the rig's ground truth (``analysis.evaluation``), and the
 report ``DIR/report/index.html`` with ``DIR/summary.json``. Runs go to
 ``DIR/runs/<plan>/``.
 
-``DIR/reproduce.json`` records the options and the progress. A DIR holding an
-earlier incomplete reproduce with the same options is continued (complete runs
-are kept, a partial run is resumed, the fit, evaluation and report are redone);
-any other non-empty DIR is an error unless ``force``, which removes this
-command's own outputs (runs/, report/, models.json, summary.json,
-reproduce.json) and nothing else.
+``DIR/reproduce.json`` records the options, the progress and every output this
+command wrote (``rig.outputs``: claimed before it is written, its SHA-256 after).
+A DIR holding an earlier incomplete reproduce with the same options is continued
+(complete runs are kept, a partial run is resumed, the fit, evaluation and
+report are redone); any other non-empty DIR is an error unless ``force``, which
+removes the outputs the manifest records, each verified unchanged, and nothing
+else: a file of the user's where an output goes (``models.json``, ``runs/range``,
+...) is an error, never deleted.
+
+The world table of the report is the emulator's world as it loads it
+(``firmware_sim.world.load_world``, the emulator's own loader and validation:
+every key with its value, defaults included), read before DIR is touched, so a
+bad world is a one-line error naming the key, not a failed emulator start.
 """
 
 from __future__ import annotations
@@ -23,19 +30,20 @@ import math
 import shutil
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any, Callable
 
 import pandas as pd
 
+from analysis.durations import format_duration
 from analysis.errors import InputError
+from analysis.files import write_atomic
 from rig.config import RigConfig
-from rig.engine import EngineError, Progress, run_sweep
+from rig.engine import EngineError, run_sweep
 from rig.kinematics import Kinematics
-from rig.plans import dry_run, format_duration, make_plan
+from rig.outputs import Outputs
+from rig.plans import dry_run, make_plan
 from rig.runstore import load_run, summarize
 
 CALIBRATION_PLANS = ("sensor", "emitter", "amplitude", "amplitude-low")
@@ -56,7 +64,20 @@ QUICK = {
 }
 
 MANIFEST = "reproduce.json"
-OWN_OUTPUTS = ("runs", "report", "models.json", "summary.json", MANIFEST)
+MODELS = "models.json"
+REPORT_DIR = "report"
+REPORT = f"{REPORT_DIR}/index.html"
+SUMMARY = "summary.json"
+RUNS = "runs"
+
+
+def _run_rel(name: str) -> str:
+    return f"{RUNS}/{name}"
+
+
+#: Where this command writes inside DIR (besides its manifest): a user's file at any of
+#: these paths is never overwritten or deleted.
+OUTPUT_PATHS = tuple(_run_rel(n) for n in PLANS) + (MODELS, REPORT, SUMMARY)
 
 
 @dataclass
@@ -106,6 +127,7 @@ class Reporter:
         self.tty = self.stream.isatty() if tty is None else tty
         self._bar = None
         self._next_pct = 0
+        self._measured = 0
 
     def line(self, msg: str) -> None:
         if self._bar is not None:
@@ -113,21 +135,25 @@ class Reporter:
         else:
             print(msg, file=self.stream, flush=True)
 
-    def start_sweep(self, name: str, positions: int, measurements: int) -> None:
+    def start_sweep(self, name: str, *, positions: int, measurements: int, done: int = 0) -> None:
+        """A sweep of ``measurements`` begins, ``done`` of them measured by earlier sessions."""
         self.close()
         self._name = name
         self._next_pct = 10
+        self._measured = 0
         if self.tty:
             from tqdm import tqdm
-            self._bar = tqdm(total=measurements, unit="meas", desc=name, file=self.stream,
-                             dynamic_ncols=True, leave=True)
+            self._bar = tqdm(total=measurements, initial=done, unit="meas", desc=name,
+                             file=self.stream, dynamic_ncols=True, leave=True)
 
-    def sweep(self, p: Progress) -> None:
+    def sweep(self, p) -> None:
+        """The engine's progress callback (``rig.engine.Progress``: counts so far)."""
         if self._bar is not None:
-            self._bar.n = p.measurements_done
+            measured = p.ok + p.failed           # this session's: the bar's rate is theirs
             self._bar.set_postfix_str(f"pos {p.positions_done}/{p.positions_total} "
                                       f"rig {format_duration(p.rig_time_s)}", refresh=False)
-            self._bar.refresh()
+            self._bar.update(measured - self._measured)
+            self._measured = measured
             return
         pct = 100.0 * p.positions_done / max(1, p.positions_total)
         if pct >= self._next_pct or p.positions_done == p.positions_total:
@@ -152,19 +178,34 @@ def _read_manifest(out: Path) -> dict | None:
     if not p.is_file():
         return None
     try:
-        return json.loads(p.read_text())
+        m = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
-        raise InputError(f"{p}: unreadable ({exc}); use --force to start over") from None
+        raise InputError(f"{p}: unreadable ({exc}); move it away or choose another --out") from None
+    shapes = {"options": dict, "stages": dict, "outputs": dict, "sessions": int}
+    bad = [k for k, t in shapes.items() if k in m and not isinstance(m[k], t)] \
+        if isinstance(m, dict) else ["(the whole file)"]
+    if bad or "options" not in m:
+        key = bad[0] if bad else "options"
+        raise InputError(f"{p}: not a reproduce manifest ({key} missing or of the wrong type); "
+                         "move it away or choose another --out")
+    m.setdefault("stages", {})
+    m.setdefault("outputs", {})
+    return m
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:
-    tmp = out / f".{MANIFEST}.tmp"
-    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    tmp.replace(out / MANIFEST)
+    write_atomic(out / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+
+
+def outputs_of(out: Path, manifest: dict) -> Outputs:
+    """The outputs the manifest records, saved into it on every change."""
+    return Outputs(out, manifest.setdefault("outputs", {}),
+                   save=lambda: _write_manifest(out, manifest))
 
 
 def prepare_out(opts: Options) -> tuple[dict, bool]:
-    """Check DIR and return (manifest, resuming). Never overwrites silently."""
+    """Check DIR and return (manifest, resuming). Never overwrites silently; ``force``
+    removes only this command's own outputs, verified (see the module docstring)."""
     out = opts.out
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a directory")
@@ -173,18 +214,20 @@ def prepare_out(opts: Options) -> tuple[dict, bool]:
     manifest = _read_manifest(out) if out.is_dir() else None
     nonempty = out.is_dir() and any(out.iterdir())
     if opts.force and nonempty:
-        for name in OWN_OUTPUTS:
-            p = out / name
-            if p.is_dir():
-                shutil.rmtree(p)
-            elif p.exists():
-                p.unlink()
-        manifest, nonempty = None, False
-    if manifest is not None:
+        own = Outputs(out, dict((manifest or {}).get("outputs", {})))
+        doomed = set(own.removable())          # verified before anything goes
+        for rel in OUTPUT_PATHS:
+            p = out / rel
+            if (p.exists() or p.is_symlink()) and rel not in doomed:
+                raise InputError(f"{p}: not written by reproduce (or changed since), so --force "
+                                 "leaves it; move it away or choose another --out")
+        own.remove()
+        manifest = None
+    elif manifest is not None:
         if manifest.get("status") == "complete":
             raise InputError(f"{out}: holds a complete reproduction; choose another --out "
                              "or use --force to redo it")
-        mine, theirs = opts.identity(), manifest.get("options", {})
+        mine, theirs = opts.identity(), manifest["options"]
         diff = [k for k in mine if mine[k] != theirs.get(k)]
         if diff:
             k = diff[0]
@@ -193,12 +236,12 @@ def prepare_out(opts: Options) -> tuple[dict, bool]:
         manifest["sessions"] = int(manifest.get("sessions", 1)) + 1
         manifest["status"] = "running"
         return manifest, True
-    if nonempty:
+    elif nonempty:
         raise InputError(f"{out}: exists and is not empty (not a reproduce directory); "
                          "choose another --out or use --force")
     out.mkdir(exist_ok=True)
     manifest = {"format": 1, "status": "running", "options": opts.identity(), "sessions": 1,
-                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "stages": {}}
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "stages": {}, "outputs": {}}
     _write_manifest(out, manifest)
     return manifest, False
 
@@ -213,34 +256,45 @@ def plan_for(name: str, quick: bool):
     return make_plan(name, scale=scale, repeats=max(1, math.ceil(per_position / scale - 1e-9)))
 
 
-def _sweep(name: str, opts: Options, ports: tuple[str, str], config: RigConfig,
-           reporter: Reporter, extra: dict) -> str:
+def _sweep(name: str, *, opts: Options, ports: tuple[str, str], config: RigConfig,
+           reporter: Reporter, extra: dict, outputs: Outputs) -> str:
     """Run (or resume, or skip when complete) one plan into DIR/runs/<name>; its status."""
-    run_dir = opts.out / "runs" / name
+    rel = _run_rel(name)
+    run_dir = opts.out / rel
     kin = Kinematics(config.mount, config.gantry.settings)
     if run_dir.exists() and (run_dir / "start.json").is_file():
+        outputs.adopt(rel, check="start.json")      # a DIR whose manifest is ours: its runs
         s = summarize(run_dir)
         if s["state"] == "complete":
             reporter.line(f"sweep {name}: complete on disk ({s['ok']} ok, {s['failed']} failed), kept")
             return "complete"
         plan, resume = None, True
         reporter.line(f"sweep {name}: resuming ({s['missing']} measurements to go)")
-        total = (s["positions_planned"] or 0, s["measurements_planned"] or 0)
+        planned = s["measurements_planned"] or 0
+        total = {"positions": s["positions_planned"] or 0, "measurements": planned,
+                 "done": planned - (s["missing"] or 0)}
     else:
-        if run_dir.exists():          # a run killed before its start.json: nothing to keep
-            shutil.rmtree(run_dir)
+        if run_dir.exists():
+            if not outputs.owns(rel):
+                raise InputError(f"{run_dir}: exists and was not written by reproduce; "
+                                 "move it away or choose another --out")
+            shutil.rmtree(run_dir)      # ours, killed before its start.json: nothing to keep
+        outputs.claim(RUNS, kind="dir")
+        outputs.claim(rel, kind="tree", check="start.json")
         plan, resume = plan_for(name, opts.quick), False
         est = dry_run(plan, kin)
         reporter.line(f"sweep {name}: {est.positions} positions, {est.measurements} measurements "
                       f"(the real rig: about {format_duration(est.total_s)})")
-        total = (est.positions, est.measurements)
+        total = {"positions": est.positions, "measurements": est.measurements}
     run_dir.parent.mkdir(parents=True, exist_ok=True)
-    reporter.start_sweep(name, *total)
+    reporter.start_sweep(name, **total)
     try:
         res = run_sweep(plan, ports[0], ports[1], run_dir, config=None if resume else config,
                         seed=opts.seed, progress=reporter.sweep, resume=resume, extra=extra)
     finally:
         reporter.close()
+        if (run_dir / "start.json").is_file():
+            outputs.written(rel)
     c = res.counts
     reporter.line(f"sweep {name}: {res.status}; {c.ok} ok, {c.failed} failed, {c.spurious} spurious, "
                   f"{c.retries} retries")
@@ -249,16 +303,20 @@ def _sweep(name: str, opts: Options, ports: tuple[str, str], config: RigConfig,
 
 # -- world and configuration for the report -------------------------------------------
 
-def world_table(world: str | None) -> dict:
-    """The world profile as a dict (the default world when None)."""
+def emulated_world(world: str | None) -> dict:
+    """The world the embedded emulator runs, as it loads it (``firmware_sim.world``: the
+    same loader and validation; every key, defaults included); the default world when None.
+    A bad profile is an InputError naming the file and the key."""
     try:
-        if world is None:
-            text = (resources.files("droplet_data") / "worlds" / "droplet-2013.toml").read_text()
-        else:
-            text = Path(world).read_text()
-        return tomllib.loads(text)
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise InputError(f"cannot read the world profile {world or 'droplet-2013.toml'}: {exc}") from None
+        from firmware_sim.world import WorldError, load_world
+    except ImportError:
+        raise InputError("the emulator (firmware_sim) is not available") from None
+    try:
+        return load_world(world).to_dict()
+    except WorldError as exc:
+        msg = str(exc)
+        raise InputError(msg if world is None or msg.startswith(str(Path(world)))
+                         else f"{world}: {msg}") from None
 
 
 def sweeps_table(out: Path, plans=PLANS) -> pd.DataFrame:
@@ -269,7 +327,7 @@ def sweeps_table(out: Path, plans=PLANS) -> pd.DataFrame:
 
     rows = []
     for name in plans:
-        d = out / "runs" / name
+        d = out / RUNS / name
         if not (d / "start.json").is_file():
             continue
         s = summarize(d)
@@ -292,77 +350,37 @@ def sweeps_table(out: Path, plans=PLANS) -> pd.DataFrame:
 
 # -- calibration --------------------------------------------------------------------
 
-def fit_models(out: Path, reporter: Reporter):
-    """Fit S, E, A and the noise to the calibration runs; write DIR/models.json. Returns
-    (ModelSet, dict of report pieces: fits, fit_stats, fit_text, noise, calibration_figures)."""
+def fit_models(out: Path, *, reporter: Reporter, outputs: Outputs | None = None):
+    """Fit S, E, A and the noise to the calibration runs (one BLAS thread: the fit's
+    matrices are small, and threads only fight the emulator); write DIR/models.json.
+    Returns (ModelSet, the ReportData fields of the fit: calibration.report)."""
+    from threadpoolctl import threadpool_limits
+
     from calibration import fit_runs, save_models
+    from calibration.report import calibration_parts
 
-    frames = [load_run(out / "runs" / name) for name in CALIBRATION_PLANS]
-    rep = fit_runs(frames, progress=reporter.line)
-    save_models(rep, out / "models.json", force=True)
+    frames = [load_run(out / RUNS / name) for name in CALIBRATION_PLANS]
+    with threadpool_limits(limits=1):
+        rep = fit_runs(frames, progress=reporter.line)
+    if outputs is not None:
+        outputs.claim(MODELS, kind="file")
+    save_models(rep, out / MODELS, force=True)
+    if outputs is not None:
+        outputs.written(MODELS)
     return rep.models, calibration_parts(rep)
-
-
-_GROUP_TITLES = {
-    "sensor": "sensor model S(\u03b1) (eq. 19 family)",
-    "emitter": "emitter model E(\u03b2) (eq. 20 family)",
-    "units.sensor_gain": "per-sensor gain g_i",
-    "units.emitter_gain": "per-emitter gain h_j",
-    "units.sensor_offset_deg": "per-sensor angular offset o_i",
-}
-
-
-def _group_of(name: str) -> str:
-    parts = name.split(".")
-    key = parts[0] if parts[0] in ("sensor", "emitter") else ".".join(parts[:2])
-    if key.startswith("amplitude."):
-        p = key.split(".")[1]
-        return f"amplitude model A(r), power {p}" + (" (eq. 21 family)" if p == "255" else "")
-    return _GROUP_TITLES.get(key, key)
-
-
-def fit_tables(rep) -> dict[str, pd.DataFrame]:
-    """Model name -> (parameter, value, stderr, unit): the fitted parameters of S, E and each
-    A_p, the derived breakpoints, and the per-unit gains and offsets (derived, natural units)."""
-    rows = [(n, float(v), float(e), "") for n, v, e in zip(rep.fit.names, rep.fit.values,
-                                                          rep.fit.stderr)
-            if not n.startswith("units.")]
-    for n, d in rep.derived.items():
-        if isinstance(d, dict) and "value" in d and (n.startswith("units.") or "breakpoint" in n):
-            rows.append((n, float(d["value"]), float(d.get("stderr", float("nan"))),
-                         str(d.get("unit", ""))))
-    out: dict[str, list] = {}
-    for n, v, e, u in rows:
-        out.setdefault(_group_of(n), []).append({"parameter": n, "value": v, "stderr": e, "unit": u})
-    return {k: pd.DataFrame(v) for k, v in out.items()}
-
-
-def calibration_parts(rep) -> dict:
-    """The report's fit tables with standard errors, goodness of fit and stand-ins, the text
-    fit report, the noise model and Figs. 4a-4c (calibration.figures)."""
-    from calibration import fit_report_text
-    from calibration.figures import figures as figure_4
-
-    stats = {"joint fit": rep.fit.summary()}
-    for s in rep.stand_ins:
-        stats[f"stand-in for {s.factor}: {s.family}"] = {
-            "delta AIC": s.delta_aic, "delta BIC": s.delta_bic,
-            "delta rms (counts)": s.delta_rms_counts}
-    return {"fits": fit_tables(rep), "fit_stats": stats, "noise": rep.noise.to_dict(),
-            "fit_text": fit_report_text(rep), "calibration_figures": figure_4(rep)}
 
 
 def _close_figures(data) -> None:
     import matplotlib.pyplot as plt
 
-    for fig in [*data.calibration_figures.values(), *data.error_figures.values()]:
+    for fig in data.figures():
         if hasattr(fig, "savefig"):
             plt.close(fig)
 
 
 # -- the whole thing -------------------------------------------------------------------
 
-def reproduce(opts: Options, reporter: Reporter | None = None,
+def reproduce(opts: Options, *, reporter: Reporter | None = None,
               starter: Callable[..., Any] | None = None) -> Result:
     """Run every sweep, fit, evaluate and write the report (see the module docstring)."""
     reporter = reporter or Reporter()
@@ -372,9 +390,10 @@ def reproduce(opts: Options, reporter: Reporter | None = None,
         raise InputError(f"{opts.world}: no such world file")
     if opts.world is not None and not opts.emulated:
         raise InputError("--world is for the emulated rig; leave it out with real ports")
-    world = world_table(opts.world) if opts.emulated else {}
+    world = emulated_world(opts.world) if opts.emulated else {}
     manifest, resuming = prepare_out(opts)
     out = opts.out
+    outputs = outputs_of(out, manifest)
     t0 = time.monotonic()
     reporter.line(f"reproduce: {'continuing' if resuming else 'writing'} {out}"
                   + (" (quick: scaled-down sweeps)" if opts.quick else ""))
@@ -383,7 +402,8 @@ def reproduce(opts: Options, reporter: Reporter | None = None,
 
     def run_all(ports):
         for name in PLANS:
-            status = _sweep(name, opts, ports, config, reporter, extra)
+            status = _sweep(name, opts=opts, ports=ports, config=config, reporter=reporter,
+                            extra=extra, outputs=outputs)
             manifest["stages"][name] = status
             _write_manifest(out, manifest)
             if status != "complete":
@@ -417,7 +437,7 @@ def reproduce(opts: Options, reporter: Reporter | None = None,
     result = analyse(out, quick=opts.quick, seed=opts.seed, world=world, rig=config.snapshot(),
                      source=("emulated rig (firmware_sim on ptys)" if opts.emulated
                              else f"real rig: gantry {opts.gantry}, droplet {opts.droplet}"),
-                     reporter=reporter)
+                     reporter=reporter, outputs=outputs)
     manifest["stages"].update({"fit": "complete", "evaluate": "complete", "report": "complete"})
     manifest["status"] = "complete"
     manifest["wall_s_last_session"] = time.monotonic() - t0
@@ -426,29 +446,35 @@ def reproduce(opts: Options, reporter: Reporter | None = None,
 
 
 def analyse(out: Path, *, quick: bool, seed: int | None, world: dict, rig: dict, source: str,
-            reporter: Reporter) -> Result:
+            reporter: Reporter, outputs: Outputs | None = None) -> Result:
     """From the run directories in DIR/runs: fit (DIR/models.json), evaluate every estimator,
-    and write DIR/report/index.html and DIR/summary.json."""
+    and write DIR/report/index.html and DIR/summary.json (recorded in ``outputs``, if given)."""
     from analysis.allocator import release_freed_memory
-    from analysis.evaluation import evaluate
-    from analysis.report import ReportData, validation_parts, write_report
+    from analysis.evaluation import evaluate, validation_parts
+    from analysis.report import ReportData, write_report
 
     reporter.line("reproduce: fitting the sensor, emitter, amplitude and noise models")
     release_freed_memory()      # what the sweeps freed
-    models, cal = fit_models(out, reporter)
+    models, cal = fit_models(out, reporter=reporter, outputs=outputs)
     release_freed_memory()      # the fit's million-entry arrays: not the evaluation's to carry
     reporter.line("reproduce: evaluating the estimators on the validation sweeps")
-    runs = {name: load_run(out / "runs" / name) for name in VALIDATION_PLANS}
+    runs = {name: load_run(out / RUNS / name) for name in VALIDATION_PLANS}
     ev = evaluate(runs, models)
     sweeps = sweeps_table(out)
     data = ReportData(
         source=source, quick=quick, seed=seed, world=world, rig=rig, sweeps=sweeps,
         notes=list(ev.notes),
         wall_time_s=float(sweeps["wall_time_s"].sum()) if len(sweeps) else None,
-        **cal, **validation_parts(ev, models.platform))
-    html_path, summary_path = write_report(data, out / "report" / "index.html", out / "summary.json")
+        **cal, **validation_parts(ev, platform=models.platform))
+    if outputs is not None:
+        for rel, kind in ((REPORT_DIR, "dir"), (REPORT, "file"), (SUMMARY, "file")):
+            outputs.claim(rel, kind=kind)
+    html_path, summary_path = write_report(data, out / REPORT, summary_path=out / SUMMARY)
+    if outputs is not None:
+        outputs.written(REPORT)
+        outputs.written(SUMMARY)
     _close_figures(data)
     held = sum(c.holds for c in data.claims)
     reporter.line(f"reproduce: claims: {held} of {len(data.claims)} hold for "
                   f"{data.claims[0].estimator if data.claims else 'the paper'}")
-    return Result(out, "complete", html_path, summary_path, out / "models.json", data.claims)
+    return Result(out, "complete", html_path, summary_path, out / MODELS, data.claims)

@@ -2,6 +2,7 @@
 and the page rendered by headless Chromium with every figure loaded."""
 
 import base64
+import dataclasses
 import html
 import json
 import os
@@ -16,9 +17,10 @@ import pandas as pd
 import pytest
 from matplotlib.figure import Figure
 
-from analysis.evaluation import evaluate
+from analysis.evaluation import evaluate, validation_parts
 from analysis.models import ModelSet
-from analysis.report import SECTIONS, ReportData, render_html, validation_parts, write_report
+from analysis.report import (FIGURE_CAPTIONS, NO_BOUND_CAPTIONS, SECTIONS, ReportData, _fill,
+                             render_html, summary, write_report)
 from synthetic_runs import validation_runs
 
 MODELS = ModelSet.published()
@@ -54,7 +56,7 @@ def data() -> ReportData:
         fits=fits, fit_stats={"sensor S(alpha)": {"reduced chi2": 1.02, "points": 400}},
         fit_text="sensor: c0 = 1.000 +- 0.010\n", noise=MODELS.noise.to_dict(),
         wall_time_s=12.5, generated="2024-01-01 00:00 UTC",
-        **validation_parts(ev, MODELS.platform))
+        **validation_parts(ev, platform=MODELS.platform))
 
 
 def _images(page: str) -> list[tuple[str, bytes]]:
@@ -104,7 +106,8 @@ def test_nothing_from_the_network_and_no_script(data):
 
 def test_summary_json_has_the_numbers(data, tmp_path):
     html_path, json_path = write_report(data, tmp_path / "report" / "index.html",
-                                        tmp_path / "summary.json")
+                                        summary_path=tmp_path / "summary.json")
+    assert html_path.stat().st_mode & 0o777 == 0o644 == json_path.stat().st_mode & 0o777
     assert html_path.read_text().startswith("<!DOCTYPE html>")
     s = json.loads(json_path.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
     assert [c["id"] for c in s["claims"]] == ["C1", "C2", "C3", "C4", "C5"]
@@ -121,6 +124,62 @@ def test_summary_json_has_the_numbers(data, tmp_path):
     assert s["fits"]["sensor S(alpha)"][1]["stderr"] == pytest.approx(0.02)
     default = write_report(data, tmp_path / "b" / "index.html")[1]
     assert default == tmp_path / "b" / "summary.json" and default.is_file()
+
+
+def _section(page: str, anchor: str) -> str:
+    return re.search(rf'<section id="{anchor}">(.*?)</section>', page, re.S).group(1)
+
+
+def test_noise_section_shows_the_noise_figures_with_captions(data):
+    qq = _calibration_figure("qq")
+    qq.set_label("QQ plot of the standardised residuals, power 255.")
+    d = dataclasses.replace(data, noise_figures={"noise-qq-255": qq,
+                                                 "noise-intensity": _calibration_figure("i")},
+                            captions={"noise-intensity": "Reported entry vs intensity <sd band>."})
+    page = render_html(d)
+    noise = _section(page, "noise")
+    assert noise.count("<img ") == 2 and page.count("<img ") == 8
+    assert noise.index('id="fig-noise-intensity"') < noise.index('id="fig-noise-qq-255"')
+    assert "<figcaption>QQ plot of the standardised residuals, power 255.</figcaption>" in noise
+    assert "<figcaption>Reported entry vs intensity &lt;sd band&gt;.</figcaption>" in noise
+    assert "Per-entry noise sd" in noise                   # the model's table stays
+    assert summary(d) == summary(data)                     # figures are not numbers
+    alone = render_html(dataclasses.replace(d, noise={}))
+    noise = _section(alone, "noise")
+    assert "No noise model." in noise and noise.count("<img ") == 2
+    assert "<img " not in _section(render_html(data), "noise")
+
+
+def test_captions_say_when_figures_5_to_7_have_no_band():
+    runs = validation_runs(MODELS, seed=3, scale=0.3, repeats=3)
+    with_band = ReportData(**validation_parts(evaluate(runs, MODELS, bound=_bound),
+                                              platform=MODELS.platform))
+    without = ReportData(**validation_parts(evaluate(runs, MODELS, bound=False),
+                                            platform=MODELS.platform))
+    for key in ("5", "6", "7"):
+        assert html.escape(FIGURE_CAPTIONS[key]) in render_html(with_band)
+        assert html.escape(NO_BOUND_CAPTIONS[key]) in render_html(without)
+        assert "Cramer-Rao sd." not in _section(render_html(without), "validation")
+
+
+def test_durations_in_the_shared_format():
+    sweeps = pd.DataFrame([{"run": "range", "positions": 5, "measurements": 50, "failed": 0,
+                            "spurious": 0, "attempts": 50, "rig_time_s": 7503.0,
+                            "wall_time_s": 12.34}])
+    page = render_html(ReportData(sweeps=sweeps, wall_time_s=184.0))
+    assert '<td class="num">2 h 05 min 03 s</td>' in page
+    assert '<td class="num">12.3 s</td>' in page
+    assert "rig time 2 h 05 min 03 s; wall time 3 min 04 s." in page
+
+
+def test_the_template_escapes_and_refuses_wrong_slots():
+    assert _fill("empty", text="<b>&") == '<p class="empty">&lt;b&gt;&amp;</p>'
+    assert _fill("section", anchor="a", heading="h", body=_fill("empty", text="x")) == \
+        '<section id="a"><h2>h</h2><p class="empty">x</p></section>'
+    with pytest.raises(ValueError, match="body"):
+        _fill("section", anchor="a", heading="h")
+    with pytest.raises(ValueError, match="colour"):
+        _fill("empty", text="x", colour="red")
 
 
 _CHECK = ('<script>window.addEventListener("load",function(){var r=[];'

@@ -10,8 +10,8 @@ import pytest
 from analysis.errors import InputError
 from analysis.models import ModelSet
 from calibration.synthetic import paper_runs
-from rig.reproduce import (MANIFEST, PLANS, QUICK, Options, Reporter, analyse, plan_for,
-                           prepare_out)
+from rig.reproduce import (MANIFEST, PLANS, QUICK, Options, Reporter, analyse, emulated_world,
+                           outputs_of, plan_for, prepare_out, reproduce)
 from rig.runstore import BASE_COLUMNS, RunStore
 from synthetic_runs import validation_runs
 
@@ -82,17 +82,31 @@ def test_prepare_out_never_overwrites_silently(tmp_path):
     (tmp_path / "new" / MANIFEST).write_text(json.dumps(m))
     with pytest.raises(InputError, match="complete"):
         prepare_out(Options(out=tmp_path / "new", quick=True, seed=3))
-    # a foreign non-empty directory is an error; --force removes only our outputs
+    # a foreign non-empty directory is an error, with or without --force when it holds
+    # files where our outputs go: --force never deletes them
     foreign = tmp_path / "foreign"
-    (foreign / "runs").mkdir(parents=True)
-    (foreign / "keep.txt").write_text("mine")
-    (foreign / "summary.json").write_text("{}")
+    (foreign / "runs" / "range").mkdir(parents=True)
+    (foreign / "runs" / "range" / "data.csv").write_text("1,2\n")
+    (foreign / "report").mkdir()
+    (foreign / "report" / "index.html").write_text("<p>my report</p>")
+    for name in ("models.json", "summary.json", "keep.txt"):
+        (foreign / name).write_text("mine")
     with pytest.raises(InputError, match="not empty"):
         prepare_out(Options(out=foreign))
+    with pytest.raises(InputError, match="not written by reproduce"):
+        prepare_out(Options(out=foreign, force=True))
+    assert (foreign / "runs" / "range" / "data.csv").read_text() == "1,2\n"
+    assert (foreign / "report" / "index.html").read_text() == "<p>my report</p>"
+    assert all((foreign / n).read_text() == "mine" for n in ("models.json", "summary.json",
+                                                            "keep.txt"))
+    assert not (foreign / MANIFEST).exists()
+    # with nothing in the way, --force writes beside the user's files
+    for name in ("runs/range/data.csv", "report/index.html", "models.json", "summary.json"):
+        (foreign / name).unlink()
+    (foreign / "runs" / "range").rmdir()
     prepare_out(Options(out=foreign, force=True))
-    assert (foreign / "keep.txt").read_text() == "mine"
-    assert not (foreign / "runs").exists() and not (foreign / "summary.json").exists()
-    assert (foreign / MANIFEST).is_file()
+    assert (foreign / "keep.txt").read_text() == "mine" and (foreign / MANIFEST).is_file()
+    assert (foreign / "runs").is_dir() and (foreign / "report").is_dir()
     with pytest.raises(InputError, match="no such directory"):
         prepare_out(Options(out=tmp_path / "a" / "b"))
 
@@ -117,9 +131,108 @@ def test_reporter_plain_lines_when_not_a_terminal():
 
     buf = io.StringIO()
     r = Reporter(buf, tty=False)
-    r.start_sweep("range", 10, 100)
+    r.start_sweep("range", positions=10, measurements=100)
     for k in range(1, 11):
         r.sweep(Progress(10, 100, positions_done=k, measurements_done=10 * k))
     r.close()
     lines = buf.getvalue().splitlines()
     assert len(lines) == 10 and lines[-1].startswith("  range: 10/10 positions")
+
+
+def _fake_reproduction(out):
+    """DIR as a reproduce leaves it (outputs claimed, written, digests recorded)."""
+    manifest, _ = prepare_out(Options(out=out, quick=True, seed=1))
+    outs = outputs_of(out, manifest)
+    outs.claim("runs", kind="dir")
+    for name in ("sensor", "range"):
+        outs.claim(f"runs/{name}", kind="tree", check="start.json")
+        (out / "runs" / name / "parts").mkdir(parents=True)
+        (out / "runs" / name / "start.json").write_text(json.dumps({"plan": {"name": name}}))
+        (out / "runs" / name / "parts" / "part-00000.parquet").write_bytes(b"PAR1")
+        outs.written(f"runs/{name}")
+    for rel, kind in (("models.json", "file"), ("report", "dir"), ("report/index.html", "file"),
+                      ("summary.json", "file")):
+        outs.claim(rel, kind=kind)
+        if kind == "dir":
+            (out / rel).mkdir()
+        else:
+            (out / rel).write_text(f"written by reproduce: {rel}")
+            outs.written(rel)
+    manifest["status"] = "complete"
+    (out / MANIFEST).write_text(json.dumps(manifest))
+
+
+def test_force_removes_only_what_reproduce_wrote(tmp_path):
+    out = tmp_path / "d"
+    _fake_reproduction(out)
+    (out / "runs" / "mine").mkdir()
+    (out / "runs" / "mine" / "notes.txt").write_text("mine")
+    (out / "report" / "photo.png").write_bytes(b"mine")
+    (out / "notes.txt").write_text("mine")
+    manifest, resuming = prepare_out(Options(out=out, quick=True, seed=1, force=True))
+    assert not resuming and manifest["outputs"] == {}
+    left = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+    assert left == sorted(["notes.txt", MANIFEST, "report", "report/photo.png", "runs",
+                           "runs/mine", "runs/mine/notes.txt"])
+
+
+def test_force_leaves_an_output_the_user_changed_and_deletes_nothing(tmp_path):
+    out = tmp_path / "d"
+    _fake_reproduction(out)
+    (out / "models.json").write_text('{"my": "own fit"}')
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    with pytest.raises(InputError, match="models.json: changed since"):
+        prepare_out(Options(out=out, quick=True, seed=1, force=True))
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    assert (out / "models.json").read_text() == '{"my": "own fit"}'
+    # a run directory whose start.json was replaced is not ours either
+    (out / "models.json").write_text("written by reproduce: models.json")
+    (out / "runs" / "range" / "start.json").write_text("{}")
+    with pytest.raises(InputError, match="runs/range: changed since"):
+        prepare_out(Options(out=out, quick=True, seed=1, force=True))
+    assert (out / "runs" / "sensor" / "parts" / "part-00000.parquet").is_file()
+
+
+def test_a_bad_world_is_refused_before_dir_is_touched(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[noise]\nsigma = -1\n")
+    out = tmp_path / "d"
+    with pytest.raises(InputError, match=r"bad.toml: \[noise\] sigma: must be >= 0"):
+        reproduce(Options(out=out, world=str(bad), quick=True),
+                  reporter=Reporter(io.StringIO(), tty=False))
+    assert not out.exists()
+
+
+def test_the_world_table_is_the_world_as_loaded(tmp_path):
+    partial = tmp_path / "w.toml"
+    partial.write_text("[noise]\nsigma = 3\n\n[units]\nsensor_gain = 1.1\n")
+    w = emulated_world(str(partial))
+    assert w["noise"]["sigma"] == 3.0 and w["noise"]["model"] == "firmware"   # default kept
+    assert w["units"]["sensor_gain"] == [1.1] * 6                             # per unit
+    assert set(w) >= {"platform", "sensor", "emitter", "amplitude", "adc", "gantry", "faults"}
+    assert emulated_world(None)["seed"] == 2013
+
+
+def test_reporter_bar_counts_this_sessions_measurements_with_update(monkeypatch):
+    import tqdm as tqdm_module
+
+    from rig.engine import Progress
+
+    updates = []
+
+    class Recording(tqdm_module.tqdm):
+        def update(self, n=1):
+            updates.append(n)
+            return super().update(n)
+
+    monkeypatch.setattr(tqdm_module, "tqdm", Recording)
+    r = Reporter(io.StringIO(), tty=True)
+    r.start_sweep("range", positions=10, measurements=100, done=40)   # a resumed sweep
+    bar = r._bar
+    assert bar.n == 40
+    # the engine passes the 4 done points, then measures 2 more (one failed)
+    r.sweep(Progress(10, 100, positions_done=4, measurements_done=40))
+    r.sweep(Progress(10, 100, positions_done=5, measurements_done=50, ok=9, failed=1))
+    r.sweep(Progress(10, 100, positions_done=6, measurements_done=60, ok=19, failed=1))
+    assert bar.n == 60 and sum(updates) == 20 and updates[-1] == 10
+    r.close()

@@ -75,8 +75,12 @@ class Outputs:
 
     def adopt(self, rel: str, *, check: str) -> None:
         """Record an existing ``tree`` found inside a directory this command owns (a
-        resumed run an earlier session started)."""
-        if rel not in self.records:
+        resumed run an earlier session started); a recorded one must be unchanged."""
+        if rel in self.records:
+            if not self._verified(rel):
+                raise InputError(f"{self.root / rel}: changed since this command wrote it; "
+                                 "move it away or choose another --out")
+        else:
             self.records[rel] = {"kind": "tree", "sha256": None, "check": check}
         self.written(rel)
 

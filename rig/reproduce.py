@@ -216,9 +216,10 @@ def prepare_out(opts: Options) -> tuple[dict, bool]:
     if opts.force and nonempty:
         own = Outputs(out, dict((manifest or {}).get("outputs", {})))
         doomed = set(own.removable())          # verified before anything goes
-        for rel in OUTPUT_PATHS:
+        for rel in OUTPUT_PATHS + (RUNS, REPORT_DIR):
             p = out / rel
-            if (p.exists() or p.is_symlink()) and rel not in doomed:
+            shared_dir = rel in (RUNS, REPORT_DIR) and p.is_dir() and not p.is_symlink()
+            if (p.exists() or p.is_symlink()) and rel not in doomed and not shared_dir:
                 raise InputError(f"{p}: not written by reproduce (or changed since), so --force "
                                  "leaves it; move it away or choose another --out")
         own.remove()

@@ -236,3 +236,12 @@ def test_reporter_bar_counts_this_sessions_measurements_with_update(monkeypatch)
     r.sweep(Progress(10, 100, positions_done=6, measurements_done=60, ok=19, failed=1))
     assert bar.n == 60 and sum(updates) == 20 and updates[-1] == 10
     r.close()
+
+
+def test_force_refuses_a_file_where_an_output_directory_goes(tmp_path):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "report").write_text("my notes, not a directory")
+    with pytest.raises(InputError, match="report: not written by reproduce"):
+        prepare_out(Options(out=out, force=True))
+    assert (out / "report").read_text() == "my notes, not a directory"

@@ -1,6 +1,7 @@
 """`droplet-rig reproduce --quick` end to end on the embedded emulator (real ptys), then the
 rules for an existing DIR: a complete one is refused, an incomplete one is continued."""
 
+import hashlib
 import json
 import os
 import shutil
@@ -10,7 +11,7 @@ import sys
 import pytest
 
 from analysis.models import ModelSet
-from rig.reproduce import plan_for
+from rig.reproduce import PLANS, plan_for
 
 pytestmark = pytest.mark.slow
 
@@ -43,6 +44,14 @@ def test_reproduce_quick_end_to_end(tmp_path):
     assert sweeps["range"]["measurements"] + sweeps["range"]["failed"] == \
         sum(p.repeats for p in quick_range)
     assert all(r["rig_time_s"] > r["wall_time_s"] for r in s["sweeps"])
+
+    # the manifest records every output with its digest (what --force may remove)
+    outputs = json.loads((out / "reproduce.json").read_text())["outputs"]
+    assert set(outputs) == {"runs", "report", "models.json", "report/index.html",
+                            "summary.json", *(f"runs/{name}" for name in PLANS)}
+    for rel in ("models.json", "report/index.html", "summary.json", "runs/range/start.json"):
+        rec = outputs[rel.removesuffix("/start.json")]
+        assert rec["sha256"] == hashlib.sha256((out / rel).read_bytes()).hexdigest()
 
     again = _cli("--quick", "--seed", "5", "--out", str(out))
     assert again.returncode == 2 and "complete reproduction" in again.stderr

@@ -14,8 +14,10 @@ DESCRIPTION = (
     "sensor, emitter, amplitude and noise models, every estimator against the rig's ground "
     "truth, and a self-contained HTML report. Writes DIR/models.json, DIR/report/index.html, "
     "DIR/summary.json and DIR/runs/<plan>/. A DIR holding an incomplete reproduce with the "
-    "same options is continued; any other non-empty DIR needs --force (which replaces this "
-    "command's own outputs only). --quick scales the sweeps down for tests and demos."
+    "same options is continued; any other non-empty DIR needs --force, which removes only "
+    "this command's own outputs (those DIR/reproduce.json records, each checked unchanged "
+    "since it was written) and refuses, deleting nothing, if any other file is where an "
+    "output goes. --quick scales the sweeps down for tests and demos."
 )
 
 
@@ -29,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gantry", metavar="PORT", help="real gantry port (with --droplet)")
     p.add_argument("--droplet", metavar="PORT", help="real RX Droplet port (with --gantry)")
     p.add_argument("--force", action="store_true",
-                   help="replace the outputs of an earlier reproduce in DIR")
+                   help="replace the outputs an earlier reproduce wrote in DIR (only those)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -42,7 +42,7 @@ from analysis.files import write_atomic
 from rig.config import RigConfig
 from rig.engine import EngineError, run_sweep
 from rig.kinematics import Kinematics
-from rig.outputs import Outputs
+from rig.outputs import KINDS as OUTPUT_KINDS, Outputs
 from rig.plans import dry_run, make_plan
 from rig.runstore import load_run, summarize
 
@@ -181,16 +181,29 @@ def _read_manifest(out: Path) -> dict | None:
         m = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise InputError(f"{p}: unreadable ({exc}); move it away or choose another --out") from None
-    shapes = {"options": dict, "stages": dict, "outputs": dict, "sessions": int}
-    bad = [k for k, t in shapes.items() if k in m and not isinstance(m[k], t)] \
-        if isinstance(m, dict) else ["(the whole file)"]
-    if bad or "options" not in m:
-        key = bad[0] if bad else "options"
-        raise InputError(f"{p}: not a reproduce manifest ({key} missing or of the wrong type); "
-                         "move it away or choose another --out")
+    bad = _manifest_fault(m)
+    if bad:
+        raise InputError(f"{p}: not a reproduce manifest ({bad}); move it away or choose "
+                         "another --out")
     m.setdefault("stages", {})
     m.setdefault("outputs", {})
     return m
+
+
+def _manifest_fault(m: Any) -> str | None:
+    """What is wrong with a manifest's shape (None: nothing)."""
+    if not isinstance(m, dict):
+        return "not a JSON object"
+    if not isinstance(m.get("options"), dict):
+        return "options: missing or not an object"
+    for key, kind in (("stages", dict), ("outputs", dict), ("sessions", int)):
+        if key in m and not isinstance(m[key], kind):
+            return f"{key}: not {'an object' if kind is dict else 'an integer'}"
+    for rel, rec in m.get("outputs", {}).items():
+        if (not isinstance(rec, dict) or rec.get("kind") not in OUTPUT_KINDS
+                or not isinstance(rec.get("sha256"), (str, type(None)))):
+            return f"outputs.{rel}: not an output record"
+    return None
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:

@@ -245,3 +245,20 @@ def test_force_refuses_a_file_where_an_output_directory_goes(tmp_path):
     with pytest.raises(InputError, match="report: not written by reproduce"):
         prepare_out(Options(out=out, force=True))
     assert (out / "report").read_text() == "my notes, not a directory"
+
+
+@pytest.mark.parametrize("text, fault", [
+    ("[]", "not a JSON object"),
+    ('{"options": 5}', "options"),
+    ('{"options": {}, "sessions": "two"}', "sessions"),
+    ('{"options": {}, "outputs": {"models.json": {"kind": "rm -rf"}}}', "outputs.models.json"),
+    ("{", "unreadable"),
+])
+def test_a_manifest_of_the_wrong_shape_is_a_one_line_error(tmp_path, text, fault):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / MANIFEST).write_text(text)
+    for force in (False, True):
+        with pytest.raises(InputError, match=fault):
+            prepare_out(Options(out=out, force=force))
+    assert (out / MANIFEST).read_text() == text

@@ -43,6 +43,7 @@ from rig.kinematics import Kinematics, MachinePos, Placement, wrap_rad
 from rig.link import Link, LinkLost, LinkTimeout, PortGone
 from rig.plans import PSI_DEG, Plan, Point, dry_run, plan_from_params
 from rig.runstore import INTENSITY_COLUMNS, RunStore
+from rig.serial_devices import SerialDroplet, SerialGantry
 
 
 START_TRIES = 3   # handshakes (reset, $$, get_id, rnb_ck) before the rig is declared mute
@@ -88,129 +89,6 @@ class RnbDevice(Protocol):
     def measure(self, count: int, power: int) -> list[RnbResult | Exception]: ...
     def clock(self) -> float | None: ...            # virtual seconds (None on hardware)
     def reconnect(self, total_s: float) -> None: ...
-
-
-# -- serial implementations ------------------------------------------------------
-class SerialGantry:
-    """GantryDevice over a GRBL link."""
-
-    def __init__(self, link: Link, config: RigConfig):
-        t = config.timeouts
-        self.client = GrblClient(link, line_timeout=t.line_s, reset_timeout=t.reset_s,
-                                 poll_s=t.poll_s)
-        self.home_s = t.home_s
-        self.tol = (1e-3, 1e-3, 1e-3)
-
-    def _set_tolerance(self, settings: dict[int, float]) -> None:
-        kin = Kinematics(settings=settings)
-        self.tol = tuple(0.5 / spu + 1e-3 for spu in kin.steps_per_unit)
-
-    def start(self) -> dict[str, Any]:
-        self.client.link.drain(quiet_s=0.1, max_s=1.0)  # a boot banner from before we opened
-        banner = self.client.soft_reset()
-        try:
-            build = self.client.build_info()
-        except GrblError:
-            build = ""
-        return {"banner": banner, "build": build}
-
-    def settings(self) -> dict[int, float]:
-        s = self.client.settings()
-        self._set_tolerance(s)
-        return s
-
-    def home(self) -> None:
-        self.client.home(timeout=self.home_s)
-
-    def move(self, target: MachinePos, timeout: float) -> Status:
-        self.client.move_to(*target.as_tuple())
-        return self.client.wait_idle(target.as_tuple(), timeout=timeout, tol=self.tol)
-
-    def status(self) -> Status:
-        return self.client.status()
-
-    def recover(self) -> None:
-        self.client.soft_reset()
-        self.home()
-
-    def reconnect(self, total_s: float) -> None:
-        self.client.link.reconnect(total_s)
-        self.client.link.drain(quiet_s=0.1, max_s=1.0)
-        self.client.soft_reset()
-
-
-class SerialDroplet:
-    """RnbDevice over the RX Droplet's console."""
-
-    def __init__(self, link: Link, config: RigConfig):
-        t, m = config.timeouts, config.measure
-        self.client = DropletClient(link, line_timeout=t.line_s, measure_timeout=t.measure_s)
-        self.use_batch = m.batch
-        self.want_checksum = m.checksum
-        self.max_batch = m.max_batch
-
-    START_TRIES = 5   # a garbled or lost reply during the handshake is asked again
-
-    def start(self) -> dict[str, Any]:
-        tries = 0
-        while True:
-            self.client.resync_quick()
-            try:
-                ident = self.client.get_id()
-                # a device that has checksums must end up with them on: a garbled
-                # answer to rnb_ck is asked again, never taken for "not supported"
-                ck = self.client.enable_checksum(True) if self.want_checksum else False
-                clk = self.client.clock()
-                return {"id": f"{ident:04X}", "checksum": ck, "clock": clk is not None}
-            except (ParseError, LinkTimeout):
-                tries += 1
-                if tries >= self.START_TRIES:
-                    raise
-
-    def measure(self, count: int, power: int) -> list[RnbResult | Exception]:
-        count = min(count, self.max_batch)
-        out: list[RnbResult | Exception] = []
-        if self.use_batch and self.client.has_batch is not False:
-            try:
-                for o in self.client.measure_batch(count, power):
-                    out.append(o)
-                return out
-            except UnknownCommand:
-                if out:
-                    raise
-            except (ParseError, LinkTimeout) as exc:
-                self.client.resync()
-                return out + [exc] * (count - len(out))
-        for _ in range(count):
-            try:
-                out.append(self.client.measure(power))
-            except RnbFailed as exc:
-                out.append(exc)
-            except (ParseError, LinkTimeout, UnknownCommand) as exc:
-                out.append(exc)
-                self.client.resync()
-        return out
-
-    def clock(self) -> float | None:
-        try:
-            return self.client.clock()
-        except (ParseError, LinkTimeout):
-            self.client.resync()
-            return None
-
-    def reconnect(self, total_s: float) -> None:
-        self.client.link.reconnect(total_s)
-        self.client.resync_quick()
-        if self.client.checksum:   # a Droplet that rebooted has them off again
-            for k in range(self.START_TRIES):
-                try:
-                    self.client.enable_checksum(True)
-                    break
-                except (ParseError, LinkTimeout) as exc:
-                    if k == self.START_TRIES - 1:
-                        raise LinkTimeout(f"droplet: no clean answer to rnb_ck 1 after the "
-                                          f"reconnect ({exc})") from exc
-                    self.client.resync_quick()
 
 
 # -- progress --------------------------------------------------------------------

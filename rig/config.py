@@ -89,7 +89,8 @@ class Run:
     # does, and each part costs ~10-20 ms (parquet + fsync): docs/performance.md
     flush_rows: int = 1000
     flush_s: float = 10.0
-    max_recoveries: int = 5       # re-homes / reconnects for one point before giving up
+    max_recoveries: int = 5       # re-homes / reconnects for one point before giving up on it
+    max_points_given_up: int = 3  # points given up in a row before the run stops
 
 
 @dataclass(frozen=True)

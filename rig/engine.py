@@ -1,157 +1,103 @@
 """The run engine: home, move, verify the encoder, measure with retries, write rows, recover.
 
 For each plan point: move (wait for Idle at the target), compare the encoder
-with the commanded X (a disagreement beyond the tolerance is missed steps:
-record it, re-home, move again), take the point's missing repeats (``rnb_n``
-batches when the firmware has them), check the encoder again, and hand the
-rows to the run store. A failed attempt is the firmware's error line, a
-timeout, a ParseError, or a matrix whose largest entry is background (< 7); a
-repeat gets up to 5 attempts (column ``attempts``), after which its row is
-written with status ``failed``. Matrices that pass but look wrong (TX id not
-the expected one, or row-sum bearing far from the rig's theta) are kept and
-flagged ``spurious``. A port that vanishes is reopened with backoff, a GRBL
-alarm is cleared by a soft reset and homing; either way the point is done again
-from the move (repeats already taken at a verified pose are kept). A stop
-request (SIGINT) finishes the current point and writes a clean stop.
+with the commanded X (a disagreement beyond the tolerance is missed steps),
+take the point's missing repeats (``rnb_n`` batches when the firmware has them),
+check the encoder again, and hand the rows to the run store. A failed attempt
+is the firmware's error line, a timeout, a rejected (corrupt, truncated,
+checksum-failing) line, a command the Droplet did not get as sent, or a matrix
+whose largest entry is background (< 7); a repeat gets up to 5 attempts
+(column ``attempts``), after which its row is written ``failed`` with a null
+matrix. Matrices that pass but look wrong (TX id not the expected one, or
+row-sum bearing far from the rig's theta) are kept and flagged ``spurious``.
 
-The devices are small runtime-checkable Protocols (GantryDevice, RnbDevice);
-SerialGantry and SerialDroplet implement them over real serial links, and
-tests use fakes.
+Every other fault (a lost port, an alarm, missed steps, a gantry timeout, a
+garbled gantry reply) goes through one retry-and-recover loop
+(``rig.recovery``): its policy says how the rig is brought back, then the point
+is done again from the move. A point whose recoveries run out has its missing
+repeats written ``failed`` and the sweep goes on; ``[run] max_points_given_up``
+such points in a row stop the run (EngineError). A stop request (SIGINT)
+finishes the current point and writes a clean stop.
+
+Module map: device protocols in ``rig.protocols``, serial adapters in
+``rig.serial_devices``, faults and the recovery loop in ``rig.recovery``, the
+counter in ``rig.tally``, ports and run directories in ``rig.session``. This
+module re-exports their public names, so ``from rig.engine import run_sweep``
+keeps working.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
-import platform
-import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from importlib import metadata as importlib_metadata
-from pathlib import Path
-from typing import Any, Callable, Iterator, Protocol, runtime_checkable
+from typing import Any, Callable
 
 import numpy as np
 
 from analysis.errors import InputError
 from rig.config import RigConfig
-from rig.droplet import CommandRefused, DropletClient, ParseError, RnbFailed, RnbResult, UnknownCommand
-from rig.gantry import GrblAlarm, GrblClient, GrblError, GrblProtocolError, Status
+from rig.droplet import CommandRefused, ParseError, RnbFailed, RnbResult
+from rig.gantry import GrblProtocolError, Status
 from rig.kinematics import Kinematics, MachinePos, Placement, wrap_rad
-from rig.link import Link, LinkLost, LinkTimeout, PortGone
-from rig.plans import PSI_DEG, Plan, Point, dry_run, plan_from_params
-from rig.runstore import INTENSITY_COLUMNS, RunStore
-from rig.serial_devices import SerialDroplet, SerialGantry
+from rig.link import LinkLost, LinkTimeout
+from rig.plans import PSI_DEG, Plan, Point, dry_run
+from rig.protocols import GantryDevice, RnbDevice
+from rig.recovery import (Action, EngineError, GaveUp, MissedSteps, PortLost, Recovery, Rule,
+                          tag)
+from rig.runstore import INTENSITY_COLUMNS, N, RunStore
+from rig.serial_devices import EchoMismatch, SerialDroplet, SerialGantry
+from rig.tally import Tally
+
+#: The old names of the one counter (a progress callback and stop.json both read it).
+Progress = Counts = Tally
+
+#: Result lines rejected in a row (no matrix accepted between) after which the Droplet is
+#: taken not to speak the protocol the host expects (another matrix size, checksums off):
+#: at 1e-3 corrupt bytes a 200-byte line fails 1 time in 5, so 15 in a row is ~1e-11.
+MAX_REJECTED_IN_A_ROW = 15
+CLOCK_READS = 3   # tries of the first clock read of a session
+ENCODER_POLLS = 3   # status polls for a report with the encoder field before it is a fault
 
 
-START_TRIES = 3   # handshakes (reset, $$, get_id, rnb_ck) before the rig is declared mute
-
-
-class EngineError(RuntimeError):
-    """The run cannot go on (recoveries exhausted, homing impossible)."""
-
-
-class PortLost(EngineError):
-    """A port vanished and did not come back within ``[timeouts] reconnect_s``: the run
-    stops cleanly (status ``port_lost``) and can be resumed once the device is back."""
-
-
-class MissedSteps(RuntimeError):
-    """The encoder disagrees with the commanded X beyond the tolerance."""
-
-    def __init__(self, cmd_x_mm: float, enc_x_mm: float, when: str):
-        self.cmd_x_mm, self.enc_x_mm, self.when = cmd_x_mm, enc_x_mm, when
-        super().__init__(f"missed steps {when}: X commanded {cmd_x_mm:.3f} mm, "
-                         f"encoder {enc_x_mm:.3f} mm")
-
-
-# -- device protocols ------------------------------------------------------------
-@runtime_checkable
-class GantryDevice(Protocol):
-    """What the engine needs from the gantry (positions in mm / deg, times in wall s)."""
-
-    def start(self) -> dict[str, Any]: ...          # reset, return identity {"banner", "build"}
-    def settings(self) -> dict[int, float]: ...
-    def home(self) -> None: ...
-    def move(self, target: MachinePos, timeout: float) -> Status: ...  # returns at Idle
-    def status(self) -> Status: ...
-    def recover(self) -> None: ...                  # clear an alarm: reset + home
-    def reconnect(self, total_s: float) -> None: ...
-
-
-@runtime_checkable
-class RnbDevice(Protocol):
-    """What the engine needs from the RX Droplet."""
-
-    def start(self) -> dict[str, Any]: ...          # identity {"id", "checksum", "clock"}
-    def measure(self, count: int, power: int) -> list[RnbResult | Exception]: ...
-    def clock(self) -> float | None: ...            # virtual seconds (None on hardware)
-    def reconnect(self, total_s: float) -> None: ...
-
-
-# -- progress --------------------------------------------------------------------
-@dataclass
-class Progress:
-    """Counts so far (a progress callback gets this after every point)."""
-
-    positions_total: int
-    measurements_total: int
-    positions_done: int = 0
-    measurements_done: int = 0
-    ok: int = 0
-    failed: int = 0
-    spurious: int = 0
-    retries: int = 0
-    rig_time_s: float = 0.0
-    wall_s: float = 0.0
-    point: int = -1
-
-
-@dataclass
-class Counts:
-    """Events of one engine run (stored in stop.json)."""
-
-    rows: int = 0
-    ok: int = 0
-    failed: int = 0
-    spurious: int = 0
-    retries: int = 0
-    missed_steps: int = 0
-    alarms: int = 0
-    reconnects: int = 0
-    homings: int = 0
-    #: failed attempts by cause (each one was retried or ended in a failed row)
-    rejected_lines: int = 0      # corrupt, truncated or checksum-failing lines: never accepted
-    rnb_errors: int = 0          # the firmware's own error lines (gave up hearing TX)
-    timeouts: int = 0            # no line within the timeout
-    background: int = 0          # a matrix whose largest entry is background (not heard)
-
-    def as_dict(self) -> dict[str, int]:
-        return dict(self.__dict__)
-
-
-# -- the engine ------------------------------------------------------------------
-@dataclass
+@dataclass(kw_only=True)
 class Engine:
-    """Runs a plan on a gantry and an RX Droplet into a RunStore."""
+    """Runs a plan on a gantry and an RX Droplet into a RunStore.
+
+    `progress(tally)` is called after every point; `on_row(row)` with every row as it is
+    stored (a copy: the columns of ``rig.runstore.BASE_SCHEMA`` plus the plan's metadata)."""
 
     gantry: GantryDevice
     droplet: RnbDevice
     store: RunStore
     config: RigConfig = field(default_factory=RigConfig)
     kin: Kinematics | None = None
-    progress: Callable[[Progress], None] | None = None
-    sleep: Callable[[float], None] = time.sleep
+    progress: Callable[[Tally], None] | None = None
+    on_row: Callable[[dict[str, Any]], None] | None = None
 
     def __post_init__(self) -> None:
         if self.kin is None:
             self.kin = Kinematics(self.config.mount, self.config.gantry.settings)
-        self.counts = Counts()
+        self.tally = Tally()
+        self.recovery = Recovery(perform=self._perform, budget=self.config.run.max_recoveries)
         self._last_clock: float | None = None   # the droplet clock read after the last batch
         self._stop = threading.Event()
         self._pos = MachinePos(0.0, 0.0, 0.0)
+        self._rejected_in_a_row = 0
+        self._last_refusal: str | None = None
+        self._given_up_in_a_row = 0
+        self._has_encoder = False
+
+    @property
+    def counts(self) -> Tally:
+        """The session's counter (the old name)."""
+        return self.tally
+
+    @property
+    def last_progress(self) -> Tally:
+        """The session's counter (the old name)."""
+        return self.tally
 
     def request_stop(self) -> None:
         """Finish the current point, then stop cleanly."""
@@ -161,72 +107,74 @@ class Engine:
     def stop_requested(self) -> bool:
         return self._stop.is_set()
 
-    # -- device calls (a LinkLost is tagged with the device it came from) --------
-    def _gantry_call(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
-        try:
-            return fn(*args, **kw)
-        except LinkLost as exc:
-            exc.device = "gantry"
-            raise
-
-    def _droplet_call(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
-        try:
-            return fn(*args, **kw)
-        except LinkLost as exc:
-            exc.device = "droplet"
-            raise
-
-    # -- recovery helpers ----------------------------------------------------
-    def _home(self, why: str) -> None:
-        self.store.event("home", why=why)
-        self.gantry.home()
-        self.counts.homings += 1
+    # -- recovery ------------------------------------------------------------
+    def _homed(self) -> None:
+        self.tally.homings += 1
         self._pos = MachinePos(0.0, 0.0, 0.0)
 
-    def _recover(self, exc: Exception, point: int) -> None:
-        """Bring the rig back to a known state after `exc` (then the point is redone)."""
-        r = self.config.timeouts.reconnect_s
-        if isinstance(exc, LinkLost):
-            self.counts.reconnects += 1
-            self.store.event("reconnect", point=point, error=str(exc))
-            if getattr(exc, "device", "gantry") == "droplet":
-                self.droplet.reconnect(r)
-                try:  # the gantry may have gone too (one USB hub): a status poll tells
-                    self.gantry.status()
-                except LinkLost:
-                    self.gantry.reconnect(r)
-            else:
-                self.gantry.reconnect(r)
-            self._home("reconnect")
-        elif isinstance(exc, GrblAlarm):
-            self.counts.alarms += 1
-            self.store.event("alarm", point=point, error=str(exc))
-            self.gantry.recover()
-            self.counts.homings += 1
-            self._pos = MachinePos(0.0, 0.0, 0.0)
-        elif isinstance(exc, MissedSteps):
-            self.counts.missed_steps += 1
-            self.store.event("missed_steps", point=point, cmd_x_mm=exc.cmd_x_mm,
-                             enc_x_mm=exc.enc_x_mm, when=exc.when)
-            self._home("missed steps")
-        elif isinstance(exc, LinkTimeout):
-            self.store.event("gantry_timeout", point=point, error=str(exc))
-            self.gantry.recover()
-            self.counts.homings += 1
-            self._pos = MachinePos(0.0, 0.0, 0.0)
+    def _home(self, why: str) -> None:
+        self.store.event("home", why=why)
+        tag("gantry", self.gantry.home)
+        self._homed()
 
-    def _check_encoder(self, st: Status, place: Placement, when: str) -> None:
+    def _perform(self, rule: Rule, exc: BaseException, point: int) -> None:
+        """Bring the rig back to a known state after `exc`, as `rule` says."""
+        self.tally.add(rule.count)
+        info: dict[str, Any] = {"point": point, "error": str(exc)}
+        if isinstance(exc, MissedSteps):
+            info.update(cmd_x_mm=exc.cmd_x_mm, enc_x_mm=exc.enc_x_mm, when=exc.when)
+        self.store.event(rule.event, **info)
+        r = self.config.timeouts.reconnect_s
+        if rule.action is Action.RECONNECT:
+            if getattr(exc, "device", "gantry") == "droplet":
+                tag("droplet", self.droplet.reconnect, r)
+                try:  # the gantry may have gone too (one USB hub): a status poll tells
+                    tag("gantry", self.gantry.status)
+                except LinkLost:
+                    tag("gantry", self.gantry.reconnect, r)
+            else:
+                tag("gantry", self.gantry.reconnect, r)
+            self._home("reconnect")
+        elif rule.action is Action.RESET:
+            tag("gantry", self.gantry.recover)
+            self._homed()
+        elif rule.action is Action.HOME:
+            self._home(rule.event.replace("_", " "))
+
+    def _guard(self, point: int, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)`` outside a point (start homing, clock reads), recovering like a point
+        does; EngineError (GaveUp) when the recoveries run out, PortLost when a port stays away."""
+        return self.recovery.attempt(lambda: fn(*args), point=point,
+                                     where=f"point {point}" if point >= 0 else "start")
+
+    # -- moving --------------------------------------------------------------
+    def _check_encoder(self, st: Status, place: Placement, when: str) -> Status:
+        """`st`, or a fresh status when `st` lost the encoder field of a gantry that has one
+        (a garbled field name); MissedSteps when the encoder disagrees with the command."""
+        if st.enc_x_mm is None and self._has_encoder:
+            for _ in range(ENCODER_POLLS):
+                st = tag("gantry", self.gantry.status)
+                if st.enc_x_mm is not None:
+                    break
+            else:
+                raise GrblProtocolError(f"{ENCODER_POLLS} status reports without the encoder "
+                                        f"field (last: {st.fields})")
         if st.enc_x_mm is None:
-            return
+            return st
         if abs(st.enc_x_mm - place.machine.x_mm) > self.config.gantry.encoder_tolerance_mm:
             raise MissedSteps(place.machine.x_mm, st.enc_x_mm, when)
+        return st
 
     def _move(self, place: Placement) -> Status:
         t = self.kin.move_time(self._pos, place.machine) * 1.5 + self.config.timeouts.move_margin_s
-        st = self._gantry_call(self.gantry.move, place.machine, timeout=t)
+        st = tag("gantry", self.gantry.move, place.machine, timeout=t)
         self._pos = place.machine
-        self._check_encoder(st, place, "after the move")
-        return st
+        return self._check_encoder(st, place, "after the move")
+
+    def _probe_encoder(self) -> None:
+        """Whether the gantry reports an encoder (two polls: one garbled report is not proof)."""
+        self._has_encoder = any(tag("gantry", self.gantry.status).enc_x_mm is not None
+                                for _ in range(2))
 
     # -- measuring -----------------------------------------------------------
     def _spurious(self, res: RnbResult, place: Placement) -> bool:
@@ -241,11 +189,13 @@ class Engine:
         off = abs(wrap_rad(bearing - place.real.theta))
         return math.degrees(off) > self.config.measure.spurious_bearing_deg
 
-    def _row(self, pt: Point, place: Placement, st: Status, repeat: int, attempts: int,
+    def _row(self, pt: Point, place: Placement, st: Status | None, repeat: int, attempts: int,
              status: str, res: RnbResult | None, L: np.ndarray | None, spurious: bool,
              t_virtual: float | None, t_wall: float) -> dict[str, Any]:
+        """One stored row; `st` None when no status was read (a point given up), `L` None
+        for a failed row (its 36 intensity columns are null)."""
         m = place.machine
-        enc = st.enc_x_mm
+        enc = st.enc_x_mm if st is not None else None
         real = self.kin.pose_of(m.x_mm, m.y_deg, m.z_deg, enc)
         row: dict[str, Any] = {
             "point": pt.index, "repeat": repeat, "attempts": attempts, "status": status,
@@ -264,110 +214,127 @@ class Engine:
             "fw_id": res.tx_id if res else None,
             "t_virtual_s": t_virtual, "t_wall_s": t_wall,
         }
-        mat = L if L is not None else np.zeros((6, 6), dtype=np.int64)
-        for c, v in zip(INTENSITY_COLUMNS, mat.reshape(-1).tolist()):
-            row[c] = v
+        if L is None:
+            row.update(dict.fromkeys(INTENSITY_COLUMNS))
+        else:
+            row.update(zip(INTENSITY_COLUMNS, L.reshape(-1).tolist()))
         for k, v in pt.metadata.items():
             row.setdefault(k, v)
         return row
 
+    def _count_failure(self, out: object) -> None:
+        """Count one failed attempt by its cause; stop when the Droplet never answers right."""
+        t = self.tally
+        if isinstance(out, RnbResult):
+            t.background += 1
+        elif isinstance(out, RnbFailed):
+            t.rnb_errors += 1
+        elif isinstance(out, LinkTimeout):
+            t.timeouts += 1
+        elif isinstance(out, (EchoMismatch, CommandRefused)):
+            t.garbled_commands += 1
+        else:                                   # ParseError: a corrupt line, rejected
+            t.rejected_lines += 1
+        if isinstance(out, ParseError) and not isinstance(out, EchoMismatch):
+            self._rejected_in_a_row += 1
+            if self._rejected_in_a_row >= MAX_REJECTED_IN_A_ROW:
+                raise EngineError(f"{self._rejected_in_a_row} result lines in a row rejected "
+                                  f"(last: {out}): the Droplet does not answer in the protocol "
+                                  f"the host expects (a {N}x{N} matrix, checksums)")
+
+    def _check_refusals(self, outcomes: list[Any]) -> None:
+        """A refusal (``ERROR: bad argument``, ``no amplitude table``) of a garbled command is
+        one failed attempt; the same refusal twice in a row is the device refusing the request
+        itself (a power it has no table for): retrying cannot help, the run stops."""
+        refused = [str(o) for o in outcomes if isinstance(o, CommandRefused)]
+        if self._last_refusal is not None and self._last_refusal in refused:
+            raise EngineError(f"the Droplet refuses the request: {self._last_refusal}")
+        self._last_refusal = refused[0] if refused else None
+
     def _measure(self, pt: Point, place: Placement, st: Status, pending: list[int],
-                 attempts: dict[int, int], last_L: dict[int, np.ndarray],
-                 rows: list[dict[str, Any]]) -> None:
+                 attempts: dict[int, int], rows: list[dict[str, Any]]) -> None:
         """Take matrices until every repeat in `pending` is ok or out of attempts."""
         mcfg = self.config.measure
         while pending:
-            outcomes = self._droplet_call(self.droplet.measure, len(pending), pt.power)
+            outcomes = tag("droplet", self.droplet.measure, len(pending), pt.power)
             t_wall = time.time()
-            t_virtual = self._droplet_call(self.droplet.clock)
+            t_virtual = tag("droplet", self.droplet.clock)
             self._last_clock = t_virtual
+            self._check_refusals(outcomes)
             used = 0
             for rep, out in zip(list(pending), outcomes):
                 used += 1
                 attempts[rep] += 1
-                good = isinstance(out, RnbResult) and out.peak >= mcfg.background
                 if isinstance(out, RnbResult):
-                    last_L[rep] = out.L
-                if not good:
-                    self._count_failure(out)
-                if good:
+                    self._rejected_in_a_row = 0
+                if isinstance(out, RnbResult) and out.peak >= mcfg.background:
                     spur = self._spurious(out, place)
                     rows.append(self._row(pt, place, st, rep, attempts[rep], "ok", out, out.L,
                                           spur, t_virtual, t_wall))
                     pending.remove(rep)
-                elif attempts[rep] >= mcfg.attempts:
+                    continue
+                self._count_failure(out)
+                if attempts[rep] >= mcfg.attempts:
                     rows.append(self._row(pt, place, st, rep, attempts[rep], "failed", None,
-                                          last_L.get(rep), False, t_virtual, t_wall))
+                                          None, False, t_virtual, t_wall))
                     pending.remove(rep)
             if used == 0:  # the device returned nothing: count an attempt for everyone
                 for rep in list(pending):
                     attempts[rep] += 1
                     if attempts[rep] >= mcfg.attempts:
                         rows.append(self._row(pt, place, st, rep, attempts[rep], "failed", None,
-                                              last_L.get(rep), False, t_virtual, t_wall))
+                                              None, False, t_virtual, t_wall))
                         pending.remove(rep)
 
     def _do_point(self, pt: Point, place: Placement, todo: list[int]) -> list[dict[str, Any]]:
         """All rows for the `todo` repeats of one point, recovering as needed.
 
-        After a vanished port the repeats already taken are kept (they were taken at a pose
-        the encoder had verified); after an alarm, missed steps or a gantry timeout the
-        pose is in doubt and this attempt's rows are dropped."""
+        The policy says which faults keep the repeats already taken (a vanished port: they
+        were taken at a pose the encoder had verified) and which drop the interrupted
+        attempt's rows (an alarm, missed steps, a gantry timeout: the pose is in doubt). When
+        the recoveries run out, the repeats still missing are written ``failed``."""
         kept: list[dict[str, Any]] = []
+        rows: list[dict[str, Any]] = []
         attempts = {r: 0 for r in todo}
-        last_L: dict[int, np.ndarray] = {}
-        recoveries = 0
-        to_recover: Exception | None = None
-        while True:
-            have = {row["repeat"] for row in kept}
-            pending = [r for r in todo if r not in have]
-            rows: list[dict[str, Any]] = []
-            try:
-                if to_recover is not None:   # inside the try: a fault while recovering
-                    self._recover(to_recover, pt.index)   # is one more recovery
-                    to_recover = None
-                st = self._move(place)
-                self._measure(pt, place, st, pending, attempts, last_L, rows)
-                after = self._gantry_call(self.gantry.status)
-                self._check_encoder(after, place, "after measuring")
-                kept += rows
-                return sorted(kept, key=lambda r: r["repeat"])
-            except PortGone as exc:
-                raise PortLost(str(exc)) from exc
-            except (LinkLost, GrblAlarm, MissedSteps, LinkTimeout) as exc:
-                if isinstance(exc, LinkLost):
-                    kept += rows
-                recoveries += 1
-                if recoveries > self.config.run.max_recoveries:
-                    raise EngineError(f"point {pt.index}: gave up after {recoveries - 1} "
-                                      f"recoveries ({exc})") from exc
-                have = {row["repeat"] for row in kept}
-                for r in todo:
-                    if r not in have:
-                        attempts[r] = 0
-                to_recover = exc
 
-    def _guard(self, point: int, fn: Callable[..., Any], *args: Any) -> Any:
-        """``fn(*args)`` outside a point (start homing, clock reads), recovering from a lost
-        port, an alarm or a timeout like a point does (PortLost when a port stays away)."""
-        recoveries = 0
-        to_recover: Exception | None = None
-        while True:
-            try:
-                if to_recover is not None:
-                    self._recover(to_recover, point)
-                    to_recover = None
-                return fn(*args)
-            except PortGone as exc:
-                raise PortLost(str(exc)) from exc
-            except (LinkLost, GrblAlarm, MissedSteps, LinkTimeout) as exc:
-                recoveries += 1
-                if recoveries > self.config.run.max_recoveries:
-                    raise EngineError(f"gave up after {recoveries - 1} recoveries ({exc})") from exc
-                to_recover = exc
+        def missing() -> list[int]:
+            have = {row["repeat"] for row in kept}
+            return [r for r in todo if r not in have]
+
+        def step() -> list[dict[str, Any]]:
+            rows.clear()
+            st = self._move(place)
+            self._measure(pt, place, st, missing(), attempts, rows)
+            after = tag("gantry", self.gantry.status)
+            self._check_encoder(after, place, "after measuring")
+            return kept + rows
+
+        def on_fault(exc: BaseException, rule: Rule) -> None:
+            if rule.keep_rows:
+                kept.extend(rows)
+            rows.clear()
+            for r in missing():
+                attempts[r] = 0
+
+        try:
+            out = self.recovery.attempt(step, point=pt.index, where=f"point {pt.index}",
+                                        on_fault=on_fault)
+            self._given_up_in_a_row = 0
+        except GaveUp as exc:
+            self.tally.points_given_up += 1
+            self._given_up_in_a_row += 1
+            self.store.event("point_given_up", point=pt.index, error=str(exc),
+                             repeats=len(missing()))
+            if self._given_up_in_a_row >= self.config.run.max_points_given_up:
+                raise EngineError(f"{self._given_up_in_a_row} points in a row given up, "
+                                  f"last: {exc}") from exc.cause
+            t_wall = time.time()
+            out = kept + [self._row(pt, place, None, r, max(1, attempts[r]), "failed", None,
+                                    None, False, None, t_wall) for r in missing()]
+        return sorted(out, key=lambda r: r["repeat"])
 
     # -- the run -------------------------------------------------------------
-    def run(self, plan: Plan) -> Counts:
+    def run(self, plan: Plan) -> Tally:
         """Run `plan` (skipping the (point, repeat) pairs already in the store).
 
         Every point is checked against the travel first (InputError if any is out)."""
@@ -377,258 +344,66 @@ class Engine:
             raise InputError(f"plan {plan.name!r}: {len(check.violations)} point(s) out of "
                              f"travel, first: point {i}: {msg}")
         done = self.store.done_pairs()
-        prog = Progress(positions_total=check.positions, measurements_total=check.measurements)
-        self.last_progress = prog        # also when the run stops with an error
+        tally = self.tally
+        tally.positions_total, tally.measurements_total = check.positions, check.measurements
+        # what earlier sessions measured counts as done from the start (a progress bar's rate
+        # is this session's own)
+        tally.measurements_done = sum(1 for pt in plan.points() for r in range(pt.repeats)
+                                      if (pt.index, r) in done)
         t0 = time.monotonic()
-        clock0 = self._guard(-1, self._droplet_call, self.droplet.clock)
+        clock0 = None
+        for _ in range(CLOCK_READS):   # a garbled answer reads None, like a Droplet without one
+            clock0 = self._guard(-1, tag, "droplet", self.droplet.clock)
+            if clock0 is not None:
+                break
         self._guard(-1, self._home, "start")
+        self._guard(-1, self._probe_encoder)
         rcfg = self.config.run
         for pt in plan.points():
             if self.stop_requested:
                 break
             todo = [r for r in range(pt.repeats) if (pt.index, r) not in done]
-            prog.point = pt.index
+            tally.point = pt.index
             if todo:
                 place = self.kin.place(pt.pose)
                 self._last_clock = None
                 for row in self._do_point(pt, place, todo):
                     self.store.add(row)
-                    self._count(row, prog)
+                    tally.count_row(row)
+                    if self.on_row is not None:
+                        self.on_row(dict(row))
                 self.store.maybe_flush(rcfg.flush_rows, rcfg.flush_s)
                 # the clock read after the point's last batch (no virtual time passes in the
                 # status poll after it), else ask: one round trip a point saved
                 clk = self._last_clock
                 if clk is None and clock0 is not None:
-                    clk = self._guard(pt.index, self._droplet_call, self.droplet.clock)
+                    clk = self._guard(pt.index, tag, "droplet", self.droplet.clock)
                 if clk is not None:
-                    prog.rig_time_s = clk - clock0
-            prog.measurements_done += pt.repeats - len(todo)
-            prog.positions_done += 1
-            prog.wall_s = time.monotonic() - t0
+                    if clock0 is None:     # the clock answered only now: rig time from here
+                        clock0 = clk - tally.rig_time_s
+                    tally.rig_time_s = clk - clock0
+            tally.positions_done += 1
+            tally.wall_s = time.monotonic() - t0
             if clock0 is None:
-                prog.rig_time_s = prog.wall_s
+                tally.rig_time_s = tally.wall_s
             if self.progress is not None:
-                self.progress(prog)
+                self.progress(tally)
         self.store.flush()
-        self.last_progress = prog
-        return self.counts
-
-    def _count_failure(self, out: object) -> None:
-        """Count one failed attempt by its cause."""
-        c = self.counts
-        if isinstance(out, RnbResult):
-            c.background += 1
-        elif isinstance(out, RnbFailed):
-            c.rnb_errors += 1
-        elif isinstance(out, LinkTimeout):
-            c.timeouts += 1
-        else:                                   # ParseError: a corrupt line, rejected
-            c.rejected_lines += 1
-
-    def _count(self, row: dict[str, Any], prog: Progress) -> None:
-        c = self.counts
-        c.rows += 1
-        c.retries += row["attempts"] - 1
-        prog.retries += row["attempts"] - 1
-        prog.measurements_done += 1
-        if row["status"] == "ok":
-            c.ok += 1
-            prog.ok += 1
-            if row["spurious"]:
-                c.spurious += 1
-                prog.spurious += 1
-        else:
-            c.failed += 1
-            prog.failed += 1
+        return tally
 
 
-# -- orchestration: ports in, run directory out --------------------------------
-@dataclass
-class SweepResult:
-    """What run_sweep did: the run directory, how it ended, and the counts of this session."""
-
-    run_dir: Path
-    status: str              # "complete", "interrupted" or "error"
-    counts: Counts
-    progress: Progress | None
+# the session layer, re-exported lazily (it imports this module): ``from rig.engine import
+# run_sweep`` keeps working
+_SESSION_NAMES = ("START_TRIES", "SweepResult", "run_sweep", "run_emulated", "versions")
 
 
-def versions() -> dict[str, str]:
-    """Versions of this toolchain, Python and the libraries that touch the data."""
-    out = {"python": platform.python_version()}
-    for dist in ("droplet-rig", "numpy", "pandas", "pyarrow", "pyserial"):
-        try:
-            out[dist] = importlib_metadata.version(dist)
-        except importlib_metadata.PackageNotFoundError:
-            out[dist] = "unknown"
-    return out
+def __getattr__(name: str) -> Any:
+    if name in _SESSION_NAMES:
+        import rig.session
+        return getattr(rig.session, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-@contextlib.contextmanager
-def _stop_on_sigint(engine: Engine, enabled: bool) -> Iterator[None]:
-    """First Ctrl-C: finish the current point and stop cleanly; second: abort."""
-    if not enabled or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        if engine.stop_requested:
-            raise KeyboardInterrupt
-        engine.request_stop()
-        print("droplet-rig: stopping after the current point (Ctrl-C again to abort)",
-              file=sys.stderr, flush=True)
-
-    old = signal.signal(signal.SIGINT, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, old)
-
-
-def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: str | Path, *,
-              config: RigConfig | None = None, seed: int | None = None,
-              progress: Callable[[Progress], None] | None = None, resume: bool = False,
-              extra: dict[str, Any] | None = None, handle_sigint: bool = True,
-              opener: Callable[[str], Any] | None = None) -> SweepResult:
-    """Run `plan` on the rig behind two serial ports into the run directory `out_dir`.
-
-    With `resume`, `out_dir` is an existing run: its plan and configuration come from
-    start.json (`plan` may be None; if given, its name must match) and the (point, repeat)
-    pairs on disk are skipped. A new `out_dir` must not exist. Bad input raises InputError
-    before anything is written; a run that cannot go on raises EngineError after writing
-    stop.json with status "error".
-    """
-    from rig.config import config_from_snapshot
-    from rig.runstore import read_start
-
-    out = Path(out_dir)
-    start: dict[str, Any] | None = None
-    if resume:
-        start = read_start(out)
-        try:
-            stored = plan_from_params(start["plan"]["name"], start["plan"]["params"])
-        except (KeyError, TypeError):
-            raise InputError(f"{out}/start.json: no plan recorded") from None
-        if plan is not None and plan.name != stored.name:
-            raise InputError(f"{out} is a {stored.name!r} run, not {plan.name!r}")
-        plan = stored
-        if config is None:
-            config = config_from_snapshot(start.get("config", {}))
-    else:
-        if plan is None:
-            raise InputError("no plan given")
-        if out.exists():
-            raise InputError(f"{out}: already exists (use --resume {out} to continue a run)")
-        if not out.parent.is_dir():
-            raise InputError(f"{out.parent}: no such directory")
-    config = config or RigConfig()
-
-    glink = Link(gantry_port, opener=opener, name="gantry")
-    try:
-        dlink = Link(droplet_port, opener=opener, name="droplet")
-    except BaseException:
-        glink.close()
-        raise
-    store: RunStore | None = None
-    engine: Engine | None = None
-    status = "error"
-    error: str | None = None
-    t0 = time.monotonic()
-    try:
-        gantry = SerialGantry(glink, config)
-        droplet = SerialDroplet(dlink, config)
-        tries = 0
-        while True:   # the handshake, asked again after a garbled reply or a lost port
-            try:
-                gid = gantry.start()
-                config = config.with_settings(gantry.settings())
-                did = droplet.start()
-                break
-            except PortGone as exc:
-                raise PortLost(str(exc)) from exc
-            except (LinkLost, LinkTimeout, GrblError, GrblAlarm, GrblProtocolError,
-                    ParseError) as exc:
-                tries += 1
-                if tries >= START_TRIES:
-                    raise EngineError(f"the rig did not answer as expected: {exc}") from exc
-                if isinstance(exc, LinkLost):
-                    for link in (glink, dlink):
-                        try:
-                            link.reconnect(config.timeouts.reconnect_s)
-                        except PortGone as gone:
-                            raise PortLost(str(gone)) from gone
-        devices = {"gantry": {"port": gantry_port, **gid}, "droplet": {"port": droplet_port, **did}}
-        kin = Kinematics(config.mount, config.gantry.settings)
-        check = dry_run(plan, kin)
-        if check.violations:
-            i, msg = check.violations[0]
-            raise InputError(f"plan {plan.name!r}: {len(check.violations)} point(s) out of "
-                             f"travel, first: point {i}: {msg}")
-        if resume:
-            store = RunStore.open(out)
-            store.event("resume", devices=devices, done=len(store.done_pairs()))
-            store.event("session_start", resume=True)
-        else:
-            store = RunStore.create(out, {
-                "format": 1,
-                "plan": {"name": plan.name, "params": plan.params},
-                "positions": check.positions, "measurements": check.measurements,
-                "config": config.snapshot(), "seed": seed, "versions": versions(),
-                "devices": devices, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                **(extra or {}),
-            })
-            store.event("session_start", resume=False)
-        engine = Engine(gantry, droplet, store, config, kin, progress)
-        with _stop_on_sigint(engine, handle_sigint):
-            engine.run(plan)
-        status = "interrupted" if engine.stop_requested else "complete"
-    except KeyboardInterrupt:
-        status = "interrupted"
-        raise
-    except PortLost as exc:
-        status, error = "port_lost", str(exc)
-        raise
-    except EngineError as exc:
-        error = str(exc)
-        raise
-    except (LinkLost, LinkTimeout, GrblError, GrblAlarm, CommandRefused) as exc:
-        error = str(exc)
-        raise EngineError(str(exc)) from exc
-    finally:
-        if store is not None:
-            counts = engine.counts.as_dict() if engine else {}
-            prog = getattr(engine, "last_progress", None) if engine else None
-            info = {**counts, "wall_s": time.monotonic() - t0,
-                    "rig_time_s": prog.rig_time_s if prog else None,
-                    "positions_done": prog.positions_done if prog else None}
-            if error is not None:
-                info["error"] = error
-            store.finish(status, info)
-            store.event("session_end", status=status, **info)
-        glink.close()
-        dlink.close()
-    return SweepResult(out, status, engine.counts, getattr(engine, "last_progress", None))
-
-
-def run_emulated(plan: Plan | None, out_dir: str | Path, *, world: str | Path | None = None,
-                 seed: int | None = None, speedup: float | None = None,
-                 faults: dict[str, Any] | None = None, **kwargs: Any) -> SweepResult:
-    """run_sweep on an embedded emulator (firmware_sim.start_emulator, real ptys)."""
-    try:
-        import firmware_sim
-        start_emulator = firmware_sim.start_emulator
-    except (ImportError, AttributeError):
-        raise InputError("the emulator (firmware_sim.start_emulator) is not available") from None
-    world = str(Path(world).resolve()) if world else None   # a resume may start elsewhere
-    extra = {"emulator": {"world": world, "seed": seed, "speedup": speedup, "faults": faults}}
-    try:
-        emu = start_emulator(world=world, seed=seed, speedup=speedup, faults=faults)
-    except firmware_sim.EmulatorError as exc:
-        if exc.returncode == 2:   # it refused its input (a bad world file or --fault)
-            reason = exc.reason.removeprefix("python -m firmware_sim: error: ")
-            raise InputError(f"{world}: {reason}" if world and reason.startswith("[")
-                             else reason or str(exc)) from None
-        raise EngineError(str(exc).splitlines()[0]) from None
-    with emu:
-        return run_sweep(plan, emu.gantry_port, emu.droplet_port, out_dir, seed=seed,
-                         extra=extra, **kwargs)
+__all__ = ["Engine", "EngineError", "PortLost", "MissedSteps", "GaveUp", "GantryDevice",
+           "RnbDevice", "SerialGantry", "SerialDroplet", "Tally", "Progress", "Counts",
+           *_SESSION_NAMES]

@@ -1,20 +1,30 @@
 """Run directories (DESIGN.md 8): start.json, parts/part-NNNNN.parquet, stop.json, events.jsonl.
 
-A part is written to a hidden temporary name in ``parts/``, fsynced, then
-renamed (os.replace) and the directory fsynced, so a crash never leaves a
-broken part; a leftover temporary file is ignored by readers and removed when
-the run is resumed. Parts are never rewritten. ``done_pairs`` is the set of
-(point, repeat) already on disk, which a resumed run skips.
+One writer at a time: a RunStore holds an exclusive lock (``fcntl.flock`` on
+``.lock`` in the run directory) from create/open to ``close()``; a second
+writer is refused with RunLocked. A part is written to a hidden temporary name
+in ``parts/``, fsynced, then linked to its final name only if that name does not
+exist yet (never overwriting: a taken name moves on to the next number), and
+the directory fsynced, so a crash never leaves a broken part; a leftover
+temporary file is ignored by readers and removed when the run is resumed.
+Parts are never rewritten. Each part is written with page checksums (CRC-32)
+and verified on read (a flipped bit is a one-line error naming the part), and
+carries the run's start.json, uid and session in its key-value metadata, so a
+part read alone still says what it is. ``done_pairs`` is the set of
+(point, repeat) already on disk, which a resumed run skips. The 36 intensity
+columns of a failed row are null.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
 import re
 import shutil
 import time
+import uuid
 from pathlib import Path
 from typing import Any, Callable
 
@@ -23,6 +33,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analysis.errors import InputError
+from analysis.files import fsync_dir, write_atomic, write_atomic_with
+from analysis.jsonsafe import json_safe
 
 N = 6
 INTENSITY_COLUMNS = [f"l_s{i}_e{j}" for i in range(N) for j in range(N)]
@@ -72,35 +84,38 @@ def rows_to_table(rows: list[dict[str, Any]]) -> pa.Table:
 
 
 def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(data, fh, indent=2, sort_keys=True, default=_json_default)
-        fh.write("\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    write_atomic(path, json.dumps(json_safe(data), indent=2, sort_keys=True) + "\n")
 
 
-def _json_default(o: Any) -> Any:
-    if hasattr(o, "item"):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+#: Key-value metadata keys of every part.
+META_START, META_UID, META_SESSION = b"droplet_rig.start", b"droplet_rig.uid", b"droplet_rig.session"
+LOCK_NAME = ".lock"
 
 
-def _fsync_dir(path: Path) -> None:
+class RunLocked(InputError):
+    """Another session holds the run directory's lock (one writer at a time)."""
+
+
+def _lock(path: Path) -> int:
+    """Take the run directory's exclusive lock (the fd holds it); RunLocked if taken."""
+    fd = os.open(path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        fd = os.open(path, os.O_RDONLY)
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        try:
+            holder = os.read(fd, 200).decode("utf-8", "replace").strip()
+        finally:
+            os.close(fd)
+        raise RunLocked(f"{path}: another session is writing this run"
+                        + (f" ({holder})" if holder else "")
+                        + "; wait for it to end or stop it first") from None
     except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
         os.close(fd)
+        raise
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} since {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n"
+              .encode(), 0)
+    return fd
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -149,8 +164,7 @@ def _read_part(p: Path, columns: list[str] | None = None) -> pa.Table:
     try:
         schema = pq.read_schema(p)
     except (pa.ArrowException, OSError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise InputError(f"{p}: unreadable part: {first}") from None
+        raise InputError(f"{p}: unreadable part: {_first_line(exc)}") from None
     for name in (columns if columns is not None else _PART_KINDS):
         kind = _PART_KINDS.get(name)
         if kind is None:
@@ -161,10 +175,15 @@ def _read_part(p: Path, columns: list[str] | None = None) -> pa.Table:
         if not kind(schema.field(i).type):
             raise InputError(f"{p}: not a run part (column {name!r} is {schema.field(i).type})")
     try:
-        return pq.read_table(p, columns=columns)
+        return pq.read_table(p, columns=columns, page_checksum_verification=True)
     except (pa.ArrowException, OSError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise InputError(f"{p}: unreadable part: {first}") from None
+        what = "corrupt part" if "checksum" in str(exc).lower() else "unreadable part"
+        raise InputError(f"{p}: {what}: {_first_line(exc)}") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def load_run(path: str | Path) -> pd.DataFrame:
@@ -181,65 +200,99 @@ def load_run(path: str | Path) -> pd.DataFrame:
 
 
 class RunStore:
-    """Writes one run directory: buffered rows flushed into atomic parts."""
+    """Writes one run directory: buffered rows flushed into atomic parts, under the run's lock."""
 
-    def __init__(self, path: Path, start: dict[str, Any]):
+    def __init__(self, path: Path, start: dict[str, Any], *, lock_fd: int | None = None):
         self.path = path
         self.start = start
         self.parts_dir = path / "parts"
+        self.session = uuid.uuid4().hex
+        self._lock_fd = lock_fd
         self._rows: list[dict[str, Any]] = []
         self._last_flush = time.monotonic()
         existing = part_files(path)
         self._next = (int(PART_RE.match(existing[-1].name).group(1)) + 1) if existing else 0
+        self._meta = self._part_metadata()
         self.rows_written = 0
 
     # -- creation ------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, start: dict[str, Any]) -> "RunStore":
-        """Make a new run directory with start.json (refuses an existing path)."""
+        """Make a new run directory with start.json, locked (refuses an existing path)."""
         path = Path(path)
         if path.exists():
             raise InputError(f"{path}: already exists (use --resume {path} to continue a run)")
         if not path.parent.is_dir():
             raise InputError(f"{path.parent}: no such directory")
         # built under a hidden name and renamed: a crash never leaves a run directory
-        # without its start.json (which could be neither resumed nor re-created)
+        # without its start.json (which could be neither resumed nor re-created); the lock
+        # is taken before the rename, so no other session can open it in between
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir()
         (tmp / "parts").mkdir()
         _write_json_atomic(tmp / "start.json", start)
+        fd = _lock(tmp)
         try:
             os.rename(tmp, path)
         except OSError:
+            os.close(fd)
             shutil.rmtree(tmp, ignore_errors=True)
             raise InputError(f"{path}: already exists (use --resume {path} to continue a run)") from None
-        _fsync_dir(path.parent)
-        return cls(path, start)
+        fsync_dir(path.parent)
+        return cls(path, start, lock_fd=fd)
 
     @classmethod
     def open(cls, path: str | Path) -> "RunStore":
-        """Reopen a run directory to resume it: removes leftover temporary files and stop.json."""
+        """Reopen a run directory to resume it: takes its lock (RunLocked when another session
+        holds it), then removes leftover temporary files and ends a line cut by a kill."""
         path = Path(path)
         _check_run_dir(path)
-        start = _read_json(path / "start.json")
-        parts = path / "parts"
-        parts.mkdir(exist_ok=True)
-        for p in list(parts.iterdir()) + list(path.iterdir()):
-            if p.name.startswith(".") and ".tmp" in p.name and p.is_file():
-                p.unlink()
-        store = cls(path, start)
-        stop = path / "stop.json"
-        if stop.exists():
-            stop.unlink()
-        events = path / "events.jsonl"
-        if events.exists() and events.stat().st_size:
-            with open(events, "rb+") as fh:      # a line cut by a kill: end it, so the
-                fh.seek(-1, os.SEEK_END)         # next event starts on a line of its own
-                if fh.read(1) != b"\n":
-                    fh.write(b"\n")
-        return store
+        fd = _lock(path)
+        try:
+            start = _read_json(path / "start.json")
+            parts = path / "parts"
+            parts.mkdir(exist_ok=True)
+            for p in list(parts.iterdir()) + list(path.iterdir()):
+                if p.name.startswith(".") and ".tmp" in p.name and p.is_file():
+                    p.unlink()
+            events = path / "events.jsonl"
+            if events.exists() and events.stat().st_size:
+                with open(events, "rb+") as fh:      # a line cut by a kill: end it, so the
+                    fh.seek(-1, os.SEEK_END)         # next event starts on a line of its own
+                    if fh.read(1) != b"\n":
+                        fh.write(b"\n")
+            return cls(path, start, lock_fd=fd)
+        except BaseException:
+            os.close(fd)
+            raise
+
+    def record_resume(self, entry: dict[str, Any]) -> None:
+        """Append what this resume was given to start.json ``resumes`` (atomic rewrite) and
+        remove the previous session's stop.json: the run is being written again."""
+        self.start = {**self.start, "resumes": [*(self.start.get("resumes") or []), entry]}
+        _write_json_atomic(self.path / "start.json", self.start)
+        self._meta = self._part_metadata()
+        (self.path / "stop.json").unlink(missing_ok=True)
+
+    def close(self) -> None:
+        """Release the run directory's lock (rows still buffered are not written: flush first)."""
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def __enter__(self) -> "RunStore":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def _part_metadata(self) -> dict[bytes, bytes]:
+        start = json.dumps(json_safe(self.start), sort_keys=True)
+        return {META_START: start.encode("utf-8"),
+                META_UID: str(self.start.get("uid") or "").encode("utf-8"),
+                META_SESSION: self.session.encode("ascii")}
 
     # -- reading -------------------------------------------------------------
     def done_pairs(self) -> set[tuple[int, int]]:
@@ -264,20 +317,25 @@ class RunStore:
         return False
 
     def flush(self) -> Path | None:
-        """Write the buffered rows as the next part (atomic); None when nothing is buffered."""
+        """Write the buffered rows as the next part (atomic, never over an existing part);
+        None when nothing is buffered."""
         self._last_flush = time.monotonic()
         if not self._rows:
             return None
         table = rows_to_table(self._rows)
-        final = self.parts_dir / f"part-{self._next:05d}.parquet"
-        tmp = self.parts_dir / f".{final.name}.tmp-{os.getpid()}"
-        with open(tmp, "wb") as fh:
-            pq.write_table(table, fh, compression="zstd")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, final)
-        _fsync_dir(self.parts_dir)
-        self._next += 1
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), **self._meta})
+
+        def write(tmp: Path) -> None:
+            pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
+
+        while True:
+            final = self.parts_dir / f"part-{self._next:05d}.parquet"
+            self._next += 1
+            try:
+                write_atomic_with(final, write, exclusive=True)
+                break
+            except FileExistsError:
+                continue                      # a name taken (by another writer): the next one
         self.rows_written += len(self._rows)
         self._rows.clear()
         return final
@@ -286,14 +344,44 @@ class RunStore:
         """Append one line to events.jsonl (homing, missed steps, alarms, reconnects, resumes)."""
         rec = {"t_wall_s": time.time(), "event": kind, **info}
         with open(self.path / "events.jsonl", "a", encoding="utf-8") as fh:
-            fh.write(json.dumps(rec, default=_json_default) + "\n")
+            fh.write(json.dumps(json_safe(rec)) + "\n")
             fh.flush()
             os.fsync(fh.fileno())
 
     def finish(self, status: str, counts: dict[str, Any]) -> None:
-        """Flush and write stop.json (status: complete, interrupted or error)."""
+        """Flush and write stop.json (status: complete, interrupted, port_lost or error)."""
         self.flush()
         _write_json_atomic(self.path / "stop.json", {"status": status, **counts})
+
+
+def read_part_metadata(part: str | Path) -> dict[str, Any]:
+    """What a part says about itself: ``uid``, ``session`` and the run's ``start`` (start.json
+    as it was when the part was written); {} for a part written before parts carried them."""
+    p = Path(part)
+    try:
+        meta = pq.read_schema(p).metadata or {}
+    except (pa.ArrowException, OSError) as exc:
+        raise InputError(f"{p}: unreadable part: {_first_line(exc)}") from None
+    if META_START not in meta:
+        return {}
+    try:
+        start = json.loads(meta[META_START])
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise InputError(f"{p}: its start metadata is not valid JSON") from None
+    return {"uid": meta.get(META_UID, b"").decode("utf-8", "replace"),
+            "session": meta.get(META_SESSION, b"").decode("utf-8", "replace"), "start": start}
+
+
+def read_columns(path: str | Path, columns: list[str]) -> dict[str, list[Any]]:
+    """Some columns of every part of a run as lists (parts in order; no pandas)."""
+    path = Path(path)
+    _check_run_dir(path)
+    out: dict[str, list[Any]] = {c: [] for c in columns}
+    for p in part_files(path):
+        t = _read_part(p)
+        for c in columns:
+            out[c] += t.column(c).to_pylist() if c in t.column_names else [None] * t.num_rows
+    return out
 
 
 def read_start(path: str | Path) -> dict[str, Any]:
@@ -346,7 +434,12 @@ def summarize(path: str | Path) -> dict[str, Any]:
     complete = stop is not None and stop.get("status") == "complete" and not (planned - done)
     return {
         "run_dir": str(path),
+        "uid": start.get("uid"),
+        "md": start.get("md") or {},
         "plan": start.get("plan", {}).get("name"),
+        # distinct (point, repeat) pairs of the plan on disk, and rows beyond one a pair
+        "measured": len(done & planned) if planned else len(done),
+        "duplicates": len(df) - len(done),
         "positions_planned": n_positions,
         "positions_measured": int(df["point"].nunique()) if len(df) else 0,
         "measurements_planned": len(planned) if planned else None,
@@ -368,5 +461,6 @@ def summarize(path: str | Path) -> dict[str, Any]:
 
 
 #: Per-session counts (stop.json, session_end events) that `droplet-rig runs` reports.
-FAULT_COUNTS = ("rejected_lines", "rnb_errors", "timeouts", "background",
-                "reconnects", "alarms", "missed_steps")
+FAULT_COUNTS = ("rejected_lines", "garbled_commands", "garbled_replies", "rnb_errors",
+                "timeouts", "background", "reconnects", "alarms", "missed_steps",
+                "points_given_up")

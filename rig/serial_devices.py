@@ -10,13 +10,46 @@ from __future__ import annotations
 from typing import Any
 
 from rig.config import RigConfig
-from rig.droplet import DropletClient, ParseError, RnbFailed, RnbResult, UnknownCommand
+from rig.droplet import (CommandRefused, DropletClient, ParseError, RnbFailed, RnbResult,
+                         UnknownCommand)
 from rig.gantry import GrblClient, GrblError, Status
 from rig.kinematics import Kinematics, MachinePos
 from rig.link import Link, LinkTimeout
 
+__all__ = ["SerialGantry", "SerialDroplet", "CheckedDropletClient", "EchoMismatch"]
 
-# -- serial implementations ------------------------------------------------------
+
+class EchoMismatch(ParseError):
+    """The echo of a measuring command is not exactly what was sent: the device may have run
+    it with other arguments (another power), so what it answers is discarded."""
+
+
+class CheckedDropletClient(DropletClient):
+    """A DropletClient that checks the echo of every measuring command (``rnb_c``, ``rnb_n``).
+
+    The console echoes the line it received, so the echo is the one place the host can
+    see the arguments the firmware will use. A corrupted ``rnb_c 255`` may run at power
+    250 on firmware that ``atoi``s its argument; the measurement would be wrong with
+    nothing to show it. Any other echo (a changed byte, a missing echo, a stale line
+    first) raises EchoMismatch, a ParseError: the attempt fails and the caller resyncs.
+    A correct command whose echo was garbled on the way back is lost too: one more try."""
+
+    MEASURING = ("rnb_c", "rnb_n")
+
+    def send(self, text: str) -> None:
+        if text.split(" ", 1)[0] not in self.MEASURING:
+            super().send(text)
+            return
+        self.link.write(text.encode("ascii") + b"\n")
+        try:
+            line = self.link.readline(self.line_timeout)
+        except LinkTimeout:
+            raise EchoMismatch(f"{self.link.name}: no echo of {text!r}") from None
+        got = line.decode("ascii", errors="replace").strip()
+        if got != text:
+            raise EchoMismatch(f"{self.link.name}: echo {got[:40]!r} of {text!r}")
+
+
 class SerialGantry:
     """GantryDevice over a GRBL link."""
 
@@ -70,7 +103,8 @@ class SerialDroplet:
 
     def __init__(self, link: Link, config: RigConfig):
         t, m = config.timeouts, config.measure
-        self.client = DropletClient(link, line_timeout=t.line_s, measure_timeout=t.measure_s)
+        self.client = CheckedDropletClient(link, line_timeout=t.line_s,
+                                           measure_timeout=t.measure_s)
         self.use_batch = m.batch
         self.want_checksum = m.checksum
         self.max_batch = m.max_batch
@@ -104,7 +138,7 @@ class SerialDroplet:
             except UnknownCommand:
                 if out:
                     raise
-            except (ParseError, LinkTimeout) as exc:
+            except (ParseError, LinkTimeout, CommandRefused) as exc:
                 self.client.resync()
                 return out + [exc] * (count - len(out))
         for _ in range(count):
@@ -112,7 +146,7 @@ class SerialDroplet:
                 out.append(self.client.measure(power))
             except RnbFailed as exc:
                 out.append(exc)
-            except (ParseError, LinkTimeout, UnknownCommand) as exc:
+            except (ParseError, LinkTimeout, UnknownCommand, CommandRefused) as exc:
                 out.append(exc)
                 self.client.resync()
         return out

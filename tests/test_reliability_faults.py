@@ -83,7 +83,8 @@ def test_serial_faults_never_let_a_corrupt_matrix_through(tmp_path, fault):
     assert len(acc) == len(df[df.status == "ok"]) > 0
     assert is_subsequence(acc, sent), "an accepted matrix is not one the emulator sent"
     # every failed attempt was retried and counted by its cause
-    failures = stop["rejected_lines"] + stop["rnb_errors"] + stop["timeouts"] + stop["background"]
+    failures = (stop["rejected_lines"] + stop["garbled_commands"] + stop["rnb_errors"]
+                + stop["timeouts"] + stop["background"])
     assert int(df.attempts.sum()) - int((df.status == "ok").sum()) == failures
     assert stop["rejected_lines"] > 0 and stop["retries"] == int((df.attempts - 1).sum())
     assert (df[df.status == "failed"].attempts == 5).all()

@@ -332,7 +332,7 @@ def test_names_from_plan_files_cannot_move_output_out_of_the_run_directory(tmp_p
     new = {p for p in tmp_path.rglob("*")} - before
     assert new and all(p == out or out in p.parents for p in new), sorted(map(str, new))
     names = {p.relative_to(out).as_posix() for p in new if p.is_file()}
-    assert names <= {"start.json", "stop.json", "events.jsonl"} | {
+    assert names <= {"start.json", "stop.json", "events.jsonl", ".lock"} | {
         n for n in names if n.startswith("parts/part-") and n.endswith(".parquet")}
     from rig import load_run
     assert set(load_run(out)["sweep"]) == {"../../../escaped"}    # kept as data, not a path

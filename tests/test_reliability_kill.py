@@ -146,9 +146,14 @@ def test_twenty_sigkills_then_resume_match_an_uninterrupted_run(tmp_path):
         assert not (out / "stop.json").exists() or read_stop(out)["status"] != "complete"
         df = check_after_kill(out, seen_parts, seen_rows)
         if df is not None:
+            # start.json is rewritten only to append a resume (atomically): what the run
+            # recorded stays, and no resume already recorded is lost
+            now = read_start(out)
+            resumes = now.pop("resumes")
             if start_json is None:
-                start_json = (out / "start.json").read_bytes()
-            assert (out / "start.json").read_bytes() == start_json
+                start_json, seen_resumes = now, []
+            assert now == start_json and resumes[:len(seen_resumes)] == seen_resumes
+            seen_resumes = resumes
             seen_rows = df
             seen_parts = {p.name: p.read_bytes() for p in part_files(out)}
     assert early >= 1 and orphans_checked >= KILLS - early

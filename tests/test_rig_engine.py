@@ -15,7 +15,7 @@ from rig.gantry import GrblAlarm, Status
 from rig.kinematics import Kinematics, MachinePos
 from rig.link import Link, LinkLost, LinkTimeout
 from rig.plans import PSI_DEG, make_plan
-from rig.runstore import RunStore, load_run, read_events
+from rig.runstore import INTENSITY_COLUMNS, RunStore, load_run, read_events
 
 KIN = Kinematics()
 
@@ -130,7 +130,8 @@ def run(tmp_path, plan, gantry=None, script=(), config=None, name="run", progres
     g = gantry or FakeGantry()
     d = FakeDroplet(g, script)
     store = RunStore.create(tmp_path / name, {"plan": {"name": plan.name, "params": plan.params}})
-    eng = Engine(g, d, store, config or RigConfig(), KIN, progress)
+    eng = Engine(gantry=g, droplet=d, store=store, config=config or RigConfig(), kin=KIN,
+                 progress=progress)
     counts = eng.run(plan)
     store.finish("interrupted" if eng.stop_requested else "complete", counts.as_dict())
     return load_run(tmp_path / name), counts, g, d, eng
@@ -168,7 +169,7 @@ def test_five_failed_attempts_write_a_failed_row(tmp_path):
     df, counts, *_ = run(tmp_path, grid_plan(1, 1), script=["bg", "timeout", "fail", "parse", "bg"])
     row = df.iloc[0]
     assert row.status == "failed" and row.attempts == 5 and counts.failed == 1
-    assert row.l_s0_e0 == 5           # the last background matrix is kept for the noise model
+    assert df[INTENSITY_COLUMNS].iloc[0].isna().all()    # a failed row's matrix is null
     assert math.isnan(row.fw_range_cm)
 
 
@@ -203,11 +204,86 @@ def test_vanished_ports_reconnect_and_resume_the_point(tmp_path):
     assert (df.status == "ok").all()
 
 
-def test_recoveries_are_bounded(tmp_path):
-    g = FakeGantry(alarms=set(range(1, 100)))
+def test_a_point_whose_recoveries_run_out_is_written_failed_and_the_sweep_goes_on(tmp_path):
+    g = FakeGantry(alarms={1, 2, 3})               # point 0: the move alarms three times
     cfg = RigConfig(run=Run(max_recoveries=2))
-    with pytest.raises(EngineError, match="gave up after 2 recoveries"):
-        run(tmp_path, grid_plan(1, 1), gantry=g, config=cfg)
+    df, counts, g, *_ = run(tmp_path, grid_plan(3, 2), gantry=g, config=cfg)
+    assert list(zip(df.point, df["repeat"])) == [(p, r) for p in range(3) for r in range(2)]
+    assert df.status.tolist() == ["failed"] * 2 + ["ok"] * 4
+    assert df[INTENSITY_COLUMNS].iloc[:2].isna().all().all()
+    assert counts.points_given_up == 1 and counts.alarms == 2 and counts.failed == 2
+    ev = [e for e in read_events(tmp_path / "run") if e["event"] == "point_given_up"]
+    assert ev[0]["point"] == 0 and "gave up after 2 recoveries" in ev[0]["error"]
+
+
+def test_points_given_up_in_a_row_stop_the_run(tmp_path):
+    g = FakeGantry(alarms=set(range(1, 100)))
+    cfg = RigConfig(run=Run(max_recoveries=2, max_points_given_up=2))
+    with pytest.raises(EngineError, match="2 points in a row given up"):
+        run(tmp_path, grid_plan(4, 1), gantry=g, config=cfg)
+
+
+def test_garbled_gantry_replies_reset_and_redo_the_point(tmp_path):
+    from rig.gantry import GrblProtocolError
+
+    class Garbled(FakeGantry):
+        def status(self):
+            self.polls = getattr(self, "polls", 0) + 1
+            if self.polls in (2, 5):
+                raise GrblProtocolError("bad Enc in status report '<Idle|Enc:-1x0>'")
+            return super().status()
+
+    g = Garbled()
+    df, counts, g, *_ = run(tmp_path, grid_plan(3, 2), gantry=g)
+    assert list(zip(df.point, df["repeat"])) == [(p, r) for p in range(3) for r in range(2)]
+    assert (df.status == "ok").all() and counts.garbled_replies == 2 and g.recovers == 2
+
+
+def test_a_refusal_of_a_garbled_command_is_one_failed_attempt_twice_the_same_stops(tmp_path):
+    from rig.droplet import CommandRefused
+
+    class Refusing(FakeDroplet):
+        def __init__(self, g, refusals):
+            super().__init__(g)
+            self.refusals = list(refusals)
+
+        def measure(self, count, power):
+            if self.refusals:
+                return [CommandRefused(f"droplet: ERROR: {self.refusals.pop(0)}")] * count
+            return super().measure(count, power)
+
+    g = FakeGantry()
+    d = Refusing(g, ["bad argument ( 2 :55 )", "no amplitude table for power 25"])
+    store = RunStore.create(tmp_path / "a", {"plan": {}})
+    eng = Engine(gantry=g, droplet=d, store=store, kin=KIN)
+    counts = eng.run(grid_plan(2, 2))
+    assert counts.ok == 4 and counts.garbled_commands == 4 and counts.retries == 4
+    g = FakeGantry()
+    d = Refusing(g, ["no amplitude table for power 255"] * 9)
+    store = RunStore.create(tmp_path / "b", {"plan": {}})
+    with pytest.raises(EngineError, match="refuses the request: .*power 255"):
+        Engine(gantry=g, droplet=d, store=store, kin=KIN).run(grid_plan(2, 2))
+
+
+def test_lines_never_accepted_stop_the_run_instead_of_failing_every_row(tmp_path):
+    with pytest.raises(EngineError, match="15 result lines in a row rejected"):
+        run(tmp_path, grid_plan(5, 4), script=["parse"] * 100)
+
+
+def test_on_row_gets_every_row_as_stored(tmp_path):
+    plan = grid_plan(2, 2)
+    g = FakeGantry()
+    store = RunStore.create(tmp_path / "run", {"plan": {}})
+    seen = []
+    eng = Engine(gantry=g, droplet=FakeDroplet(g, ["bg"] * 10), store=store, kin=KIN,
+                 on_row=seen.append)
+    eng.run(plan)
+    store.finish("complete", eng.tally.as_dict())
+    df = load_run(tmp_path / "run")
+    assert [(r["point"], r["repeat"], r["status"]) for r in seen] == \
+        list(zip(df.point, df["repeat"], df.status))
+    assert seen[0]["status"] == "failed" and seen[0]["l_s0_e0"] is None
+    assert seen[2]["status"] == "ok" and seen[2]["l_s2_e3"] == df.l_s2_e3.iloc[2] > 0
 
 
 def test_stop_request_finishes_the_point_then_resume_fills_the_rest(tmp_path):
@@ -222,14 +298,15 @@ def test_stop_request_finishes_the_point_then_resume_fills_the_rest(tmp_path):
     g = FakeGantry()
     d = FakeDroplet(g)
     store = RunStore.create(tmp_path / "run", {"plan": {"name": plan.name, "params": plan.params}})
-    eng = Engine(g, d, store, RigConfig(), KIN, progress)
+    eng = Engine(gantry=g, droplet=d, store=store, kin=KIN, progress=progress)
     eng_box = [eng]
     eng.run(plan)
     store.finish("interrupted", eng.counts.as_dict())
+    store.close()                                  # one writer at a time: release the lock
     first = load_run(tmp_path / "run")
     assert sorted(set(first.point)) == [0, 1] and len(first) == 6
     store2 = RunStore.open(tmp_path / "run")
-    eng2 = Engine(g, FakeDroplet(g), store2, RigConfig(), KIN)
+    eng2 = Engine(gantry=g, droplet=FakeDroplet(g), store=store2, kin=KIN)
     counts = eng2.run(plan)
     assert counts.rows == 6
     df = load_run(tmp_path / "run")

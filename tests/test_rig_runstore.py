@@ -53,17 +53,20 @@ def test_a_crash_mid_write_leaves_no_part_and_the_leftover_is_ignored_then_clean
     s.add(row(0, 1))
 
     def boom(table, where, **kw):
-        where.write(b"PAR1 half a file")
+        open(where, "wb").write(b"PAR1 half a file")
         raise OSError("disk full")
     monkeypatch.setattr(pq, "write_table", boom)
     with pytest.raises(OSError):
         s.flush()
     monkeypatch.undo()
-    leftovers = [p for p in (tmp_path / "r" / "parts").iterdir() if p.name.startswith(".")]
-    assert len(leftovers) == 1
+    parts = tmp_path / "r" / "parts"
+    assert [p.name for p in parts.iterdir()] == ["part-00000.parquet"]   # failure cleaned up
+    # a kill mid-write leaves the hidden temporary file: readers ignore it, a resume removes it
+    (parts / ".part-00001.parquet.x1y2.tmp").write_bytes(b"PAR1 half a file")
     assert len(load_run(tmp_path / "r")) == 1         # the half file is not a part
-    RunStore.open(tmp_path / "r")
-    assert [p.name for p in (tmp_path / "r" / "parts").iterdir()] == ["part-00000.parquet"]
+    s.close()                                          # the killed session's lock is gone
+    RunStore.open(tmp_path / "r").close()
+    assert [p.name for p in parts.iterdir()] == ["part-00000.parquet"]
 
 
 def test_resume_skips_done_pairs_and_never_rewrites_parts(tmp_path):
@@ -74,6 +77,7 @@ def test_resume_skips_done_pairs_and_never_rewrites_parts(tmp_path):
     first = part_files(tmp_path / "r")[0]
     before = (first.read_bytes(), os.stat(first).st_mtime_ns)
     s.add(row(0, 2))            # buffered, never flushed: lost in the "crash"
+    s.close()
     s2 = RunStore.open(tmp_path / "r")
     assert s2.done_pairs() == {(0, 0), (0, 1)}
     s2.add(row(0, 2))

@@ -18,17 +18,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def format_summary(s: dict) -> list[str]:
     pos = s["positions_measured"]
     planned = s["positions_planned"]
-    meas = s["ok"] + s["failed"]
+    meas = s.get("measured", s["ok"] + s["failed"])
     state = s["state"]
     if state == "resumable" and s["missing"] is not None:
         state += f" ({s['missing']} measurement(s) to go; --resume {s['run_dir']})"
     lines = [
         f"{s['run_dir']}",
         f"  plan:         {s['plan']}",
+        *([f"  metadata:     {', '.join(f'{k}={v}' for k, v in s['md'].items())}"]
+          if s.get("md") else []),
         f"  positions:    {pos}" + (f" of {planned}" if planned is not None else ""),
         f"  measurements: {meas}" + (f" of {s['measurements_planned']}"
                                      if s["measurements_planned"] else "")
-        + f": {s['ok']} ok, {s['failed']} failed, {s['spurious']} spurious",
+        + f": {s['ok']} ok, {s['failed']} failed, {s['spurious']} spurious"
+        + (f", {s['duplicates']} duplicate row(s)" if s.get("duplicates") else ""),
         f"  retries:      {s['retries']}",
         "  faults:       " + _faults(s.get("faults") or {}),
         f"  rig time:     {format_duration(s['rig_time_s'])}",
@@ -41,10 +44,13 @@ def format_summary(s: dict) -> list[str]:
     return lines
 
 
-_FAULT_LABELS = (("rejected_lines", "corrupt lines rejected"), ("rnb_errors", "firmware errors"),
+_FAULT_LABELS = (("rejected_lines", "corrupt lines rejected"),
+                 ("garbled_commands", "garbled commands"),
+                 ("garbled_replies", "garbled gantry replies"),
+                 ("rnb_errors", "firmware errors"),
                  ("timeouts", "timeouts"), ("background", "unheard"),
                  ("reconnects", "reconnects"), ("alarms", "alarms"),
-                 ("missed_steps", "missed steps"))
+                 ("missed_steps", "missed steps"), ("points_given_up", "points given up"))
 
 
 def _faults(f: dict) -> str:

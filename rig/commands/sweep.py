@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import shlex
 import sys
 from pathlib import Path
+from typing import Any
 
 from analysis.errors import InputError
 from rig.config import RigConfig, load_config
-from rig.engine import EngineError, PortLost, Progress, run_emulated, run_sweep
+from rig.recovery import EngineError, PortLost
+from rig.session import check_rows_against_plan, run_emulated, run_sweep
+from rig.tally import Tally
 from rig.kinematics import Kinematics
 from rig.plans import dry_run, format_duration, make_plan, plan_from_params, plan_names
 from rig.runstore import read_start, summarize
@@ -78,24 +83,51 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="check and estimate, move nothing")
     p.add_argument("--resume", metavar="RUNDIR", help="continue a stopped or killed run")
     p.add_argument("--out", metavar="RUNDIR", help="new run directory (must not exist)")
+    p.add_argument("--meta", action="append", default=None, metavar="KEY=VALUE",
+                   help="metadata for the run, stored in start.json 'md' and in every part "
+                        "(repeatable; VALUE is parsed as JSON when it can be, else kept as text)")
+    p.add_argument("--force-resume", action="store_true",
+                   help="resume even where the options or the rows on disk differ from what "
+                        "start.json recorded (the differences are recorded)")
+
+
+def parse_meta(items: list[str] | None) -> dict[str, Any]:
+    """``KEY=VALUE`` strings as a dict (VALUE as JSON when it parses, else the text)."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise InputError(f"--meta {item!r}: expected KEY=VALUE")
+        if key in out:
+            raise InputError(f"--meta {key}: given twice")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+        if isinstance(out[key], float) and not math.isfinite(out[key]):
+            out[key] = value
+    return out
 
 
 class _Bar:
-    """A tqdm bar on stderr (off when stderr is not a terminal)."""
+    """A tqdm bar on stderr (off when stderr is not a terminal), advanced with ``update()`` so
+    its rates are measurements per second of this session."""
 
     def __init__(self) -> None:
         from tqdm import tqdm
         self._tqdm = tqdm
         self.bar = None
 
-    def __call__(self, p: Progress) -> None:
+    def __call__(self, p: Tally) -> None:
         if self.bar is None:
+            # what earlier sessions took is the bar's start, not a burst of this one's rate
             self.bar = self._tqdm(total=p.measurements_total, unit="meas", file=sys.stderr,
-                                  disable=not sys.stderr.isatty(), dynamic_ncols=True)
-        self.bar.n = p.measurements_done
+                                  disable=not sys.stderr.isatty(), dynamic_ncols=True,
+                                  initial=p.measurements_done - p.rows)
         self.bar.set_postfix_str(f"pos {p.positions_done}/{p.positions_total} "
                                  f"rig {format_duration(p.rig_time_s)}", refresh=False)
-        self.bar.refresh()
+        self.bar.update(p.measurements_done - self.bar.n)
 
     def close(self) -> None:
         if self.bar is not None:
@@ -117,6 +149,10 @@ def run(args: argparse.Namespace) -> int:
         plan = plan_from_params(stored, start["plan"]["params"])
         out = Path(args.resume)
         if not args.dry_run and summarize(out)["state"] == "complete":
+            bad = check_rows_against_plan(out, plan)
+            if bad and not args.force_resume:
+                raise InputError(f"{out}: the rows on disk are not the recorded plan's: "
+                                 f"{'; '.join(bad)} (use --force-resume to resume anyway)")
             print(f"{out}: already complete; nothing to resume")
             return 0
     else:
@@ -140,32 +176,33 @@ def run(args: argparse.Namespace) -> int:
     if not args.resume and out.exists():
         raise InputError(f"{out}: already exists (use --resume {out} to continue a run)")
     cfg = None if args.resume and not args.config else config
+    md = parse_meta(args.meta)
     bar = _Bar()
+    if args.resume and md:
+        raise InputError("--meta cannot change a resumed run (its metadata is in start.json)")
+    common = dict(config=cfg, progress=bar, resume=bool(args.resume),
+                  force_resume=args.force_resume, md=md,
+                  resume_hint=_resume_command(args, out))
     try:
         if args.emulate:
             if args.gantry or args.droplet:
                 raise InputError("--emulate starts its own ports; leave out --gantry/--droplet")
-            world, seed = args.world, args.seed
-            if args.resume:
-                emu = read_start(args.resume).get("emulator") or {}
-                world = world or emu.get("world")
-                seed = seed if seed is not None else emu.get("seed")
-            faults = args.fault
-            if args.resume and faults is None:
-                faults = emu.get("faults")
-            if world and not Path(world).is_file():
-                raise InputError(f"{world}: no such world file")
-            result = run_emulated(plan, out, world=world, seed=seed, config=cfg,
-                                  progress=bar, resume=bool(args.resume), faults=faults)
+            if args.world and not Path(args.world).is_file():
+                raise InputError(f"{args.world}: no such world file")
+            result = run_emulated(plan, out, world=args.world, seed=args.seed, faults=args.fault,
+                                  **common)
         else:
             if args.fault:
                 raise InputError("--fault injects faults into the emulator: give --emulate")
             gport = args.gantry or config.ports.gantry
             dport = args.droplet or config.ports.droplet
+            if args.resume and not (args.gantry and args.droplet):   # the ports it was run on
+                dev = read_start(args.resume).get("devices") or {}
+                gport = gport or (dev.get("gantry") or {}).get("port")
+                dport = dport or (dev.get("droplet") or {}).get("port")
             if not gport or not dport:
                 raise InputError("give --gantry PORT and --droplet PORT (or --emulate)")
-            result = run_sweep(plan, gport, dport, out, config=cfg, seed=args.seed,
-                               progress=bar, resume=bool(args.resume))
+            result = run_sweep(plan, gport, dport, out, seed=args.seed, **common)
     except EngineError as exc:
         bar.close()
         msg = " ".join(str(exc).split())

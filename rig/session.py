@@ -1,0 +1,419 @@
+"""A sweep session: ports in, run directory out (handshake, lock, resume checks, clean stop).
+
+``run_sweep`` opens the two ports, shakes hands with both devices, creates or
+reopens the run directory (one writer at a time: the store's lock), checks a
+resume against what ``start.json`` recorded, runs the engine, and always ends
+with ``stop.json`` (status, counts, the error text and the command that resumes
+the run). ``run_emulated`` does the same on an embedded emulator. The first
+Ctrl-C finishes the current point and stops cleanly; the second aborts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import platform
+import shlex
+import signal
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from analysis.errors import InputError
+from rig.config import RigConfig, config_from_snapshot
+from rig.droplet import CommandRefused, ParseError
+from rig.engine import Engine
+from rig.gantry import GrblAlarm, GrblError, GrblProtocolError
+from rig.kinematics import Kinematics
+from rig.link import Link, LinkLost, LinkTimeout, PortGone
+from rig.plans import Plan, dry_run, plan_from_params
+from rig.recovery import EngineError, PortLost
+from rig.runstore import RunStore, read_columns
+from rig.serial_devices import SerialDroplet, SerialGantry
+from rig.tally import Tally
+
+__all__ = ["SweepResult", "run_sweep", "run_emulated", "versions", "resume_differences",
+           "check_rows_against_plan", "START_TRIES"]
+
+START_TRIES = 3   # handshakes (reset, $$, get_id, rnb_ck) before the rig is declared mute
+SETTINGS_READS = 4   # `$$` is read until two reads in a row agree (a garbled digit is not kept)
+
+#: The faults the handshake retries (a garbled or lost reply); anything else is a crash.
+_HANDSHAKE_FAULTS = (LinkLost, LinkTimeout, GrblError, GrblAlarm, GrblProtocolError, ParseError,
+                     CommandRefused)
+
+
+@dataclass
+class SweepResult:
+    """What run_sweep did: the run directory, how it ended, and the session's tally
+    (``counts`` and ``progress`` are the same object, by their old names)."""
+
+    run_dir: Path
+    status: str              # "complete", "interrupted", "port_lost" or "error"
+    counts: Tally
+    progress: Tally | None
+
+    @property
+    def tally(self) -> Tally:
+        return self.counts
+
+
+def versions() -> dict[str, str]:
+    """Versions of this toolchain, Python and the libraries that touch the data."""
+    out = {"python": platform.python_version()}
+    for dist in ("droplet-rig", "numpy", "pandas", "pyarrow", "pyserial"):
+        try:
+            out[dist] = importlib_metadata.version(dist)
+        except importlib_metadata.PackageNotFoundError:
+            out[dist] = "unknown"
+    return out
+
+
+@contextlib.contextmanager
+def _stop_on_sigint(engine: Engine, enabled: bool) -> Iterator[None]:
+    """First Ctrl-C: finish the current point and stop cleanly; second: abort."""
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        if engine.stop_requested:
+            raise KeyboardInterrupt
+        engine.request_stop()
+        print("droplet-rig: stopping after the current point (Ctrl-C again to abort)",
+              file=sys.stderr, flush=True)
+
+    old = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+# -- resume checks -------------------------------------------------------------------
+def _faults_key(faults: Any) -> dict[str, float] | Any:
+    """Faults as {device.key: value} whatever form they were given in (dict, ["k=v", ...])."""
+    if faults is None:
+        return {}
+    items = faults.items() if isinstance(faults, dict) else (
+        str(f).partition("=")[::2] for f in ([faults] if isinstance(faults, str) else faults))
+    out: dict[str, float] = {}
+    for k, v in items:
+        try:
+            out[str(k).strip()] = float(v)
+        except (TypeError, ValueError):
+            return faults    # not comparable as numbers: compare as given
+    return out
+
+
+def resume_differences(start: dict[str, Any], given: dict[str, Any]) -> list[str]:
+    """What a resume was given that differs from what ``start.json`` recorded.
+
+    `given` may hold ``plan`` (a Plan), ``world``, ``seed``, ``faults`` (emulated runs) and
+    ``gantry_port``, ``droplet_port`` (real ports); a key that is absent or None was not
+    given and is taken from start.json."""
+    diffs: list[str] = []
+    rec_plan = start.get("plan") or {}
+    plan = given.get("plan")
+    if plan is not None:
+        if plan.name != rec_plan.get("name"):
+            diffs.append(f"plan {plan.name!r} (recorded {rec_plan.get('name')!r})")
+        elif plan.params != rec_plan.get("params"):
+            diffs.append(f"plan parameters {plan.params} (recorded {rec_plan.get('params')})")
+    emu = start.get("emulator") or {}
+    if given.get("world") is not None and given["world"] != emu.get("world"):
+        diffs.append(f"--world {given['world']} (recorded {emu.get('world')})")
+    if given.get("seed") is not None and given["seed"] != (emu.get("seed") if emu
+                                                          else start.get("seed")):
+        diffs.append(f"--seed {given['seed']} (recorded {emu.get('seed', start.get('seed'))})")
+    if given.get("faults") is not None and \
+            _faults_key(given["faults"]) != _faults_key(emu.get("faults")):
+        diffs.append(f"--fault {given['faults']} (recorded {emu.get('faults')})")
+    devices = start.get("devices") or {}
+    for dev in ("gantry", "droplet"):
+        port = given.get(f"{dev}_port")
+        rec = (devices.get(dev) or {}).get("port")
+        if port is not None and rec is not None and port != rec:
+            diffs.append(f"--{dev} {port} (recorded {rec})")
+    return diffs
+
+
+def check_rows_against_plan(run_dir: str | Path, plan: Plan) -> list[str]:
+    """Rows on disk that are not the plan's: a point or repeat it does not have, or a
+    requested pose or power that differs from the plan's point (at most 3 named)."""
+    cols = read_columns(run_dir, ["point", "repeat", "req_range_cm", "req_theta_deg",
+                                  "req_phi_deg", "power"])
+    if not len(cols["point"]):
+        return []
+    points = {pt.index: pt for pt in plan.points()}
+    seen: dict[int, tuple] = {}
+    bad: list[str] = []
+    for i, r, rng, th, ph, pw in zip(*(cols[k] for k in ("point", "repeat", "req_range_cm",
+                                                          "req_theta_deg", "req_phi_deg",
+                                                          "power"))):
+        key = (i, r >= (points[i].repeats if i in points else 0), rng, th, ph, pw)
+        if i in seen and seen[i] == key:
+            continue
+        seen[i] = key
+        pt = points.get(i)
+        if pt is None:
+            bad.append(f"point {i} is not in plan {plan.name!r}")
+        elif r >= pt.repeats:
+            bad.append(f"point {i} repeat {r} is beyond the plan's {pt.repeats} repeats")
+        elif not (_close(rng, pt.pose.range_cm) and _close(th, math.degrees(pt.pose.theta))
+                  and _close(ph, math.degrees(pt.pose.phi)) and pw == pt.power):
+            bad.append(f"point {i} was measured at ({rng:g} cm, {th:g} deg, {ph:g} deg, "
+                       f"power {pw}), the plan asks ({pt.pose.range_cm:g} cm, "
+                       f"{math.degrees(pt.pose.theta):g} deg, {math.degrees(pt.pose.phi):g} deg, "
+                       f"power {pt.power})")
+        if len(bad) >= 3:
+            break
+    return bad
+
+
+def _close(a: float | None, b: float) -> bool:
+    return a is not None and abs(float(a) - b) <= 1e-6 * max(1.0, abs(b))
+
+
+def _resume_refusal(out: Path, what: list[str]) -> InputError:
+    return InputError(f"{out}: the resume differs from the run: {'; '.join(what)} "
+                      "(use --force-resume to resume anyway; it is recorded)")
+
+
+def _default_resume_hint(out: Path, gantry_port: str, droplet_port: str,
+                         emulated: bool) -> str:
+    cmd = ["droplet-rig", "sweep", "--resume", str(out)]
+    cmd += ["--emulate"] if emulated else ["--gantry", gantry_port, "--droplet", droplet_port]
+    return shlex.join(cmd)
+
+
+# -- the session ---------------------------------------------------------------------
+def _handshake(gantry: SerialGantry, droplet: SerialDroplet, glink: Link, dlink: Link,
+               config: RigConfig) -> tuple[dict, dict, RigConfig]:
+    """Reset the gantry, read `$$` (until two reads agree), identify the Droplet; each asked
+    again after a garbled reply or a lost port, START_TRIES times."""
+    tries = 0
+    while True:
+        try:
+            gid = gantry.start()
+            settings, prev = gantry.settings(), None
+            for _ in range(SETTINGS_READS - 1):
+                if settings == prev:
+                    break
+                prev, settings = settings, gantry.settings()
+            if settings != prev:
+                raise GrblProtocolError(f"gantry: '$$' gave {SETTINGS_READS} different answers")
+            config = config.with_settings(settings)
+            did = droplet.start()
+            return gid, did, config
+        except PortGone as exc:
+            raise PortLost(str(exc)) from exc
+        except _HANDSHAKE_FAULTS as exc:
+            tries += 1
+            if tries >= START_TRIES:
+                raise EngineError(f"the rig did not answer as expected: {exc}") from exc
+            if isinstance(exc, LinkLost):
+                for link in (glink, dlink):
+                    try:
+                        link.reconnect(config.timeouts.reconnect_s)
+                    except PortGone as gone:
+                        raise PortLost(str(gone)) from gone
+
+
+def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: str | Path, *,
+              config: RigConfig | None = None, seed: int | None = None,
+              progress: Callable[[Tally], None] | None = None,
+              on_row: Callable[[dict[str, Any]], None] | None = None,
+              resume: bool = False, force_resume: bool = False,
+              md: dict[str, Any] | None = None, extra: dict[str, Any] | None = None,
+              handle_sigint: bool = True, opener: Callable[[str], Any] | None = None,
+              resume_hint: str | None = None, emulator: dict[str, Any] | None = None,
+              store: RunStore | None = None) -> SweepResult:
+    """Run `plan` on the rig behind two serial ports into the run directory `out_dir`.
+
+    `md`: the user's metadata (JSON values), stored as start.json ``md`` and in every part.
+    `on_row(row)`: called with each row as it is stored. `progress(tally)`: after each point.
+    With `resume`, `out_dir` is an existing run: its plan and configuration come from
+    start.json (`plan` may be None); the (point, repeat) pairs on disk are skipped. A resume
+    whose plan, ports (or, through run_emulated, world, seed, faults) differ from what
+    start.json recorded, or whose rows on disk are not the recorded plan's, is refused
+    (InputError) unless `force_resume`; what each resume was given is appended to start.json
+    ``resumes``. A run directory has one writer at a time (RunLocked, an InputError, for the
+    second). A new `out_dir` must not exist. Bad input raises InputError before anything is
+    written; a run that cannot go on raises EngineError after writing stop.json (status
+    ``error`` or ``port_lost``, the error text, and ``resume`` with the command that continues
+    it). `extra`: more top-level start.json keys (kept for older callers; prefer `md`).
+    `emulator`: what run_emulated records (world, seed, speedup, faults). `store`: the run,
+    already opened (locked) by the caller, for a resume; run_sweep closes it.
+    """
+    out = Path(out_dir)
+    if resume:
+        if store is None:
+            store = RunStore.open(out)  # the lock first: a second writer is refused here
+        try:
+            start = store.start
+            try:
+                stored = plan_from_params(start["plan"]["name"], start["plan"]["params"])
+            except (KeyError, TypeError):
+                raise InputError(f"{out}/start.json: no plan recorded") from None
+            given = {"plan": plan, "gantry_port": None if emulator else gantry_port,
+                     "droplet_port": None if emulator else droplet_port, **(emulator or {})}
+            diffs = resume_differences(start, given)
+            diffs += check_rows_against_plan(out, stored)
+            if diffs and not force_resume:
+                raise _resume_refusal(out, diffs)
+            plan = stored
+            if config is None:
+                config = config_from_snapshot(start.get("config", {}))
+        except BaseException:
+            store.close()
+            raise
+    else:
+        diffs = []
+        if plan is None:
+            raise InputError("no plan given")
+        if out.exists():
+            raise InputError(f"{out}: already exists (use --resume {out} to continue a run)")
+        if not out.parent.is_dir():
+            raise InputError(f"{out.parent}: no such directory")
+    config = config or RigConfig()
+    hint = resume_hint or _default_resume_hint(out, gantry_port, droplet_port, emulator is not None)
+
+    try:
+        glink = Link(gantry_port, opener=opener, name="gantry")
+        try:
+            dlink = Link(droplet_port, opener=opener, name="droplet")
+        except BaseException:
+            glink.close()
+            raise
+    except BaseException:
+        if store is not None:
+            store.close()
+        raise
+    engine: Engine | None = None
+    status = "error"
+    error: str | None = None
+    started = False      # stop.json is written once the session has begun, or on an error
+    t0 = time.monotonic()
+    try:
+        gantry = SerialGantry(glink, config)
+        droplet = SerialDroplet(dlink, config)
+        gid, did, config = _handshake(gantry, droplet, glink, dlink, config)
+        devices = {"gantry": {"port": gantry_port, **gid}, "droplet": {"port": droplet_port, **did}}
+        kin = Kinematics(config.mount, config.gantry.settings)
+        check = dry_run(plan, kin)
+        if check.violations:
+            i, msg = check.violations[0]
+            raise InputError(f"plan {plan.name!r}: {len(check.violations)} point(s) out of "
+                             f"travel, first: point {i}: {msg}")
+        if store is not None:
+            given = {k: v for k, v in (emulator or {}).items() if k != "speedup"}
+            store.record_resume({
+                "at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "given": {
+                    **given, "ports": {"gantry": gantry_port, "droplet": droplet_port},
+                    "config": config.snapshot() if config is not None else None},
+                "devices": devices, "differences": diffs, "forced": bool(diffs),
+                "done": len(store.done_pairs()), "versions": versions()})
+            store.event("resume", devices=devices, done=len(store.done_pairs()),
+                        differences=diffs)
+            store.event("session_start", resume=True)
+            started = True
+        else:
+            start = {
+                "format": 1, "uid": uuid.uuid4().hex,
+                "plan": {"name": plan.name, "params": plan.params},
+                "positions": check.positions, "measurements": check.measurements,
+                "config": config.snapshot(), "seed": seed, "versions": versions(),
+                "devices": devices, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                "md": dict(md or {}), "resumes": [],
+                **({"emulator": emulator} if emulator is not None else {}),
+                **(extra or {}),
+            }
+            store = RunStore.create(out, start)
+            store.event("session_start", resume=False)
+            started = True
+        engine = Engine(gantry=gantry, droplet=droplet, store=store, config=config, kin=kin,
+                        progress=progress, on_row=on_row)
+        with _stop_on_sigint(engine, handle_sigint):
+            engine.run(plan)
+        status = "interrupted" if engine.stop_requested else "complete"
+    except KeyboardInterrupt:
+        status = "interrupted"
+        raise
+    except PortLost as exc:
+        status, error = "port_lost", str(exc)
+        raise
+    except InputError:
+        raise
+    except EngineError as exc:
+        error = str(exc)
+        raise
+    except Exception as exc:   # a crash: recorded with its text, the run resumable
+        error = " ".join(f"{type(exc).__name__}: {exc}".split())
+        raise EngineError(error) from exc
+    finally:
+        try:
+            if store is not None and (started or error is not None):
+                tally = engine.tally if engine else Tally()
+                info: dict[str, Any] = {**tally.as_dict(), "wall_s": time.monotonic() - t0,
+                                        "rig_time_s": tally.rig_time_s if engine else None,
+                                        "positions_done": tally.positions_done if engine else None}
+                if error is not None:
+                    info["error"] = error
+                if status != "complete":
+                    info["resume"] = hint
+                store.finish(status, info)
+                store.event("session_end", status=status, **info)
+        finally:
+            if store is not None:
+                store.close()
+            glink.close()
+            dlink.close()
+    return SweepResult(out, status, engine.tally, engine.tally)
+
+
+def run_emulated(plan: Plan | None, out_dir: str | Path, *, world: str | Path | None = None,
+                 seed: int | None = None, speedup: float | None = None,
+                 faults: dict[str, Any] | list[str] | None = None,
+                 resume: bool = False, **kwargs: Any) -> SweepResult:
+    """run_sweep on an embedded emulator (firmware_sim.start_emulator, real ptys).
+
+    On a resume, `world`, `seed` and `faults` left None are taken from start.json (the
+    emulator the run was started with); given ones must match it unless `force_resume`.
+    The run's lock is taken before the emulator starts, so a second writer is refused at once."""
+    try:
+        import firmware_sim
+        start_emulator = firmware_sim.start_emulator
+    except (ImportError, AttributeError):
+        raise InputError("the emulator (firmware_sim.start_emulator) is not available") from None
+    world = str(Path(world).resolve()) if world else None   # a resume may start elsewhere
+    given = {"world": world, "seed": seed, "faults": faults}
+    store = RunStore.open(out_dir) if resume else None
+    try:
+        rec = (store.start.get("emulator") or {}) if store is not None else {}
+        record = {k: v if v is not None else rec.get(k) for k, v in given.items()}
+        record["speedup"] = speedup if speedup is not None else rec.get("speedup")
+        if store is not None and record["world"] and not Path(record["world"]).is_file():
+            raise InputError(f"{record['world']}: no such world file "
+                             f"(recorded in {out_dir}/start.json)")
+        try:
+            emu = start_emulator(**record)
+        except firmware_sim.EmulatorError as exc:
+            if exc.returncode == 2:   # it refused its input (a bad world file or --fault)
+                reason = exc.reason.removeprefix("python -m firmware_sim: error: ")
+                w = record["world"]
+                raise InputError(f"{w}: {reason}" if w and reason.startswith("[")
+                                 else reason or str(exc)) from None
+            raise EngineError(str(exc).splitlines()[0]) from None
+        with emu:
+            return run_sweep(plan, emu.gantry_port, emu.droplet_port, out_dir,
+                             seed=record["seed"], resume=resume, store=store,
+                             emulator=given if resume else record, **kwargs)
+    finally:
+        if store is not None:
+            store.close()

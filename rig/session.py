@@ -135,7 +135,7 @@ def resume_differences(start: dict[str, Any], given: dict[str, Any]) -> list[str
             _faults_key(given["faults"]) != _faults_key(emu.get("faults")):
         diffs.append(f"--fault {given['faults']} (recorded {emu.get('faults')})")
     devices = start.get("devices") or {}
-    for dev in ("gantry", "droplet"):
+    for dev in ("gantry", "droplet") if not emu else ():   # an emulator's ptys are new each time
         port = given.get(f"{dev}_port")
         rec = (devices.get(dev) or {}).get("port")
         if port is not None and rec is not None and port != rec:
@@ -282,7 +282,9 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
         if not out.parent.is_dir():
             raise InputError(f"{out.parent}: no such directory")
     config = config or RigConfig()
-    hint = resume_hint or _default_resume_hint(out, gantry_port, droplet_port, emulator is not None)
+    emulated = emulator is not None or bool((extra or {}).get("emulator")) or bool(
+        store is not None and store.start.get("emulator"))
+    hint = resume_hint or _default_resume_hint(out, gantry_port, droplet_port, emulated)
 
     try:
         glink = Link(gantry_port, opener=opener, name="gantry")

@@ -30,6 +30,7 @@ from rig.runstore import (INTENSITY_COLUMNS, RunLocked, RunStore, part_files, re
                           read_part_metadata, read_start, read_stop, summarize)
 from rig.serial_devices import EchoMismatch, SerialDroplet
 from rig.session import run_emulated, run_sweep
+from rig.tap import accepted_matrices, is_subsequence, sent_matrices
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,21 +41,6 @@ def planned(plan):
 
 def pairs(df):
     return sorted(zip(df.point.tolist(), df["repeat"].tolist()))
-
-
-def sent_matrices(tap: Path) -> list[tuple[int, ...]]:
-    from rig.droplet import parse_result_line, strip_checksum
-    out = []
-    for line in re.split(rb"[\r\n]+", (tap / "droplet.tap").read_bytes()):
-        if line.startswith(b"{Range"):
-            body = strip_checksum(line) if re.search(rb" \*[0-9A-F]{8}$", line) else line
-            out.append(tuple(parse_result_line(body).L.reshape(-1).tolist()))
-    return out
-
-
-def is_subsequence(accepted, sent) -> bool:
-    it = iter(sent)
-    return all(any(a == s for s in it) for a in accepted)
 
 
 def check_complete_and_clean(out: Path, plan, kin_tol_mm: float = 1.0) -> pd.DataFrame:
@@ -108,9 +94,7 @@ def test_droplet_serial_faults_do_not_stop_the_sweep_and_no_corrupt_matrix_is_ke
                         config=cfg, handle_sigint=False)
     assert res.status == "complete"
     df = check_complete_and_clean(tmp_path / "run", plan)
-    ok = df[df.status == "ok"].sort_values(["t_wall_s", "point", "repeat"], kind="stable")
-    accepted = [tuple(int(v) for v in r) for r in ok[INTENSITY_COLUMNS].to_numpy().tolist()]
-    assert is_subsequence(accepted, sent_matrices(tap))
+    assert is_subsequence(accepted_matrices(df), sent_matrices(tap))
     stop = read_stop(tmp_path / "run")
     assert stop["rejected_lines"] + stop["garbled_commands"] > 0
     assert (df[df.status == "failed"].attempts == 5).all()

@@ -21,7 +21,8 @@ from rig.engine import run_emulated, run_sweep
 from rig.gantry import GrblAlarm, GrblClient
 from rig.link import Link
 from rig.plans import make_plan
-from rig.runstore import INTENSITY_COLUMNS, read_events, read_start, read_stop
+from rig.runstore import read_events, read_start, read_stop
+from rig.tap import accepted_matrices, is_subsequence, sent_matrices
 
 GRID = {"range_cm": [10.0, 15.0, 20.0], "theta_deg": [-60.0, 0.0, 60.0], "phi_deg": [180.0],
         "repeats": 30}
@@ -33,26 +34,6 @@ def planned(plan):
 
 def pairs(df):
     return sorted(zip(df.point.tolist(), df["repeat"].tolist()))
-
-
-def sent_matrices(tap: Path) -> list[tuple[int, ...]]:
-    """Every result line the Droplet emulator sent (before faults), in order, as L[s, e] tuples."""
-    out = []
-    for line in re.split(rb"[\r\n]+", (tap / "droplet.tap").read_bytes()):
-        if line.startswith(b"{Range"):
-            body = strip_checksum(line) if re.search(rb" \*[0-9A-F]{8}$", line) else line
-            out.append(tuple(parse_result_line(body).L.reshape(-1).tolist()))
-    return out
-
-
-def is_subsequence(accepted, sent) -> bool:
-    it = iter(sent)
-    return all(any(a == s for s in it) for a in accepted)
-
-
-def accepted_matrices(df) -> list[tuple[int, ...]]:
-    ok = df[df.status == "ok"].sort_values(["t_wall_s", "point", "repeat"], kind="stable")
-    return [tuple(r) for r in ok[INTENSITY_COLUMNS].to_numpy().tolist()]
 
 
 def test_subsequence_check_catches_a_corrupted_digit():

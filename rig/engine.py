@@ -85,6 +85,7 @@ class Engine:
         self._stop = threading.Event()
         self._pos = MachinePos(0.0, 0.0, 0.0)
         self._rejected_in_a_row = 0
+        self._last_rejected: BaseException | None = None
         self._last_refusal: str | None = None
         self._given_up_in_a_row = 0
         self._has_encoder = False
@@ -235,7 +236,10 @@ class Engine:
             t.garbled_commands += 1
         else:                                   # ParseError: a corrupt line, rejected
             t.rejected_lines += 1
-        if isinstance(out, ParseError) and not isinstance(out, EchoMismatch):
+        # one batch that broke is one line, though it fails every repeat it was for
+        if isinstance(out, ParseError) and not isinstance(out, EchoMismatch) \
+                and out is not self._last_rejected:
+            self._last_rejected = out
             self._rejected_in_a_row += 1
             if self._rejected_in_a_row >= MAX_REJECTED_IN_A_ROW:
                 raise EngineError(f"{self._rejected_in_a_row} result lines in a row rejected "

@@ -383,6 +383,9 @@ def test_failed_rows_are_null_and_readers_take_them(tmp_path, capsys):
     assert cli_main(["export", str(tmp_path / "r"), "--csv", str(csv)]) == 0
     back = pd.read_csv(csv)
     assert back.loc[back.status == "failed", INTENSITY_COLUMNS].isna().all().all()
+    text = csv.read_text().splitlines()
+    k = 1 + int(np.flatnonzero(~failed.to_numpy())[0])
+    assert re.match(r"\d+,\d+,\d+,ok,(True|False),\d+,\d+,", text[k]), text[k][:60]  # counts
     # runs
     assert cli_main(["runs", str(tmp_path / "r")]) == 0
     assert f"{int(failed.sum())} failed" in capsys.readouterr().out

@@ -320,3 +320,17 @@ def test_out_of_travel_plan_is_refused_before_moving(tmp_path):
     with pytest.raises(InputError, match="out of travel"):
         run(tmp_path, plan, gantry=g)
     assert g.moves == 0 and g.homes == 0
+
+
+def test_one_broken_batch_is_one_rejected_line_for_the_stop_rule(tmp_path):
+    class BatchBreaks(FakeDroplet):
+        def measure(self, count, power):
+            self.calls += 1
+            if self.calls <= 3:        # the batch's summary was garbled: every repeat failed
+                return [ParseError("batch ended after 0 of 20 lines")] * count
+            return super().measure(count, power)
+
+    g = FakeGantry()
+    store = RunStore.create(tmp_path / "run", {"plan": {}})
+    counts = Engine(gantry=g, droplet=BatchBreaks(g), store=store, kin=KIN).run(grid_plan(1, 20))
+    assert counts.ok == 20 and counts.rejected_lines == 60

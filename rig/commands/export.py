@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 
 from analysis.errors import InputError
-from rig.runstore import load_run
+from rig.runstore import INTENSITY_COLUMNS, load_run
 
 NAME = "export"
 HELP = "export a run directory's rows to CSV"
@@ -26,6 +26,8 @@ def run(args: argparse.Namespace) -> int:
     if not dest.parent.is_dir():
         raise InputError(f"{dest.parent}: no such directory")
     df = load_run(args.rundir)
+    # whole counts in the file, an empty cell for a failed row's null entry (not "12.0")
+    df = df.astype({c: "UInt8" for c in INTENSITY_COLUMNS if c in df.columns})
     tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
     try:
         df.to_csv(tmp, index=False)

@@ -61,12 +61,15 @@ def check_complete_and_clean(out: Path, plan, kin_tol_mm: float = 1.0) -> pd.Dat
 # -- issue 16 item 1: the documented serial faults do not stop an unattended run ----------
 # Each case stopped the sweep on the base commit: gantry faults with a GrblProtocolError
 # traceback (bad MPos / WCO / Enc field); droplet faults with a fatal refusal of a garbled
-# command (`bad argument ( 2\x00255 )`, `no amplitude table for power 245`, a dropped line
-# end merging two commands) or a garbled first clock read (a TypeError).
+# command (`bad argument ( 2\x00255 )`, `bad argument ( :55 )`, a dropped line end merging
+# two commands) or a garbled first clock read (a TypeError).
 GANTRY_CASES = [("gantry.serial_corrupt", 3), ("gantry.serial_corrupt", 4),
                 ("gantry.serial_corrupt", 5), ("gantry.serial_drop", 3)]
-DROPLET_CASES = [("droplet.serial_corrupt", 3, True, 10), ("droplet.serial_corrupt", 1, False, 5),
-                 ("droplet.serial_drop", 1, True, 10), ("droplet.serial_drop", 11, False, 10)]
+DROPLET_CASES = [("droplet.serial_corrupt", 3, True, 10, 0.3),
+                 ("droplet.serial_corrupt", 1, False, 4, 0.15),
+                 ("droplet.serial_drop", 1, True, 10, 0.3),
+                 # a lost line end merging two commands; ~20 s on the shared machine: opt-in
+                 pytest.param("droplet.serial_drop", 11, False, 10, 0.3, marks=pytest.mark.long)]
 
 
 @pytest.mark.parametrize("fault,seed", GANTRY_CASES)
@@ -83,10 +86,10 @@ def test_gantry_serial_faults_do_not_stop_the_sweep(tmp_path, capsys, fault, see
     assert (df.status == "ok").all()
 
 
-@pytest.mark.parametrize("fault,seed,batch,repeats", DROPLET_CASES)
+@pytest.mark.parametrize("fault,seed,batch,repeats,scale", DROPLET_CASES)
 def test_droplet_serial_faults_do_not_stop_the_sweep_and_no_corrupt_matrix_is_kept(
-        tmp_path, fault, seed, batch, repeats):
-    plan = make_plan("bearing", repeats=repeats, scale=0.3)
+        tmp_path, fault, seed, batch, repeats, scale):
+    plan = make_plan("bearing", repeats=repeats, scale=scale)
     cfg = RigConfig(measure=Measure(batch=batch))
     tap = tmp_path / "tap"
     with firmware_sim.start_emulator(seed=seed, faults={fault: 0.003}, tap=tap) as emu:

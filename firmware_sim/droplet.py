@@ -7,6 +7,13 @@ sent meanwhile; `next_event()` says how long until the device next has
 something to do. No I/O, no wall clock, no threads; all randomness comes from
 the `numpy.random.Generator` it is given.
 
+The world's ``[droplet] firmware`` picks the console: ``"264557f"`` is
+cu-droplet commit 264557f exactly (firmware_sim.console2013); ``"extended"``
+is that build's measurement plus this project's documented extensions (here).
+`DropletPair(world, rng, pose)` returns the right one. A command's work is a
+generator job yielding virtual-second delays; `_step` runs the current job to
+its next delay and takes the next job from `_next_job` when it ends.
+
 docs/protocol.md ("Droplet console") is the byte-for-byte reference.
 """
 
@@ -23,7 +30,7 @@ from . import physics, rnb2013, sensing
 from .world import UntabulatedPowerError, World
 
 __all__ = [
-    "DropletPair", "Measurement", "PoseFn",
+    "DropletPair", "ExtendedDroplet", "Measurement", "PoseFn",
     "BUFFER_SIZE", "MAX_PENDING_LINES", "MAX_TRIES", "RNB_N_MAX",
     "POST_BROADCAST_DELAY_S", "TIME_FOR_SET_IR_POWERS_S", "TIME_FOR_GET_IR_VALS_S",
     "DELAY_BETWEEN_RB_MEASUREMENTS_S", "DELAY_BETWEEN_RB_TRANSMISSIONS_S", "RETRY_DELAY_S",
@@ -94,11 +101,23 @@ _Job = Generator[float, None, None]
 
 
 class DropletPair:
-    """RX (console) + TX (over emulated IR), 2013 firmware plus documented extensions.
+    """RX (console) + TX (over emulated IR): the job machinery both consoles share.
 
     world: the World; rng: seeded numpy Generator; pose: callable returning
     the true (R_cm, theta_rad, phi_rad) at the moment of measurement.
+    Constructing a DropletPair gives the console the world's ``[droplet] firmware`` names.
     """
+
+    def __new__(cls, world: World, rng: np.random.Generator, pose: PoseFn):
+        if cls is DropletPair:
+            if world.droplet.firmware == "264557f":
+                from .console2013 import Droplet2013
+                cls = Droplet2013
+            else:
+                cls = ExtendedDroplet
+        return object.__new__(cls)
+
+    gap_sensitive = False   # True: the console's behaviour depends on the time between commands
 
     def __init__(self, world: World, rng: np.random.Generator, pose: PoseFn):
         self.world = world
@@ -182,14 +201,19 @@ class DropletPair:
             try:
                 delay = next(self._job)
             except StopIteration:
-                self._job = None
-                if self._pending:
-                    self._job = self._command(self._pending.popleft())
+                self._job = self._next_job()
+                if self._job is not None:
                     continue
                 return
             self._due = self._now + delay
             if delay > _EPS:
                 return
+
+    def _next_job(self) -> _Job | None:
+        """The job to run when the current one ends (None: idle)."""
+        if self._pending:
+            return self._command(self._pending.popleft())
+        return None
 
     def _write(self, text: str, *, checked: bool = False) -> None:
         data = text.encode("latin-1")
@@ -199,6 +223,37 @@ class DropletPair:
 
     def _error(self, text: str) -> None:
         self._write("ERROR: " + text, checked=True)
+
+    def _truth(self, pose: tuple[float, float, float], power: int) -> np.ndarray:
+        """The noise-free matrix at ``pose`` (read-only; the last one is kept, since a sweep
+        measures each pose many times and the physics is deterministic)."""
+        cached = getattr(self, "_truth_cache", None)
+        if cached is not None and cached[0] is self.world and cached[1] == (pose, power):
+            return cached[2]
+        truth = physics.brightness_matrix(self.world, *pose, power=power)
+        truth.flags.writeable = False
+        self._truth_cache = (self.world, (pose, power), truth)
+        return truth
+
+    def _tx_table_power(self, power: int) -> int | None:
+        """The amplitude table TX blasts with for a requested power byte (None: too dim to see).
+
+        The world tabulates the powers it was calibrated at; for any other byte
+        (the 2013 console takes whatever ``atoi`` gives) TX uses the nearest
+        tabulated power at or below it, and nothing below the lowest one.
+        """
+        below = [p for p in self.world.powers if p <= power]
+        return max(below) if below else None
+
+
+
+class ExtendedDroplet(DropletPair):
+    """The 2013 measurement with this project's documented console extensions.
+
+    Commands are parsed when they start; lines that arrive while one runs wait
+    (up to MAX_PENDING_LINES). Timing: today's model (baseline, tries, 1 s retry
+    pauses; no scheduling delay, no IR packet time): docs/protocol.md.
+    """
 
     # -- commands ------------------------------------------------------------
 
@@ -344,17 +399,6 @@ class DropletPair:
         self.last = Measurement(pose, power, truth, m, MAX_TRIES, False, False, self._now)
         self._error("Gave up hearing from other droplet.")
         return False
-
-    def _truth(self, pose: tuple[float, float, float], power: int) -> np.ndarray:
-        """The noise-free matrix at ``pose`` (read-only; the last one is kept, since a sweep
-        measures each pose many times and the physics is deterministic)."""
-        cached = getattr(self, "_truth_cache", None)
-        if cached is not None and cached[0] is self.world and cached[1] == (pose, power):
-            return cached[2]
-        truth = physics.brightness_matrix(self.world, *pose, power=power)
-        truth.flags.writeable = False
-        self._truth_cache = (self.world, (pose, power), truth)
-        return truth
 
     def _result_line(self, m: np.ndarray, power: int) -> str:
         """The Mathematica-style result line; the matrix printed [emitter][sensor]."""

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ from .gantry import Gantry
 from .world import World, load_world
 
 _TWO_PI = 2.0 * math.pi
+IDLE_QUANTUM_S = 0.010   # virtual mode: idle wall time is credited in these steps
 
 
 def wrap_angle(a: float) -> float:
@@ -85,6 +87,7 @@ class Rig:
                        "droplet": SerialFaults(self.world.faults.droplet, fd)}
         self._devices = {"gantry": self.gantry, "droplet": self.droplet}
         self._connected = {d: True for d in DEVICES}
+        self._idle_wall: float | None = None   # virtual mode: wall time the rig went idle
         #: test-only: device -> binary file receiving what the device sent, before faults
         self.tap: dict = {}
         for name, dev in self._devices.items():
@@ -111,10 +114,33 @@ class Rig:
         with self.lock:
             if not self._connected[device]:
                 return False
+            self._credit_idle()
             data, vanish = self.faults[device].inbound(bytes(data))
             if data:
                 self._emit(device, self._devices[device].feed(data))
+            self._note_idle()
             return vanish
+
+    def _credit_idle(self) -> None:
+        """Virtual mode: wall seconds the rig sat idle pass in virtual time too.
+
+        While something is pending, virtual time jumps ahead of the wall clock; while
+        nothing is, it would stand still, and a host that paces its commands (the 2013
+        console ignores one within 5 RTC ticks of the last) could not be seen pausing.
+        So, with a console whose behaviour depends on those gaps (``gap_sensitive``),
+        idle wall time is credited in whole IDLE_QUANTUM_S steps (shorter pauses, the
+        host's own processing, leave virtual time alone and results reproducible).
+        """
+        if self._idle_wall is not None and self.next_event() is None:
+            steps = (time.monotonic() - self._idle_wall) // IDLE_QUANTUM_S
+            if steps > 0:
+                self.advance(steps * IDLE_QUANTUM_S)
+        self._idle_wall = None
+
+    def _note_idle(self) -> None:
+        if (self.pacer is None and self._idle_wall is None and self.droplet.gap_sensitive
+                and self.next_event() is None):
+            self._idle_wall = time.monotonic()
 
     def read(self, device: str) -> bytes:
         """The bytes ``device`` has put on the wire so far (drains them)."""
@@ -191,8 +217,10 @@ class Rig:
         with self.lock:
             ne = self.next_event()
             if ne is None:
+                self._note_idle()
                 return False
             self.advance(ne)
+            self._note_idle()
             return True
 
     def sync(self) -> None:

@@ -19,7 +19,10 @@ brightness matrix, so the emulator prints what the real firmware would:
 - the models use integer abs(): the polynomial branch holds for |angle| < 1 rad;
 - the amplitude model is the firmware's own: power 255: 118 / sqrt(x + 1) + 3,
   power 250: 33.166 / sqrt(x - 12.5) + 4, any other power: 0 (the firmware
-  prints an "Unexpected power" line there; the emulator does not).
+  prints an "Unexpected power" line at each call: `Trace.inverse_calls` counts them).
+
+`trace` also returns what the firmware's diagnostics test: the far-field alpha and
+beta of the best sensor/emitter (printed when outside [-pi/2, pi/2]) and EC.
 
 Computed in float64 (the AVR uses float32: last printed digits may differ).
 Matrices here are M[i, j] (row i = RX sensor, column j = TX emitter).
@@ -28,11 +31,12 @@ Matrices here are M[i, j] (row i = RX sensor, column j = TX emitter).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 __all__ = ["pretty_angle", "sensor_model_2013", "emitter_model_2013",
-           "inverse_amplitude_2013", "estimate"]
+           "inverse_amplitude_2013", "estimate", "trace", "Trace"]
 
 BASELINE_NOISE_THRESHOLD = 7
 
@@ -76,12 +80,38 @@ def inverse_amplitude_2013(x: float, power: int) -> float:
     return 0.0
 
 
+@dataclass(frozen=True)
+class Trace:
+    """One run of use_rnb_data: the estimate and what its diagnostics look at.
+
+    range_cm, bearing, heading (rad); alpha, beta (rad): get_initial_range_guess's
+    far-field angles for best_s / best_e; ec: S(alpha) E(beta); inverse_calls: calls
+    of inverse_amplitude_model (1 + entries above BASELINE_NOISE_THRESHOLD).
+    """
+
+    range_cm: float
+    bearing: float
+    heading: float
+    alpha: float
+    beta: float
+    best_s: int
+    best_e: int
+    ec: float
+    inverse_calls: int
+
+
 def estimate(m: np.ndarray, power: int, angles_rad, rho_cm: float) -> tuple[float, float, float]:
     """(range cm, bearing rad, heading rad) as the 2013 firmware computes them.
 
     m: measured matrix M[i, j] (RX sensor i, TX emitter j), counts 0-255.
     angles_rad: the firmware's basis angles; rho_cm: its sensor radius.
     """
+    t = trace(m, power, angles_rad, rho_cm)
+    return t.range_cm, t.bearing, t.heading
+
+
+def trace(m: np.ndarray, power: int, angles_rad, rho_cm: float) -> Trace:
+    """`estimate` with the intermediate values the firmware's diagnostics test."""
     b = np.asarray(m, dtype=np.int64).tolist()   # b[s][e], Python ints (scalar loops below)
     n = len(b)
     psi = [float(a) for a in angles_rad]
@@ -107,17 +137,24 @@ def estimate(m: np.ndarray, power: int, angles_rad, rho_cm: float) -> tuple[floa
     alpha = pretty_angle(bearing - psi[best_s])
     beta = pretty_angle(bearing - heading - psi[best_e] - math.pi)
     ec = sensor_model_2013(alpha) * emitter_model_2013(beta)
+    alpha0, beta0 = alpha, beta
     amplitude = b[best_s][best_e] / ec if ec > 0 else 0.0
     r0 = inverse_amplitude_2013(amplitude, power) + 2 * rho_cm
 
     # refinement at the pair with the largest entry, first in [emitter][sensor] order
     max_b, max_e, max_s = 0, 0, 0
+    calls = 1
     for e in range(n):
         for s in range(n):
             if b[s][e] > max_b:
                 max_b, max_e, max_s = b[s][e], e, s
+            calls += b[s][e] > BASELINE_NOISE_THRESHOLD
+
+    def done(r: float) -> Trace:
+        return Trace(r, bearing, heading, alpha0, beta0, best_s, best_e, ec, calls)
+
     if max_b <= BASELINE_NOISE_THRESHOLD:
-        return 0.0, bearing, heading
+        return done(0.0)
     e, s = max_e, max_s
     rx_x, rx_y = rho_cm * bx[s], rho_cm * by[s]
     tx_x = rho_cm * bx[e] + r0 * math.cos(bearing)
@@ -128,4 +165,4 @@ def estimate(m: np.ndarray, power: int, angles_rad, rho_cm: float) -> tuple[floa
     rij = inverse_amplitude_2013(max_b / se, power)
     cx = rij * math.cos(alpha) + rho_cm * (bx[s] - bx[e])
     cy = rij * math.sin(alpha) + rho_cm * (by[s] - by[e])
-    return math.sqrt(cx * cx + cy * cy), bearing, heading
+    return done(math.sqrt(cx * cx + cy * cy))

@@ -32,6 +32,8 @@ __all__ = [
     "Noise",
     "Adc",
     "Ir",
+    "DropletFirmware",
+    "FIRMWARES",
     "Units",
     "GantryMount",
     "DeviceFaults",
@@ -182,6 +184,29 @@ class Ir:
     rx_id: int = 0x4A3B
 
 
+FIRMWARES = ("264557f", "extended")
+
+
+@dataclass(frozen=True)
+class DropletFirmware:
+    """Which console RX runs, and how often its 2013 IR diagnostics fire (264557f only).
+
+    firmware: "264557f" (cu-droplet commit 264557f, the paper's build, exactly) or
+    "extended" (that build plus this project's documented commands). The rates are
+    not in the source (they depend on the room's IR traffic): probabilities per
+    request try (`ir_glitch`: a stray IR byte with bad packet flags prints ``#ERRn#``;
+    `tx_busy`: OK_to_send finds a transmitter busy and the request is abandoned;
+    `rx_stuck`: a receiver stays busy for 21 polls, ``IR fixed busy !!!``) and per
+    measurement (`stray_message`: another robot's IR message is echoed).
+    """
+
+    firmware: str = "264557f"
+    ir_glitch: float = 0.0
+    tx_busy: float = 0.0
+    rx_stuck: float = 0.0
+    stray_message: float = 0.0
+
+
 @dataclass(frozen=True)
 class Units:
     """Per-unit deviations: gain of RX sensor i / TX emitter j, RX sensor skew (deg)."""
@@ -266,6 +291,7 @@ class World:
     noise: Noise = Noise()
     adc: Adc = Adc()
     ir: Ir = Ir()
+    droplet: DropletFirmware = DropletFirmware()
     units: Units = Units()
     gantry: GantryMount = GantryMount()
     faults: Faults = Faults()
@@ -403,7 +429,7 @@ def _check_range(sec: _Section, key: str, v: float, lo, hi, lo_open: bool, hi_op
 
 
 _TOP_KEYS = ("seed", "platform", "sensor", "emitter", "amplitude", "noise", "adc", "ir",
-             "units", "gantry", "faults")
+             "droplet", "units", "gantry", "faults")
 _SERIAL_FAULT_KEYS = ("serial_drop", "serial_corrupt", "reply_delay_prob", "reply_delay_s",
                       "reply_loss", "port_vanish", "port_return_s")
 _GANTRY_FAULT_KEYS = _SERIAL_FAULT_KEYS + ("missed_steps", "missed_steps_mm", "limit_hit")
@@ -427,6 +453,7 @@ def _parse_world(d: Mapping[str, Any]) -> World:
         noise=_parse_noise(d.get("noise")),
         adc=_parse_adc(d.get("adc")),
         ir=_parse_ir(d.get("ir")),
+        droplet=_parse_droplet(d.get("droplet")),
         units=_parse_units(d.get("units"), platform.n),
         gantry=_parse_gantry(d.get("gantry")),
         faults=_parse_faults(d.get("faults")),
@@ -553,6 +580,13 @@ def _parse_ir(data: Any) -> Ir:
               rx_id=s.integer("rx_id", 0x4A3B, lo=0, hi=0xFFFF))
 
 
+def _parse_droplet(data: Any) -> DropletFirmware:
+    keys = ("firmware", "ir_glitch", "tx_busy", "rx_stuck", "stray_message")
+    s = _Section("droplet", data, keys)
+    rates = {k: s.number(k, 0.0, lo=0.0, hi=1.0) for k in keys[1:]}
+    return DropletFirmware(firmware=s.string("firmware", "264557f", FIRMWARES), **rates)
+
+
 def _parse_units(data: Any, n: int) -> Units:
     s = _Section("units", data, ("sensor_gain", "emitter_gain", "sensor_skew_deg"))
     return Units(sensor_gain=s.per_unit("sensor_gain", 1.0, n, lo=0.0),
@@ -629,6 +663,7 @@ def _world_to_dict(w: World) -> dict[str, Any]:
     d["noise"] = _plain(w.noise)
     d["adc"] = _plain(w.adc)
     d["ir"] = _plain(w.ir)
+    d["droplet"] = _plain(w.droplet)
     d["units"] = _plain(w.units)
     g = _plain(w.gantry)
     g["settings"] = {str(k): v for k, v in w.gantry.settings}

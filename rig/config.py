@@ -63,7 +63,7 @@ class Timeouts:
     home_s: float = 180.0        # `$H` until `ok`
     move_margin_s: float = 10.0  # added to the estimated move time
     reset_s: float = 5.0         # soft reset until the banner
-    measure_s: float = 8.0       # one matrix line (the firmware gives up after 6.6 s)
+    measure_s: float = 10.0      # one matrix line (264557f gives up 7.2 s after rnb_c)
     reconnect_s: float = 30.0    # total backoff when a port vanished
     poll_s: float = 0.02         # status polling interval while moving
 

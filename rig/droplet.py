@@ -1,4 +1,18 @@
-"""The Droplet console client (2013 firmware plus the documented extensions) and its result-line parser.
+"""The Droplet console client (the paper's 264557f firmware, and later builds) and its result-line parser.
+
+Works with the 264557f console as it is (docs/protocol.md): no ``get_id``
+(an unknown command means "ID unknown"); commands paced so none arrives within
+5 RTC ticks of the previous one (the firmware silently ignores it), unless the
+last reply proves the device's time has moved on (a measurement outcome comes
+>= 100 ticks after its command) or the device is the emulator's extended build
+(it answers ``sim_clock`` and has no such rule); the firmware's diagnostic
+prints (``ERROR: alpha out of range ...``, ``ERROR: Unexpected power: N``,
+``#ERRn#`` glued to the front of the next line, ``IR busy ...``, echoed IR
+messages) are skipped, counted in ``DropletClient.diagnostics`` and logged
+(logger ``rig.droplet``); the echo of every command is checked: a measurement
+whose echo did not come back intact may have run at another power (the
+firmware ``atoi``s the argument) and is discarded (EchoMismatch, a ParseError:
+the engine retries it).
 
 The console echoes what it is sent; the client consumes the echo. The result
 line of ``rnb_c`` is parsed strictly: any deviation from
@@ -21,8 +35,12 @@ A device that does not know the command (real 2013 firmware) answers
 
 from __future__ import annotations
 
+import logging
+import math
 import re
+import time
 import zlib
+from collections import Counter
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -30,8 +48,41 @@ import numpy as np
 
 from rig.link import Link, LinkTimeout
 
+log = logging.getLogger("rig.droplet")
+
 GAVE_UP = "ERROR: Gave up hearing from other droplet."
-NOT_OK = "ERROR: RNB request failed. Not ok to send."
+NOT_OK = "ERROR: RNB request failed. Not ok to send."   # printed without a line end
+
+# 264557f timing (Range_Algorithms.h, droplet_init.c: every firmware "ms" is an RTC tick of
+# 1/1024 s): a measurement ends 5 + 100 ticks + 12 ms baseline + 5 tries of (0.125 s IR
+# packet + 0.511 s readings) + 4 x 1000 ticks after its command: 7.2 s to "Gave up".
+RTC_TICK_S = 1 / 1024
+COMMAND_GAP_TICKS = 5
+GIVE_UP_S = (105 * RTC_TICK_S + 0.012 + 5 * (0.125 + 0.511) + 4 * 1000 * RTC_TICK_S)
+MEASURE_TIMEOUT_S = math.ceil(GIVE_UP_S + 2.5)   # margin: 21 x 10 ms busy polls a try, printing
+# The host's gap between commands: 5 ticks, plus the OS and USB adapter's scheduling jitter.
+COMMAND_GAP_S = COMMAND_GAP_TICKS * RTC_TICK_S + 0.015
+
+# bytes the firmware prints without a line end (glued to the front of whatever follows)
+GLUED = (b"#ERR1#", b"#ERR2#", b"#ERR3#", NOT_OK.encode("ascii"))
+_DIAGNOSTIC_RES = (
+    ("alpha out of range", re.compile(r"ERROR: alpha out of range \(alpha: \S+, sensor \d+\)")),
+    ("beta out of range", re.compile(r"ERROR: beta out of range \(beta: \S+, emitter \d+\)")),
+    ("EC not positive", re.compile(r"ERROR: EC is negative \(or zero\)! oh, my \(EC = \S+\)")),
+    ("unexpected power", re.compile(r"ERROR: Unexpected power: \d+")),
+    ("IR error", re.compile(r"#ERR[123]#")),
+    ("IR busy", re.compile(r"IR busy: -?\d+ (?:TX|RX)|IR busy fixed itself \(probably OK\)"
+                           r"|IR fixed busy !!! \(probably bad\)")),
+    ("unread IR message", re.compile(r"- unread message available -")),
+)
+_IR_BUSY_TX = re.compile(r"IR busy: -?\d+ TX")
+
+# The 2013 firmware's basis (Range_Algorithms.c `basis`): the printed bearing and heading are
+# a function of the printed matrix; a line where they disagree was corrupted on the way.
+BASIS_DEG = (-30.0, -90.0, -150.0, 150.0, 90.0, 30.0)
+_BASIS = tuple((math.cos(math.radians(a)), math.sin(math.radians(a))) for a in BASIS_DEG)
+ESTIMATE_TOL_DEG = 5e-4       # float32 arithmetic and the table's 6-digit constants: ~1e-4 deg
+VERIFY_LEARN = 10             # this many disagreeing lines and none agreeing: another estimator
 
 # printf %f: digits with a decimal point, or the non-finite tokens it prints (the 2013
 # estimate is NaN when A^-1 takes the root of a negative number: the matrix is still good)
@@ -78,6 +129,22 @@ class CommandRefused(RuntimeError):
 
 class UnknownCommand(RuntimeError):
     """The console answered ``Command ( ... ) not recognized.``."""
+
+
+class BatchEnded(ParseError):
+    """``RNB done`` arrived before the batch's count of outcomes."""
+
+
+class EchoMismatch(ParseError):
+    """The echo of a command did not come back intact: what the device ran is unverified."""
+
+
+def diagnostic_kind(text: str) -> str | None:
+    """The kind of a known firmware diagnostic line (``"unexpected power"``, ...), else None."""
+    for kind, pat in _DIAGNOSTIC_RES:
+        if pat.fullmatch(text):
+            return kind
+    return None
 
 
 @dataclass(frozen=True)
@@ -163,13 +230,41 @@ def parse_result_line(line: bytes | str, n: int = 6, checksum: bool = False) -> 
     return RnbResult(range_cm=r, bearing_deg=b, heading_deg=h, tx_id=tx_id, L=mat.T.copy())
 
 
-def format_result_line(L: np.ndarray, range_cm: float, bearing_deg: float, heading_deg: float,
-                       tx_id: int, checksum: bool = False) -> bytes:
-    """The firmware's result line for L[sensor, emitter] (printed [emitter][sensor]); for tests and docs."""
+def format_result_line(L: np.ndarray, range_cm: float, bearing_deg: float | None,
+                       heading_deg: float | None, tx_id: int, checksum: bool = False) -> bytes:
+    """The firmware's result line for L[sensor, emitter] (printed [emitter][sensor]); for tests and
+    docs. A bearing or heading of None is the one the 2013 firmware computes from L."""
+    fb, fh = firmware_angles_deg(L)
+    bearing_deg = fb if bearing_deg is None else bearing_deg
+    heading_deg = fh if heading_deg is None else heading_deg
     rows = ",".join("{" + ",".join(str(int(v)) for v in L[:, e]) + "}" for e in range(L.shape[1]))
     body = (f"{{Range-> {range_cm:f},Bearing-> {bearing_deg:f},Heading-> {heading_deg:f},"
             f"ID-> {tx_id:d},\\[Lambda]->{{{rows}}}}}").encode("ascii")
     return body + crc_suffix(body) if checksum else body
+
+
+def _wrap_deg(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def firmware_angles_deg(L: np.ndarray) -> tuple[float, float]:
+    """(bearing, heading) in degrees as the 2013 firmware computes them from L[sensor, emitter]:
+    totals summed in uint8, basis-weighted atan2, heading = bearing + 180 - TX's bearing."""
+    rows = np.asarray(L).tolist()
+    st = [int(sum(row)) & 0xFF for row in rows]
+    et = [int(sum(col)) & 0xFF for col in zip(*rows)]
+    b = math.atan2(sum(v * y for v, (_, y) in zip(st, _BASIS)), sum(v * x for v, (x, _) in zip(st, _BASIS)))
+    tb = math.atan2(sum(v * y for v, (_, y) in zip(et, _BASIS)), sum(v * x for v, (x, _) in zip(et, _BASIS)))
+    return math.degrees(b), _wrap_deg(math.degrees(b + math.pi - tb))
+
+
+def printed_angles_agree(res: RnbResult) -> bool:
+    """The printed bearing and heading are what the 2013 firmware computes from the printed
+    matrix: a corrupted digit anywhere in the line shows up as a disagreement (all but an
+    entry whose sensor and emitter both point along the bearings, to within the tolerance)."""
+    b, h = firmware_angles_deg(res.L)
+    return (abs(_wrap_deg(res.bearing_deg - b)) <= ESTIMATE_TOL_DEG
+            and abs(_wrap_deg(res.heading_deg - h)) <= ESTIMATE_TOL_DEG)
 
 
 def _expect(reply: str, pattern: str, command: str) -> re.Match:
@@ -184,42 +279,103 @@ class DropletClient:
     """Talks to the RX Droplet's console over a Link (wall-second timeouts)."""
 
     def __init__(self, link: Link, n: int = 6, line_timeout: float = 1.0,
-                 measure_timeout: float = 8.0):
+                 measure_timeout: float = MEASURE_TIMEOUT_S):
         self.link = link
         self.n = n
         self.line_timeout = line_timeout
         self.measure_timeout = measure_timeout
         self.checksum = False
+        self.paced = True                  # keep COMMAND_GAP_S between commands
+        self.diagnostics: Counter[str] = Counter()   # skipped lines by kind
         self._has_clock: bool | None = None
         self._has_batch: bool | None = None
         self._pending: list[bytes] = []
+        self._last_write = -math.inf
+        self._time_proven = True           # the last reply shows the device's clock moved on
+        self.last_echo = "ok"              # the last command's echo: "ok", "missing", "garbled"
+        # without checksums, result lines are checked against their own printed estimate
+        # (None: learning; off after VERIFY_LEARN disagreements and no agreement)
+        self.verify_estimate: bool | None = None if n == len(BASIS_DEG) else False
+        self._verify_fails = 0
 
     # -- lines -----------------------------------------------------------------
     def _readline(self, timeout: float) -> bytes:
         if self._pending:
             return self._pending.pop(0)
-        return self.link.readline(timeout)
+        return self.link.readline(timeout, glued=GLUED)
 
-    def send(self, text: str) -> None:
-        """Write one command line and consume its echo (a missing echo is tolerated)."""
-        self.link.write(text.encode("ascii") + b"\n")
-        try:
-            line = self.link.readline(self.line_timeout)
-        except LinkTimeout:
+    def _skip(self, line: bytes) -> bool:
+        """True (logged and counted) for a firmware diagnostic line."""
+        text = line.decode("ascii", errors="replace").strip()
+        kind = "boot" if text == "Initialized." else diagnostic_kind(text)
+        if kind is None:
+            return False
+        self.diagnostics[kind] += 1
+        log.info("%s: skipped firmware line %r", self.link.name, text[:80])
+        return True
+
+    def _pace(self) -> None:
+        """Wait until COMMAND_GAP_S has passed since the last command, unless not needed."""
+        if not self.paced or self._time_proven:
             return
-        if not _is_echo(line, text):
+        wait = COMMAND_GAP_S - (time.monotonic() - self._last_write)
+        if wait > 0:
+            time.sleep(wait)
+
+    def send(self, text: str) -> bool:
+        """Write one command line (paced) and consume its echo; True if the echo came back intact.
+
+        Diagnostic lines before the echo are skipped; a line that is not the echo is kept
+        as the reply (the echo was lost).
+        """
+        self._pace()
+        self.link.write(text.encode("ascii") + b"\n")
+        self._last_write = time.monotonic()
+        self._time_proven = False
+        want = text.encode("ascii")
+        deadline = time.monotonic() + self.line_timeout
+        while True:
+            try:
+                line = self.link.readline(max(deadline - time.monotonic(), 0.0), glued=GLUED)
+            except LinkTimeout:
+                self._echo_fault(text, None)
+                return False
+            if line.strip() == want:
+                self.last_echo = "ok"
+                return True
+            if self._skip(line):
+                continue
+            if _is_echo(line, text):
+                self._echo_fault(text, line)
+                return False
             self._pending.append(line)
+            self._echo_fault(text, None)
+            return False
+
+    def _echo_fault(self, text: str, got: bytes | None) -> None:
+        self.last_echo = "missing" if got is None else "garbled"
+        self.diagnostics["echo mismatch" if got is not None else "echo missing"] += 1
+        log.warning("%s: echo of %r %s", self.link.name, text,
+                    "missing" if got is None else f"came back as {got[:40]!r}")
 
     def _reply(self, command: str, timeout: float | None = None) -> str:
         """One reply line to `command` (UnknownCommand when the console does not know it)."""
-        line = self._readline(self.line_timeout if timeout is None else timeout)
+        deadline = time.monotonic() + (self.line_timeout if timeout is None else timeout)
+        while True:
+            line = self._readline(max(deadline - time.monotonic(), 0.0))
+            if not self._skip(line):
+                break
         _check_known(line, command, self.link.name)
         return line.decode("ascii", errors="replace").strip()
 
     def query(self, command: str, timeout: float | None = None) -> str:
-        """Send `command` and return its one reply line."""
+        """Send `command` and return its one reply line (ParseError if the echo was garbled)."""
         self.send(command)
-        return self._reply(command, timeout)
+        garbled = self.last_echo == "garbled"
+        reply = self._reply(command, timeout)
+        if garbled:
+            raise EchoMismatch(f"{self.link.name}: echo of {command!r} came back garbled")
+        return reply
 
     def resync_quick(self) -> None:
         """Discard a boot message or stale output (quiet for 0.1 s, at most 1 s)."""
@@ -230,11 +386,22 @@ class DropletClient:
         """Discard whatever is still arriving (after a timeout or a lost reply)."""
         self._pending.clear()
         self.link.drain(quiet_s=0.3, max_s=self.measure_timeout)
+        self._time_proven = True   # quiet for 0.3 s: far more than 5 ticks since the last command
 
     # -- identity and settings -------------------------------------------------
-    def get_id(self) -> int:
-        """``get_id``: this Droplet's id (``My ID is: %04X``)."""
-        m = _expect(self.query("get_id"), r"My ID is: ([0-9A-Fa-f]{1,4})", "get_id")
+    def get_id(self) -> int | None:
+        """``get_id``: this Droplet's id (``My ID is: %04X``); None when the firmware lacks it
+        (264557f) or answers in another format (later builds)."""
+        try:
+            reply = self.query("get_id")
+        except UnknownCommand:
+            return None
+        m = re.fullmatch(r"My ID is: ([0-9A-Fa-f]{1,4})", reply)
+        if m is None:
+            if reply.startswith("ERROR") or _is_echo(reply.encode("ascii", "replace"), "get_id"):
+                raise ParseError(f"unexpected reply to get_id: {reply!r}")
+            log.info("%s: get_id answered %r: id unknown", self.link.name, reply[:80])
+            return None
         return int(m.group(1), 16)
 
     def set_tx(self, tx_id: int) -> int:
@@ -270,6 +437,7 @@ class DropletClient:
             return None
         m = _expect(reply, r"Clock: (-?\d+(?:\.\d+)?) s", "sim_clock")
         self._has_clock = True
+        self.paced = False   # the emulator's extended build: no 5-tick rule (docs/protocol.md)
         return float(m.group(1))
 
     def ir_read(self) -> list[int]:
@@ -278,25 +446,70 @@ class DropletClient:
         return [int(v) for v in m.group(1).split()]
 
     # -- range and bearing -----------------------------------------------------
-    def _outcome(self, line: bytes) -> RnbResult:
-        """Parse a result or error line: RnbResult, or raise RnbFailed / ParseError."""
-        body = strip_checksum(line) if self.checksum else line
-        text = body.decode("ascii", errors="replace").strip()
-        if text.startswith("ERROR:"):
+    def _outcome(self, command: str) -> RnbResult:
+        """Read up to the outcome of a measurement: RnbResult, or raise RnbFailed / ParseError /
+        CommandRefused / UnknownCommand / LinkTimeout; diagnostics and stray lines are skipped."""
+        deadline = time.monotonic() + self.measure_timeout
+        while True:
+            line = self._readline(max(deadline - time.monotonic(), 0.0))
+            _check_known(line, command, self.link.name)
+            if line.startswith(b"RNB done:"):
+                raise BatchEnded(f"batch ended early: {line[:40]!r}")
+            if line.startswith(b"{") or b"[Lambda]" in line:
+                self._time_proven = True
+                return self._verified(parse_result_line(line, n=self.n, checksum=self.checksum))
+            body = line
+            if self.checksum and _CK_RE.search(line):
+                body = strip_checksum(line)
+            text = body.decode("ascii", errors="replace").strip()
             if text in (GAVE_UP, NOT_OK):
+                self._time_proven = True
                 raise RnbFailed(text)
             if text.startswith(("ERROR: bad argument", "ERROR: no amplitude table")):
                 raise CommandRefused(f"{self.link.name}: {text}")
-            raise ParseError(f"unknown error line {text[:80]!r}")
-        return parse_result_line(body, n=self.n, checksum=False)
+            if text == "Initialized.":
+                self._time_proven = True
+                raise ParseError(f"{self.link.name}: the Droplet restarted during {command!r}")
+            if self._skip(line):
+                if _IR_BUSY_TX.fullmatch(text):   # Not ok to send follows, without a line end
+                    deadline = min(deadline, time.monotonic() + self.line_timeout)
+                continue
+            self.diagnostics["unrecognised line"] += 1
+            log.info("%s: skipped unrecognised line %r while waiting for %r", self.link.name,
+                     text[:80], command)
+
+    def _verified(self, res: RnbResult) -> RnbResult:
+        """`res`, unless (without checksums) its printed angles disagree with its matrix."""
+        if self.checksum or self.verify_estimate is False:
+            return res
+        if printed_angles_agree(res):
+            self.verify_estimate = True
+            return res
+        self._verify_fails += 1
+        if self.verify_estimate is None and self._verify_fails >= VERIFY_LEARN:
+            self.verify_estimate = False
+            log.warning("%s: the printed bearing/heading never match the 2013 estimate of the "
+                        "matrix: not the firmware the host knows; line check off", self.link.name)
+            return res
+        self.diagnostics["estimate mismatch"] += 1
+        raise ParseError(f"{self.link.name}: printed bearing/heading disagree with the matrix "
+                         f"(corrupted line): {res.bearing_deg:.6f}, {res.heading_deg:.6f}")
 
     def measure(self, power: int | None = None) -> RnbResult:
-        """``rnb_c [power]``: one matrix, or RnbFailed / ParseError / LinkTimeout."""
+        """``rnb_c [power]``: one matrix, or RnbFailed / ParseError (EchoMismatch when the echo did
+        not come back intact: the result, if any, is discarded) / LinkTimeout."""
         cmd = "rnb_c" if power is None else f"rnb_c {int(power)}"
-        self.send(cmd)
-        line = self._readline(self.measure_timeout)
-        _check_known(line, cmd, self.link.name)
-        return self._outcome(line)
+        echoed = self.send(cmd)
+        try:
+            res = self._outcome(cmd)
+        except CommandRefused:
+            if echoed:
+                raise
+            raise EchoMismatch(f"{self.link.name}: {cmd!r} refused after a garbled echo") from None
+        if not echoed:
+            raise EchoMismatch(f"{self.link.name}: echo of {cmd!r} {self.last_echo}: result of "
+                               "unverified power discarded")
+        return res
 
     @property
     def has_batch(self) -> bool | None:
@@ -309,28 +522,34 @@ class DropletClient:
 
         The batch ends with ``RNB done: ok/count``, which is checked. UnknownCommand when
         the firmware lacks ``rnb_n`` (then use ``measure``); LinkTimeout mid-batch propagates.
+        A batch whose echo did not come back intact yields EchoMismatch for every matrix.
         """
         cmd = f"rnb_n {int(count)}" + ("" if power is None else f" {int(power)}")
-        self.send(cmd)
+        echoed = self.send(cmd)
+        bad = EchoMismatch(f"{self.link.name}: echo of {cmd!r} {self.last_echo}: batch discarded")
         ok = 0
         for k in range(count):
-            line = self._readline(self.measure_timeout)
-            if k == 0:
-                try:
-                    _check_known(line, cmd, self.link.name)
-                except UnknownCommand:
-                    self._has_batch = False
-                    raise
-            self._has_batch = True
-            if line.startswith(b"RNB done:"):
-                raise ParseError(f"batch ended after {k} of {count} lines: {line[:40]!r}")
             try:
-                res = self._outcome(line)
+                res = self._outcome(cmd)
+            except UnknownCommand:
+                if k == 0:
+                    self._has_batch = False
+                raise
+            except BatchEnded as exc:
+                raise ParseError(f"batch ended after {k} of {count} lines: {exc}") from None
+            except CommandRefused:
+                if echoed:
+                    raise
+                for _ in range(k, count):
+                    yield bad
+                return
             except (RnbFailed, ParseError) as exc:
-                yield exc
+                self._has_batch = True
+                yield exc if echoed else bad
                 continue
+            self._has_batch = True
             ok += 1
-            yield res
+            yield res if echoed else bad
         done = self._readline(self.line_timeout).decode("ascii", errors="replace").strip()
         m = re.fullmatch(r"RNB done: (\d+)/(\d+)", done)
         if m is None:
@@ -340,12 +559,26 @@ class DropletClient:
 
 
 def _is_echo(line: bytes, text: str) -> bool:
-    """The console's echo of `text`, allowing a corrupted byte or two (same length)."""
+    """The console's echo of `text`, allowing two bytes corrupted, dropped or added."""
     got = line.decode("ascii", errors="replace").strip()
     if got == text:
         return True
-    return len(got) == len(text) and sum(a != b for a, b in zip(got, text)) <= 2 \
-        and not got.startswith(("{", "ERROR"))
+    if got.startswith(("{", "ERROR", "RNB done", "\tCommand")) or abs(len(got) - len(text)) > 2:
+        return False
+    return _edit_distance(got, text, 2) <= 2
+
+
+def _edit_distance(a: str, b: str, cap: int) -> int:
+    """Levenshtein distance of a and b, or cap + 1 once it is known to exceed cap."""
+    prev = list(range(len(b) + 1))
+    for i, ca in enumerate(a, 1):
+        cur = [i]
+        for j, cb in enumerate(b, 1):
+            cur.append(min(prev[j] + 1, cur[j - 1] + 1, prev[j - 1] + (ca != cb)))
+        if min(cur) > cap:
+            return cap + 1
+        prev = cur
+    return prev[-1]
 
 
 def _check_known(line: bytes, command: str, name: str) -> None:

@@ -37,7 +37,8 @@ import numpy as np
 
 from analysis.errors import InputError
 from rig.config import RigConfig
-from rig.droplet import CommandRefused, DropletClient, ParseError, RnbFailed, RnbResult, UnknownCommand
+from rig.droplet import (CommandRefused, DropletClient, EchoMismatch, ParseError, RnbFailed, RnbResult,
+                         UnknownCommand)
 from rig.gantry import GrblAlarm, GrblClient, GrblError, GrblProtocolError, Status
 from rig.kinematics import Kinematics, MachinePos, Placement, wrap_rad
 from rig.link import Link, LinkLost, LinkTimeout, PortGone
@@ -156,12 +157,13 @@ class SerialDroplet:
         while True:
             self.client.resync_quick()
             try:
-                ident = self.client.get_id()
+                ident = self.client.get_id()   # None: 264557f has no get_id (ID unknown)
                 # a device that has checksums must end up with them on: a garbled
                 # answer to rnb_ck is asked again, never taken for "not supported"
                 ck = self.client.enable_checksum(True) if self.want_checksum else False
                 clk = self.client.clock()
-                return {"id": f"{ident:04X}", "checksum": ck, "clock": clk is not None}
+                return {"id": None if ident is None else f"{ident:04X}", "checksum": ck,
+                        "clock": clk is not None}
             except (ParseError, LinkTimeout):
                 tries += 1
                 if tries >= self.START_TRIES:
@@ -184,7 +186,7 @@ class SerialDroplet:
         for _ in range(count):
             try:
                 out.append(self.client.measure(power))
-            except RnbFailed as exc:
+            except (RnbFailed, EchoMismatch) as exc:   # outcome read: nothing to resync
                 out.append(exc)
             except (ParseError, LinkTimeout, UnknownCommand) as exc:
                 out.append(exc)
@@ -353,7 +355,8 @@ class Engine:
     # -- measuring -----------------------------------------------------------
     def _spurious(self, res: RnbResult, place: Placement) -> bool:
         tx = self.config.measure.tx_id
-        if tx is not None and res.tx_id != tx:
+        # ID-> 0: the 264557f rnb_c path never sets the id; IR sender ids are 8-bit
+        if tx is not None and res.tx_id not in (0, tx, tx & 0xFF):
             return True
         s = res.L.sum(axis=1).astype(float)
         if s.sum() <= 0:

@@ -134,11 +134,29 @@ class Link:
             if line:
                 return line
 
-    def readline(self, timeout: float) -> bytes:
-        """The next non-empty line (without terminator) within `timeout` s, else LinkTimeout."""
+    def _pop_glued(self, glued: tuple[bytes, ...]) -> bytes | None:
+        """A `glued` marker at the start of the buffer (after line ends), popped as a line."""
+        buf = self._buf
+        start = 0
+        while start < len(buf) and buf[start] in (0x0D, 0x0A):
+            start += 1
+        for marker in glued:
+            if buf.startswith(marker, start):
+                del buf[:start + len(marker)]
+                return marker
+        return None
+
+    def readline(self, timeout: float, glued: tuple[bytes, ...] = ()) -> bytes:
+        """The next non-empty line (without terminator) within `timeout` s, else LinkTimeout.
+
+        `glued`: texts a device prints without a line end; one at the start of a line is
+        returned as a line of its own, even before its terminator or the next line arrives.
+        """
         deadline = time.monotonic() + timeout
         while True:
-            line = self._pop_line()
+            line = self._pop_glued(glued) if glued else None
+            if line is None:
+                line = self._pop_line()
             if line is not None:
                 return line
             if time.monotonic() >= deadline:

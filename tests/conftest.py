@@ -36,3 +36,15 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "long" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def extended_world(tmp_path_factory):
+    """The default world on the extended console (``[droplet] firmware = "extended"``): its
+    ``get_id``, ``sim_clock``, ``rnb_n`` and checksums (the default is the exact 264557f one)."""
+    from firmware_sim.world import default_world_path
+    text = default_world_path().read_text(encoding="utf-8")
+    assert 'firmware = "264557f"' in text
+    path = tmp_path_factory.mktemp("worlds") / "droplet-2013-extended.toml"
+    path.write_text(text.replace('firmware = "264557f"', 'firmware = "extended"', 1), encoding="utf-8")
+    return path

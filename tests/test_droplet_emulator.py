@@ -1,4 +1,5 @@
-"""The Droplet pair emulator, byte for byte, through its state-machine interface only."""
+"""The Droplet pair emulator's extended console (``[droplet] firmware = "extended"``), byte for
+byte, through its state-machine interface only (the exact 264557f console: test_console2013.py)."""
 
 import math
 import re
@@ -12,7 +13,9 @@ from firmware_sim.physics import brightness_matrix
 from firmware_sim.world import World, load_world
 
 # noise-free, lossless: the printed matrix is the rounded truth
-EXACT = World.from_dict({"noise": {"model": "gaussian", "sigma": 0.0}, "ir": {"loss": 0.0}})
+EXACT = World.from_dict({"noise": {"model": "gaussian", "sigma": 0.0}, "ir": {"loss": 0.0},
+                         "droplet": {"firmware": "extended"}})
+EXTENDED = {"droplet": {"firmware": "extended"}}
 
 RESULT = re.compile(
     rb"^\{Range-> (?P<range>-?\d+\.\d{6}|nan|inf),Bearing-> (?P<bearing>-?\d+\.\d{6}),"
@@ -120,7 +123,7 @@ def test_ir_read_and_sim_clock():
     out = run(d, b"ir_read\r")
     assert out == b"ir_read\rIR: 20 20 20 20 20 20\r\n"
     assert d.feed(b"sim_clock\r") == b"sim_clock\rClock: 0.002 s\r\n"
-    noisy, _ = make(load_world(None))
+    noisy, _ = make(load_world(None).with_overrides(EXTENDED))
     vals = [int(v) for v in run(noisy, b"ir_read\r").split(b"IR: ")[1].split()]
     assert len(vals) == 6 and all(10 <= v <= 30 for v in vals)
 
@@ -147,7 +150,7 @@ def test_result_line_format_and_matrix_order():
 def test_matrix_order_under_firmware_noise():
     """Largest printed entry sits at [emitter][sensor] of the largest true lambda."""
     pose = (22.0, math.radians(-30), math.radians(240))   # sensor 0 faces emitter 1
-    world = load_world(None).with_overrides(ir={"loss": 0.0})
+    world = load_world(None).with_overrides(EXTENDED, ir={"loss": 0.0})
     truth = brightness_matrix(world, *pose)
     i, j = np.unravel_index(truth.argmax(), truth.shape)
     assert (i, j) == (0, 1)
@@ -232,7 +235,7 @@ def test_ir_loss_causes_retries_one_second_apart():
 
 
 def test_spurious_matrices_from_background_noise():
-    noisy = World.from_dict({"noise": {"model": "gaussian", "sigma": 3.0}, "ir": {"loss": 1.0}})
+    noisy = World.from_dict({"noise": {"model": "gaussian", "sigma": 3.0}, "ir": {"loss": 1.0}, **EXTENDED})
     d, _ = make(noisy, seed=5)
     out = run(d, b"rnb_n 30\r")[len(b"rnb_n 30\r"):]
     results = [x for x in lines(out) if RESULT.match(x)]
@@ -240,13 +243,13 @@ def test_spurious_matrices_from_background_noise():
     assert done and int(done.group(1)) == len(results) > 0
     assert d.last.spurious or not d.last.ok
     # firmware pipeline, quiet sensors: unheard requests stay unheard
-    quiet = load_world(None).with_overrides(ir={"loss": 1.0}, noise={"sigma": 0.5})
+    quiet = load_world(None).with_overrides(EXTENDED, ir={"loss": 1.0}, noise={"sigma": 0.5})
     q, _ = make(quiet, seed=5)
     assert run(q, b"rnb_n 3\r").endswith(b"RNB done: 0/3\r\n")
 
 
 def test_saturation_at_near_range():
-    world = load_world(None).with_overrides(ir={"loss": 0.0}, noise={"sigma": 0.0})
+    world = load_world(None).with_overrides(EXTENDED, ir={"loss": 0.0}, noise={"sigma": 0.0})
     near, _ = make(world, pose=(6.0, math.radians(-30), math.pi))
     m = parse_matrix(RESULT.match(run(near, b"rnb_c\r")[6:]))
     assert m[0, 0] == 199 - 20                     # reading clipped at the ceiling, minus ambient
@@ -303,7 +306,7 @@ def test_pose_is_read_at_the_moment_of_measurement():
 
 
 def test_same_seed_same_bytes():
-    world = load_world(None)
+    world = load_world(None).with_overrides(EXTENDED)
     a, _ = make(world, seed=42)
     b, _ = make(world, seed=42)
     c, _ = make(world, seed=43)

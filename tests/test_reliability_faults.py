@@ -23,6 +23,7 @@ from rig.link import Link
 from rig.plans import make_plan
 from rig.runstore import INTENSITY_COLUMNS, read_events, read_start, read_stop
 
+GLUED = re.compile(rb"^(?:#ERR[123]#|ERROR: RNB request failed\. Not ok to send\.)+")
 GRID = {"range_cm": [10.0, 15.0, 20.0], "theta_deg": [-60.0, 0.0, 60.0], "phi_deg": [180.0],
         "repeats": 30}
 
@@ -39,6 +40,7 @@ def sent_matrices(tap: Path) -> list[tuple[int, ...]]:
     """Every result line the Droplet emulator sent (before faults), in order, as L[s, e] tuples."""
     out = []
     for line in re.split(rb"[\r\n]+", (tap / "droplet.tap").read_bytes()):
+        line = GLUED.sub(b"", line)          # 264557f prints these without a line end
         if line.startswith(b"{Range"):
             body = strip_checksum(line) if re.search(rb" \*[0-9A-F]{8}$", line) else line
             out.append(tuple(parse_result_line(body).L.reshape(-1).tolist()))
@@ -75,7 +77,9 @@ def test_serial_faults_never_let_a_corrupt_matrix_through(tmp_path, fault):
                         handle_sigint=False)
     assert res.status == "complete"
     start, stop = read_start(tmp_path / "run"), read_stop(tmp_path / "run")
-    assert start["devices"]["droplet"]["checksum"] is True          # the host turned them on
+    # the default world runs the 264557f console: no checksums, so a corrupted line is caught
+    # by its echo and by its printed bearing/heading disagreeing with its matrix
+    assert start["devices"]["droplet"]["checksum"] is False
     df = load_run(tmp_path / "run")
     assert pairs(df) == planned(plan)                                # none missing, none twice
     sent = sent_matrices(tap)
@@ -163,7 +167,8 @@ def test_ports_that_vanish_mid_command_and_return_are_reopened(tmp_path):
 
 def test_a_port_that_never_returns_stops_cleanly_with_a_resume_command(tmp_path, capsys):
     world = tmp_path / "world.toml"
-    world.write_text("[faults.droplet]\nport_vanish = 0.08\nport_return_s = -1\n")
+    world.write_text("[droplet]\nfirmware = \"extended\"\n"   # rnb_n: rows before the vanish
+                     "[faults.droplet]\nport_vanish = 0.08\nport_return_s = -1\n")
     cfg = tmp_path / "rig.toml"
     cfg.write_text("[timeouts]\nreconnect_s = 1.0\n")
     grid = tmp_path / "grid.toml"

@@ -36,14 +36,16 @@ def test_small_emulated_sweep_cli(tmp_path, capsys):
     df = load_run(out)
     assert sorted(zip(df.point, df["repeat"])) == planned_pairs(out)
     assert (df.status == "ok").mean() > 0.9
-    assert df.t_virtual_s.notna().all() and (df.power == 255).all()
+    # the default world runs the paper's 264557f console: no sim_clock, no checksums
+    assert df.t_virtual_s.isna().all() and (df.power == 255).all()
     # the rig really turned: the brightest sensor follows theta
     ok = df[df.status == "ok"]
     assert ok.theta_deg.nunique() == 8
     assert read_stop(out)["status"] == "complete"
     start = read_start(out)
     assert start["devices"]["gantry"]["banner"].startswith("Grbl 1.1h")
-    assert start["devices"]["droplet"]["checksum"] is True and start["seed"] == 7
+    assert start["devices"]["droplet"]["checksum"] is False and start["seed"] == 7
+    assert start["devices"]["droplet"]["id"] is None                 # 264557f has no get_id
     capsys.readouterr()
     assert cli_main(["runs", str(out)]) == 0
     assert "state:        complete" in capsys.readouterr().out

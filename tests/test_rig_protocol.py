@@ -14,7 +14,7 @@ import pytest
 import serial
 
 from analysis.errors import InputError
-from rig.droplet import DropletClient, ParseError, RnbFailed, RnbResult, format_result_line
+from rig.droplet import firmware_angles_deg, DropletClient, ParseError, RnbFailed, RnbResult, format_result_line
 from rig.gantry import GrblAlarm, GrblClient, GrblError, GrblProtocolError, parse_status
 from rig.link import Link, LinkLost, LinkTimeout, PortError, open_serial
 
@@ -76,7 +76,8 @@ def expected_protocol(cls, pairs, **kwargs):
     assert not port.pairs, f"pairs never exchanged: {port.pairs}"
 
 
-def result_line(L, ck=False, r=12.5, b=30.0, h=-150.0, tx=7):
+def result_line(L, ck=False, r=12.5, b=None, h=None, tx=7):
+    """A result line; bearing and heading (None) the 2013 firmware's from L, as it prints them."""
     return format_result_line(np.asarray(L), r, b, h, tx, checksum=ck)
 
 
@@ -173,7 +174,9 @@ def test_droplet_measure_transposes_into_sensor_emitter():
     # the wire carries [emitter][sensor]: the first printed row is emitter 0 over the sensors
     first_row = line.split(b"{{")[1].split(b"}")[0]
     assert [int(v) for v in first_row.split(b",")] == L0[:, 0].tolist()
-    assert (res.range_cm, res.bearing_deg, res.heading_deg, res.tx_id) == (12.5, 30.0, -150.0, 7)
+    b, h = firmware_angles_deg(L0)
+    assert (res.range_cm, res.tx_id) == (12.5, 7)
+    assert (res.bearing_deg, res.heading_deg) == (float(f"{b:f}"), float(f"{h:f}"))
 
 
 def test_droplet_error_lines():

@@ -21,8 +21,8 @@ RESULT = re.compile(
 
 
 @pytest.fixture(scope="module")
-def emu():
-    with start_emulator(seed=5) as h:
+def emu(extended_world):
+    with start_emulator(seed=5, world=extended_world) as h:
         yield h
 
 
@@ -98,8 +98,8 @@ def test_help_works(capsys):
         assert opt in out
 
 
-def test_server_in_a_thread(tmp_path):
-    rig = Rig(seed=3)
+def test_server_in_a_thread(tmp_path, extended_world):
+    rig = Rig(extended_world, seed=3)
     server = PtyServer(rig, str(tmp_path))
     server.open()
     t = threading.Thread(target=server.serve, daemon=True)
@@ -124,8 +124,8 @@ def test_server_in_a_thread(tmp_path):
     assert not os.path.exists(tmp_path / "gantry")
 
 
-def test_sim_handler_shares_one_rig_per_name():
-    g = serial.serial_for_url("sim://gantry?rig=tr-a&seed=4", timeout=2)
+def test_sim_handler_shares_one_rig_per_name(extended_world):
+    g = serial.serial_for_url(f"sim://gantry?rig=tr-a&seed=4&world={extended_world}", timeout=2)
     d = serial.serial_for_url("sim://droplet?rig=tr-a", timeout=2)
     assert g.read_until(b"unlock]\r\n").endswith(b"[MSG:'$H'|'$X' to unlock]\r\n")
     g.write(b"$X\nG0 Y-90\n")
@@ -138,7 +138,7 @@ def test_sim_handler_shares_one_rig_per_name():
     d.write(b"rnb_c\n")
     d.readline()
     assert RESULT.fullmatch(d.readline())                   # read blocked: the clock jumped
-    other = serial.serial_for_url("sim://droplet?rig=tr-b&seed=4", timeout=2)
+    other = serial.serial_for_url(f"sim://droplet?rig=tr-b&seed=4&world={extended_world}", timeout=2)
     other.write(b"sim_clock\n")
     other.readline()
     assert other.readline() == b"Clock: 0.000 s\r\n"

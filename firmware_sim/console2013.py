@@ -12,7 +12,9 @@ Source: ``DropletHardware/`` at 264557f. What this module reproduces, and where:
   command arriving less than 5 RTC ticks after the previous accepted one is
   ignored (empty lines count); the command set and their prints; ``rnb_c``
   takes ``atoi`` of its argument (none: 0) and schedules the measurement 5
-  ticks later.
+  ticks later (its job starts at the command and waits those ticks first).
+- pc_com.c ``pc_com_putchar``: output leaves at 115200 baud; what is printed
+  at one moment is on the wire as one chunk once its last byte is sent.
 - Range_Algorithms.c ``collect_rnb_data`` / ``use_rnb_data`` and main.c: the
   measurement, its diagnostics (alpha/beta out of range, EC, ``Unexpected
   power``, ``Not ok to send``, ``Gave up``) and the result line with ``ID-> 0``
@@ -109,6 +111,8 @@ class Droplet2013(DropletPair):
         self._booted = False
         self.motor = [[0] * 8 for _ in range(3)]
         self.ignored = 0                          # commands dropped by the 5-tick rule
+        self._txq: deque[tuple[float, bytes]] = deque()   # (time the last byte is sent, bytes)
+        self._tx_end = 0.0
         self._job = self._boot()
         self._step()
 
@@ -120,6 +124,47 @@ class Droplet2013(DropletPair):
     def _next_job(self) -> _Job | None:
         return self._tasks.popleft() if self._tasks else None
 
+    # -- the console UART: output takes its time ----------------------------------
+
+    def _queue_out(self) -> None:
+        """What was printed just now goes on the wire after what is still being sent."""
+        if self._out:
+            self._tx_end = max(self._now, self._tx_end) + T.console_s(len(self._out))
+            self._txq.append((self._tx_end, bytes(self._out)))
+            self._out.clear()
+
+    def _sent(self) -> bytes:
+        out = bytearray()
+        while self._txq and self._txq[0][0] <= self._now + 1e-12:
+            out += self._txq.popleft()[1]
+        return bytes(out)
+
+    def advance(self, dt: float) -> bytes:
+        """Let dt virtual seconds pass; returns the characters fully sent meanwhile."""
+        if dt < 0:
+            raise ValueError(f"dt must be >= 0, got {dt}")
+        target = self._now + dt
+        out = bytearray()
+        while True:
+            job = self._due if self._job is not None else math.inf
+            tx = self._txq[0][0] if self._txq else math.inf
+            t = min(job, tx)
+            if t > target + 1e-12:
+                break
+            self._now = max(self._now, t)
+            if job <= tx:
+                self._step()
+                self._queue_out()
+            out += self._sent()
+        self._now = max(self._now, target)
+        return bytes(out + self._sent())
+
+    def next_event(self) -> float | None:
+        """Virtual seconds until the next step or the next chunk is sent; None when idle."""
+        ts = [t for t in ((self._due if self._job is not None else None),
+                          (self._txq[0][0] if self._txq else None)) if t is not None]
+        return max(0.0, min(ts) - self._now) if ts else None
+
     def _emit(self, text: str) -> None:
         self._out += text.encode("latin-1")
 
@@ -129,6 +174,8 @@ class Droplet2013(DropletPair):
         """Console input, byte by byte as handle_serial_input sees it; returns what it prints."""
         if not self._booted:
             return b""          # interrupts are off until init_all_systems ends
+        if self._out:
+            self._queue_out()
         for byte in bytes(data):
             if self._escaped_arrow:
                 if byte == 65:
@@ -155,7 +202,8 @@ class Droplet2013(DropletPair):
                 self._buf[self._index] = byte
                 self._index += 1
                 self._out.append(byte)
-        return self._take()
+        self._queue_out()
+        return self._sent()
 
     def _up_arrow(self) -> None:
         """handle_up_arrow: print the old buffer from the cursor to its NUL, cursor there."""
@@ -183,33 +231,26 @@ class Droplet2013(DropletPair):
             return
         handler(self, args)
 
-    def _schedule(self, job: _Job) -> None:
-        """schedule_task(5, ...): the job runs 5 ticks from now (after any running one)."""
-        def delayed() -> _Job:
-            yield T.ticks(T.SCHEDULE_TICKS)
-            yield from job
+    def _run(self, job: _Job) -> None:
+        """Start `job` now, or after the running one (see docs/protocol.md: the firmware nests)."""
         if self._job is None:
-            self._job = delayed()
+            self._job = job
             self._step()
         else:
-            self._tasks.append(delayed())
+            self._tasks.append(job)
 
     def _cmd_rnb_c(self, args: str) -> None:
-        self._schedule(self._collect2013(_atoi(args) & 0xFF))
+        self._run(self._collect2013(_atoi(args) & 0xFF))
 
     def _cmd_rnb_b(self, args: str) -> None:
-        def broadcast() -> _Job:     # broadcast_rnb_data: "rnb_r" then a blast at 257
-            yield T.packet_s(5) + T.readings_s(self.world.platform.n)
-        self._schedule(broadcast())
+        def broadcast() -> _Job:     # 5 ticks, then broadcast_rnb_data: "rnb_r", a blast at 257
+            yield T.ticks(T.SCHEDULE_TICKS) + T.packet_s(5) + T.readings_s(self.world.platform.n)
+        self._run(broadcast())
 
     def _cmd_rnb_t(self, args: str) -> None:
         def blast() -> _Job:          # IR_range_blast(args[0] + 2), at once
             yield T.readings_s(self.world.platform.n)
-        if self._job is None:
-            self._job = blast()
-            self._step()
-        else:
-            self._tasks.append(blast())
+        self._run(blast())
 
     def _cmd_rnb_r(self, args: str) -> None:
         def receive() -> _Job:        # receive_rnb_data: readings, baseline, use_rnb_data(0) in 10
@@ -217,11 +258,7 @@ class Droplet2013(DropletPair):
             yield T.readings_s(self.world.platform.n) + T.baseline_s(self.world.platform.n) \
                 + T.ticks(10)
             self._use_rnb_data(m, 0)
-        if self._job is None:
-            self._job = receive()
-            self._step()
-        else:
-            self._tasks.append(receive())
+        self._run(receive())
 
     def _cmd_time(self, args: str) -> None:
         self._emit("| " + "0 | " * 20 + "\r\n")
@@ -312,34 +349,40 @@ class Droplet2013(DropletPair):
     # -- collect_rnb_data (Range_Algorithms.c) ----------------------------------
 
     def _collect2013(self, power: int) -> Generator[float, None, None]:
-        """One rnb_c after its 5-tick scheduling: delay, baseline, up to 5 tries, then the result."""
+        """One rnb_c from its arrival: the 5-tick scheduling, delay_ms(100), the baseline, up to
+        5 tries 1000 ticks apart, then use_rnb_data. Delays with nothing to show in between
+        are one step (a first-try measurement is two events: the readings, the result)."""
         w, d = self.world, self.world.droplet
         n = w.platform.n
         table = self._tx_table_power(power)
         baseline = None
-        yield T.ticks(T.COLLECT_DELAY_TICKS) + T.baseline_s(n)
+        wait = T.lead_s(n)                     # then OK_to_send, the request, the readings
         m = truth = pose = None
         for attempt in range(1, T.MAX_TRIES + 1):
-            if attempt > 1:
-                yield T.ticks(T.RETRY_DELAY_TICKS)
-            if d.rx_stuck and self.rng.random() < d.rx_stuck:     # OK_to_send: reset by count
+            stuck = d.rx_stuck and self.rng.random() < d.rx_stuck
+            busy = d.tx_busy and self.rng.random() < d.tx_busy
+            if stuck or busy:
+                yield wait
+                wait = 0.0
+            if stuck:                          # OK_to_send resets the receiver by count
                 yield T.RX_BUSY_POLLS * T.RX_BUSY_POLL_S
                 self._emit("IR fixed busy !!! (probably bad)\r\n")
-            if d.tx_busy and self.rng.random() < d.tx_busy:       # OK_to_send returns 0
+            if busy:                           # OK_to_send returns 0
                 self._emit(f"IR busy: {int(self.rng.integers(0, n))} TX\r\n{NOT_OK}")
                 return
             unheard = self.rng.random() < w.ir.loss or table is None
-            yield T.packet_s() + T.ticks(T.POST_BROADCAST_DELAY + T.TIME_FOR_SET_IR_POWERS)
+            yield wait + T.packet_s() + T.ticks(T.POST_BROADCAST_DELAY + T.TIME_FOR_SET_IR_POWERS)
             pose = tuple(float(x) for x in self.pose())
             truth = None if unheard else self._truth(pose, table)
             m, baseline = sensing.measure_matrix(w, self.rng, truth, baseline)
             if d.ir_glitch and self.rng.random() < d.ir_glitch:   # IRcom.c:557-603
                 self._emit(f"#ERR{int(self.rng.integers(1, 4))}#")
-            yield T.try_s(n) - T.packet_s() - T.ticks(T.POST_BROADCAST_DELAY + T.TIME_FOR_SET_IR_POWERS)
+            yield T.readings_s(n) - T.ticks(T.POST_BROADCAST_DELAY + T.TIME_FOR_SET_IR_POWERS)
             if sensing.heard(m):       # pack_measurements_into_matrix: max entry >= 7
                 self.last = Measurement(pose, power, truth, m, attempt, True, unheard, self._now)
                 self._use_rnb_data(m, power)
                 return
+            wait = T.ticks(T.RETRY_DELAY_TICKS)
         self.last = Measurement(pose, power, truth, m, T.MAX_TRIES, False, False, self._now)
         self._emit("ERROR: Gave up hearing from other droplet.\r\n")
 

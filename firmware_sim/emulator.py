@@ -83,11 +83,12 @@ class Rig:
                              missed_steps=gf.missed_steps, missed_steps_mm=gf.missed_steps_mm,
                              limit_hit=gf.limit_hit)
         self.droplet = DropletPair(self.world, rd, self.pose)
+        self._gap_clock = self.pacer is None and self.droplet.gap_sensitive
         self.faults = {"gantry": SerialFaults(gf, fg),
                        "droplet": SerialFaults(self.world.faults.droplet, fd)}
         self._devices = {"gantry": self.gantry, "droplet": self.droplet}
         self._connected = {d: True for d in DEVICES}
-        self._idle_wall: float | None = None   # virtual mode: wall time the rig went idle
+        self._active_wall: float | None = None   # virtual mode: wall time of the last activity
         #: test-only: device -> binary file receiving what the device sent, before faults
         self.tap: dict = {}
         for name, dev in self._devices.items():
@@ -114,11 +115,12 @@ class Rig:
         with self.lock:
             if not self._connected[device]:
                 return False
-            self._credit_idle()
+            if self._gap_clock:
+                self._credit_idle()
             data, vanish = self.faults[device].inbound(bytes(data))
             if data:
                 self._emit(device, self._devices[device].feed(data))
-            self._note_idle()
+            self._note_active()
             return vanish
 
     def _credit_idle(self) -> None:
@@ -129,18 +131,18 @@ class Rig:
         console ignores one within 5 RTC ticks of the last) could not be seen pausing.
         So, with a console whose behaviour depends on those gaps (``gap_sensitive``),
         idle wall time is credited in whole IDLE_QUANTUM_S steps (shorter pauses, the
-        host's own processing, leave virtual time alone and results reproducible).
+        host's own processing, leave virtual time alone and results reproducible). The
+        rig has been idle since its last activity (a feed or an event) if nothing is
+        pending now.
         """
-        if self._idle_wall is not None and self.next_event() is None:
-            steps = (time.monotonic() - self._idle_wall) // IDLE_QUANTUM_S
+        if self._active_wall is not None and self.next_event() is None:
+            steps = (time.monotonic() - self._active_wall) // IDLE_QUANTUM_S
             if steps > 0:
                 self.advance(steps * IDLE_QUANTUM_S)
-        self._idle_wall = None
 
-    def _note_idle(self) -> None:
-        if (self.pacer is None and self._idle_wall is None and self.droplet.gap_sensitive
-                and self.next_event() is None):
-            self._idle_wall = time.monotonic()
+    def _note_active(self) -> None:
+        if self._gap_clock:
+            self._active_wall = time.monotonic()
 
     def read(self, device: str) -> bytes:
         """The bytes ``device`` has put on the wire so far (drains them)."""
@@ -217,10 +219,9 @@ class Rig:
         with self.lock:
             ne = self.next_event()
             if ne is None:
-                self._note_idle()
                 return False
             self.advance(ne)
-            self._note_idle()
+            self._note_active()
             return True
 
     def sync(self) -> None:

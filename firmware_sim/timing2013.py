@@ -19,8 +19,10 @@ cu-droplet commit 264557f, ``DropletHardware/``:
   the code around it), so the baseline is about 12 ms;
 - ``OK_to_send`` polls a stuck receiver 21 times with ``_delay_ms(10)`` (real ms).
 
-Not in the source (so not modelled): the float arithmetic of the estimate and the
-time to print the result line at 115200 baud (a few ms each).
+- the console prints at 115200 baud 8N1, blocking (``pc_com_putchar``): a
+  character is on the wire 10/115200 s after the one before.
+
+Not in the source (so not modelled): the float arithmetic of the estimate (a few ms).
 """
 
 from __future__ import annotations
@@ -50,6 +52,10 @@ RNB_REQUEST_BYTES = 7           # "rnb_t " plus the power byte (cmd[6] = power)
 # ADC (IR_sensor.c): one get_IR_sensor call, measured-order estimate from the prescaler
 ADC_READ_S = 0.333e-3
 SENSORS = 6
+
+# The console (pc_com.c): 115200 baud 8N1, printf blocks on the UART (pc_com_putchar)
+CONSOLE_BAUD = 115200.0
+CONSOLE_BYTE_S = 10 / CONSOLE_BAUD
 
 # OK_to_send: a busy receiver is polled every _delay_ms(10) (CPU ms) and reset after 20
 RX_BUSY_POLL_S = 0.010
@@ -93,11 +99,16 @@ def try_s(n: int = SENSORS) -> float:
     return packet_s() + readings_s(n)
 
 
+def console_s(nbytes: int) -> float:
+    """Seconds the console takes to print `nbytes` characters."""
+    return nbytes * CONSOLE_BYTE_S
+
+
 def first_try_s(n: int = SENSORS) -> float:
-    """Arrival of ``rnb_c`` to its result when the first try is heard (about 0.75 s)."""
+    """Arrival of ``rnb_c`` to the start of its result when the first try is heard (0.75 s)."""
     return lead_s(n) + try_s(n)
 
 
 def give_up_s(n: int = SENSORS) -> float:
-    """Arrival of ``rnb_c`` to ``Gave up``: 5 tries, 4 pauses of 1000 ticks (about 7.2 s)."""
+    """Arrival of ``rnb_c`` to the start of ``Gave up``: 5 tries, 4 pauses of 1000 ticks (7.2 s)."""
     return lead_s(n) + MAX_TRIES * try_s(n) + (MAX_TRIES - 1) * ticks(RETRY_DELAY_TICKS)

@@ -92,6 +92,8 @@ class FakeDroplet:
             return RnbResult(20.0, math.degrees(theta), 0.0, 1, matrix_towards(theta))
         if kind == "id":
             return RnbResult(20.0, 0.0, 0.0, 99, matrix_towards(theta))
+        if kind == "id0":   # the 264557f rnb_c path never sets the id
+            return RnbResult(20.0, math.degrees(theta), 0.0, 0, matrix_towards(theta))
         if kind == "spur":
             return RnbResult(20.0, 0.0, 0.0, 1, matrix_towards(theta + math.pi, peak=20))
         if kind == "bg":
@@ -177,6 +179,12 @@ def test_spurious_points_are_kept_and_flagged(tmp_path):
     df, counts, *_ = run(tmp_path, grid_plan(1, 3), script=["ok", "spur", "id"], config=cfg)
     assert df.status.tolist() == ["ok"] * 3
     assert df.spurious.tolist() == [False, True, True] and counts.spurious == 2
+
+
+def test_id_0_and_8_bit_ids_are_not_spurious(tmp_path):
+    cfg = RigConfig(measure=Measure(tx_id=0x101))    # "ok" rows carry id 1: 0x101's low byte
+    df, counts, *_ = run(tmp_path, grid_plan(1, 4), script=["ok", "id0", "id", "id0"], config=cfg)
+    assert df.spurious.tolist() == [False, False, True, False] and counts.spurious == 1
 
 
 def test_missed_steps_rehome_and_measure_again(tmp_path):

@@ -207,14 +207,37 @@ def _grid(n_ranges: int, repeats: int, *, theta=(0.0,), phi=(180.0,)):
                      repeats=repeats)
 
 
+def _extended_world(tmp) -> str:
+    """The default world on the extended console (rnb_n, sim_clock, checksums), as a TOML path."""
+    from firmware_sim.world import default_world_path
+
+    text = default_world_path().read_text(encoding="utf-8")
+    path = tmp / "droplet-2013-extended.toml"
+    path.write_text(text.replace('firmware = "264557f"', 'firmware = "extended"', 1), encoding="utf-8")
+    return str(path)
+
+
 def sweep(res: Results, quick: bool = False) -> None:
     """End to end over real ptys in virtual time (move, measure, parse, journal): matrices a
-    second with rnb_n (N a command) beside rnb_c (one a command), and a sweep of the paper's shape
-    (5 matrices a position), with the CPU each side spends per matrix."""
+    second with rnb_n (N a command, the extended console) beside rnb_c (one a command) on the
+    default world's exact 264557f console and on the extended one, and a sweep of the paper's
+    shape (5 matrices a position), with the CPU each side spends per matrix."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-worlds-"))
+    try:
+        _sweep_figures(res, quick, _extended_world(tmp))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _sweep_figures(res: Results, quick: bool, extended: str) -> None:
     from rig.plans import make_plan
 
     big = _grid(10 if quick else 20, 250)                        # 2500 / 5000 matrices, rnb_n
-    r = _emulated_sweep(big, batch=True)
+    r = _emulated_sweep(big, batch=True, world=extended)
     res.add(f"sweep rnb_n, {r['positions']} positions x 250, steady", r["rate_steady"],
             "matrices/s", ">= 2000", r["rate_steady"] >= 2000,
             note=f"end to end {r['rate_e2e']:.0f}/s incl. start-up; {r['failed']} failed")
@@ -224,15 +247,26 @@ def sweep(res: Results, quick: bool = False) -> None:
             note="pty server + Droplet + noise pipeline (start-up included)")
     res.add("sweep rnb_n: rig time the real rig would need", r["rig_time_s"], "s",
             note=f"virtual; {r['rig_time_s'] / r['wall_s']:.0f}x faster than real")
-    c = _emulated_sweep(_grid(4 if quick else 10, 50 if quick else 100), batch=False)
+    grid = _grid(4 if quick else 10, 50 if quick else 100)
+    c = _emulated_sweep(grid, batch=False, world=extended)
     res.add(f"sweep rnb_c, {c['positions']} positions x {c['rows'] // c['positions']}, steady",
-            c["rate_steady"], "matrices/s", note=f"end to end {c['rate_e2e']:.0f}/s")
+            c["rate_steady"], "matrices/s", note=f"end to end {c['rate_e2e']:.0f}/s (extended console)")
     res.add("sweep rnb_n / rnb_c (steady)", r["rate_steady"] / c["rate_steady"], "x",
             note="one round trip and one echo a batch instead of a matrix")
-    s = _emulated_sweep(make_plan("sensor", scale=0.05 if quick else 0.2, repeats=5))
+    e = _emulated_sweep(grid, batch=True)
+    res.add(f"sweep 264557f console (default world), {e['positions']} positions x "
+            f"{e['rows'] // e['positions']}, steady", e["rate_steady"], "matrices/s",
+            note=f"end to end {e['rate_e2e']:.0f}/s; one rnb_c a matrix (no rnb_n); "
+                 f"host {1e6 * e['host_cpu_s'] / e['rows']:.0f} + emulator "
+                 f"{1e6 * e['emu_cpu_s'] / e['rows']:.0f} us CPU a matrix")
+    s = _emulated_sweep(make_plan("sensor", scale=0.05 if quick else 0.2, repeats=5), world=extended)
     res.add(f"sweep sensor plan, {s['positions']} positions x 5, steady", s["rate_steady"],
             "matrices/s", note=f"{1e3 * s['s_per_position']:.2f} ms a position "
-                               "(move, 2 status polls, rnb_n, sim_clock)")
+                               "(move, 2 status polls, rnb_n, sim_clock; extended console)")
+    t = _emulated_sweep(make_plan("sensor", scale=0.05 if quick else 0.2, repeats=5))
+    res.add(f"sweep sensor plan on 264557f, {t['positions']} positions x 5, steady",
+            t["rate_steady"], "matrices/s", note=f"{1e3 * t['s_per_position']:.2f} ms a position "
+                                                 "(move, 2 status polls, 5 rnb_c)")
 
 
 def sweep_scaling(res: Results, quick: bool = False) -> None:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from decimal import ROUND_HALF_UP, Decimal
 from typing import Generator
 
 import numpy as np
@@ -59,19 +58,11 @@ def avr_f(x: float) -> str:
     keeps its sign (``-0.000000``).
     """
     v = float(np.float32(x))
-    if math.isnan(v):
+    if v != v:
         return "nan"
-    if math.isinf(v):
-        return "-inf" if v < 0 else "inf"
-    neg = math.copysign(1.0, v) < 0
-    d = Decimal(abs(v))
-    if d != 0:
-        sig = min(_FLOAT_DIGITS, d.adjusted() + 1 + 6)
-        if sig > 0:
-            d = d.scaleb(-d.adjusted()).quantize(Decimal(1).scaleb(1 - sig), ROUND_HALF_UP) \
-                .scaleb(d.adjusted())
-    text = format(d.quantize(Decimal("0.000001"), ROUND_HALF_UP), "f")
-    return ("-" if neg else "") + text
+    if abs(v) >= 10.0 and not math.isinf(v):     # 8 significant digits bind before 6 decimals
+        v = float("%.*e" % (_FLOAT_DIGITS - 1, v))
+    return "%.6f" % v
 
 
 def _atoi(text: str) -> int:
@@ -111,8 +102,7 @@ class Droplet2013(DropletPair):
         self._booted = False
         self.motor = [[0] * 8 for _ in range(3)]
         self.ignored = 0                          # commands dropped by the 5-tick rule
-        self._txq: deque[tuple[float, bytes]] = deque()   # (time the last byte is sent, bytes)
-        self._tx_end = 0.0
+        self._txq: list[list] = []    # [time the last byte is sent, bytes, time printed]
         self._job = self._boot()
         self._step()
 
@@ -127,16 +117,31 @@ class Droplet2013(DropletPair):
     # -- the console UART: output takes its time ----------------------------------
 
     def _queue_out(self) -> None:
-        """What was printed just now goes on the wire after what is still being sent."""
+        """What was printed just now goes on the wire after what is being sent, and before a
+        print reserved for later (`_reserve`), which moves back by as long as this takes."""
         if self._out:
-            self._tx_end = max(self._now, self._tx_end) + T.console_s(len(self._out))
-            self._txq.append((self._tx_end, bytes(self._out)))
+            self._schedule_tx(self._now, bytes(self._out))
             self._out.clear()
+
+    def _reserve(self, start: float, text: bytes) -> float:
+        """Put `text`, printed at `start` (>= now), on the wire; returns when it is all sent."""
+        return self._schedule_tx(start, text)
+
+    def _schedule_tx(self, start: float, data: bytes) -> float:
+        q = self._txq            # entries [ready, data, start], in order of start
+        k = len(q)
+        while k > 0 and q[k - 1][2] > start:
+            k -= 1
+        ready = max(start, q[k - 1][0] if k else start) + T.console_s(len(data))
+        q.insert(k, [ready, data, start])
+        for i in range(k + 1, len(q)):           # later prints wait for this one
+            q[i][0] = max(q[i][2], q[i - 1][0]) + T.console_s(len(q[i][1]))
+        return ready
 
     def _sent(self) -> bytes:
         out = bytearray()
         while self._txq and self._txq[0][0] <= self._now + 1e-12:
-            out += self._txq.popleft()[1]
+            out += self._txq.pop(0)[1]
         return bytes(out)
 
     def advance(self, dt: float) -> bytes:
@@ -377,35 +382,47 @@ class Droplet2013(DropletPair):
             m, baseline = sensing.measure_matrix(w, self.rng, truth, baseline)
             if d.ir_glitch and self.rng.random() < d.ir_glitch:   # IRcom.c:557-603
                 self._emit(f"#ERR{int(self.rng.integers(1, 4))}#")
-            yield T.readings_s(n) - T.ticks(T.POST_BROADCAST_DELAY + T.TIME_FOR_SET_IR_POWERS)
+                self._queue_out()
+            rest = T.readings_s(n) - T.ticks(T.POST_BROADCAST_DELAY + T.TIME_FOR_SET_IR_POWERS)
             if sensing.heard(m):       # pack_measurements_into_matrix: max entry >= 7
-                self.last = Measurement(pose, power, truth, m, attempt, True, unheard, self._now)
-                self._use_rnb_data(m, power)
+                # what use_rnb_data and main.c will print once the readings end, put on the
+                # wire now (one event fewer: the job ends when its last byte is sent)
+                start = self._now + rest
+                self.last = Measurement(pose, power, truth, m, attempt, True, unheard, start)
+                ready = self._reserve(start, self._result_text(m, power))
+                yield ready - self._now
                 return
+            yield rest
             wait = T.ticks(T.RETRY_DELAY_TICKS)
         self.last = Measurement(pose, power, truth, m, T.MAX_TRIES, False, False, self._now)
         self._emit("ERROR: Gave up hearing from other droplet.\r\n")
 
     def _use_rnb_data(self, m: np.ndarray, power: int) -> None:
         """use_rnb_data's prints, then main.c's check_messages and result line."""
+        self._out += self._result_text(m, power)
+
+    def _result_text(self, m: np.ndarray, power: int) -> bytes:
+        """What use_rnb_data and main.c print for matrix m at `power`, diagnostics first."""
         p = self.world.platform
         t = rnb2013.trace(m, power, p.angles_rad, p.sensor_radius_cm)
         half = math.pi / 2
+        out = []
         if not -half <= t.alpha <= half:
-            self._emit(f"ERROR: alpha out of range (alpha: {avr_f(t.alpha)}, sensor {t.best_s})\r\n")
+            out.append(f"ERROR: alpha out of range (alpha: {avr_f(t.alpha)}, sensor {t.best_s})\r\n")
         if not -half <= t.beta <= half:
-            self._emit(f"ERROR: beta out of range (beta: {avr_f(t.beta)}, emitter {t.best_e})\r\n")
+            out.append(f"ERROR: beta out of range (beta: {avr_f(t.beta)}, emitter {t.best_e})\r\n")
         if not t.ec > 0:
-            self._emit(f"ERROR: EC is negative (or zero)! oh, my (EC = {avr_f(t.ec)})\r\n")
+            out.append(f"ERROR: EC is negative (or zero)! oh, my (EC = {avr_f(t.ec)})\r\n")
         if power not in (250, 255):
-            self._emit(f"ERROR: Unexpected power: {power}\r\n" * t.inverse_calls)
+            out.append(f"ERROR: Unexpected power: {power}\r\n" * t.inverse_calls)
         d = self.world.droplet
         if d.stray_message and self.rng.random() < d.stray_message:
-            self._emit("foo\r\n")     # another robot's ir_test payload, echoed by check_messages
+            out.append("foo\r\n")     # another robot's ir_test payload, echoed by check_messages
         lam = ",".join("{" + ",".join(map(str, row)) + "}" for row in m.T.tolist())
-        self._emit("{Range-> %s,Bearing-> %s,Heading-> %s,ID-> 0,\\[Lambda]->{%s}}\r\n"
+        out.append("{Range-> %s,Bearing-> %s,Heading-> %s,ID-> 0,\\[Lambda]->{%s}}\r\n"
                    % (avr_f(t.range_cm), avr_f(_deg2013(t.bearing)), avr_f(_deg2013(t.heading)),
                       lam))
+        return "".join(out).encode("latin-1")
 
 
 def _deg2013(rad: float) -> float:

@@ -135,8 +135,17 @@ class BatchEnded(ParseError):
     """``RNB done`` arrived before the batch's count of outcomes."""
 
 
-class EchoMismatch(ParseError):
+class LineConsumed(ParseError):
+    """A failed attempt whose output has been read to its end (nothing to resync)."""
+
+
+class EchoMismatch(LineConsumed):
     """The echo of a command did not come back intact: what the device ran is unverified."""
+
+
+class CorruptLine(LineConsumed):
+    """A result line that is not what the firmware printed (bad syntax, or its printed
+    bearing/heading disagree with its matrix)."""
 
 
 def diagnostic_kind(text: str) -> str | None:
@@ -457,7 +466,11 @@ class DropletClient:
                 raise BatchEnded(f"batch ended early: {line[:40]!r}")
             if line.startswith(b"{") or b"[Lambda]" in line:
                 self._time_proven = True
-                return self._verified(parse_result_line(line, n=self.n, checksum=self.checksum))
+                try:
+                    res = parse_result_line(line, n=self.n, checksum=self.checksum)
+                except ParseError as exc:
+                    raise CorruptLine(str(exc)) from None
+                return self._verified(res)
             body = line
             if self.checksum and _CK_RE.search(line):
                 body = strip_checksum(line)
@@ -492,7 +505,7 @@ class DropletClient:
                         "matrix: not the firmware the host knows; line check off", self.link.name)
             return res
         self.diagnostics["estimate mismatch"] += 1
-        raise ParseError(f"{self.link.name}: printed bearing/heading disagree with the matrix "
+        raise CorruptLine(f"{self.link.name}: printed bearing/heading disagree with the matrix "
                          f"(corrupted line): {res.bearing_deg:.6f}, {res.heading_deg:.6f}")
 
     def measure(self, power: int | None = None) -> RnbResult:

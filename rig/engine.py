@@ -37,7 +37,7 @@ import numpy as np
 
 from analysis.errors import InputError
 from rig.config import RigConfig
-from rig.droplet import (CommandRefused, DropletClient, EchoMismatch, ParseError, RnbFailed, RnbResult,
+from rig.droplet import (CommandRefused, DropletClient, LineConsumed, ParseError, RnbFailed, RnbResult,
                          UnknownCommand)
 from rig.gantry import GrblAlarm, GrblClient, GrblError, GrblProtocolError, Status
 from rig.kinematics import Kinematics, MachinePos, Placement, wrap_rad
@@ -186,7 +186,7 @@ class SerialDroplet:
         for _ in range(count):
             try:
                 out.append(self.client.measure(power))
-            except (RnbFailed, EchoMismatch) as exc:   # outcome read: nothing to resync
+            except (RnbFailed, LineConsumed) as exc:   # outcome read: nothing to resync
                 out.append(exc)
             except (ParseError, LinkTimeout, UnknownCommand) as exc:
                 out.append(exc)

@@ -14,6 +14,7 @@ import pytest
 
 import firmware_sim
 from rig import load_run
+from serial_fakes import FakePort
 from rig.config import RigConfig, Timeouts
 from rig.droplet import (
     COMMAND_GAP_S, GIVE_UP_S, MEASURE_TIMEOUT_S, NOT_OK, CommandRefused, DropletClient,
@@ -33,45 +34,9 @@ def line(L=L0, r=14.25):
     return format_result_line(np.asarray(L), r, None, None, 0)
 
 
-class TimedPort:
-    """A pyserial-like fake: each expected write (in order) releases its reply; write times kept."""
-
-    def __init__(self, pairs):
-        self.pairs = list(pairs)
-        self.out = bytearray()
-        self.pending = bytearray()
-        self.times: list[float] = []
-
-    def write(self, data: bytes) -> int:
-        self.times.append(time.monotonic())
-        self.pending += data
-        while self.pending:
-            assert self.pairs, f"unexpected write {bytes(self.pending)!r}"
-            want, reply = self.pairs[0]
-            if not self.pending.startswith(want):
-                assert want.startswith(bytes(self.pending)), f"wrote {bytes(self.pending)!r}, expected {want!r}"
-                break
-            del self.pending[:len(want)]
-            self.pairs.pop(0)
-            self.out += reply
-        return len(data)
-
-    @property
-    def in_waiting(self) -> int:
-        return len(self.out)
-
-    def read(self, n: int = 1) -> bytes:
-        data = bytes(self.out[:n])
-        del self.out[:n]
-        return data
-
-    def close(self):
-        pass
-
-
 @contextlib.contextmanager
 def console(pairs, **kw):
-    port = TimedPort(pairs)
+    port = FakePort(pairs)
     client = DropletClient(Link("fake", opener=lambda spec: port, name="droplet"), **kw)
     yield client, port
     assert not port.pairs, f"never exchanged: {port.pairs}"
@@ -88,7 +53,7 @@ def test_start_on_264557f_has_no_get_id_and_paces_its_probes():
     pairs = [(b"get_id\n", b"get_id" + UNKNOWN % b"get_id"),
              (b"rnb_ck 1\n", b"rnb_ck 1" + UNKNOWN % b"rnb_ck"),
              (b"sim_clock\n", b"sim_clock" + UNKNOWN % b"sim_clock")]
-    port = TimedPort(pairs)
+    port = FakePort(pairs)
     dev = SerialDroplet(Link("fake", opener=lambda spec: port, name="droplet"), RigConfig())
     assert dev.start() == {"id": None, "checksum": False, "clock": False}
     gaps = np.diff(port.times)
@@ -100,7 +65,7 @@ def test_unknown_rnb_n_then_a_paced_rnb_c():
     pairs = [(b"rnb_n 2 255\n", b"rnb_n 2 255" + UNKNOWN % b"rnb_n"),
              (b"rnb_c 255\n", b"rnb_c 255\r\n" + line() + b"\r\n"),
              (b"rnb_c 255\n", b"rnb_c 255\r\n" + line(L0 + 1) + b"\r\n")]
-    port = TimedPort(pairs)
+    port = FakePort(pairs)
     dev = SerialDroplet(Link("fake", opener=lambda spec: port, name="droplet"), RigConfig())
     out = dev.measure(2, 255)
     assert [type(o) for o in out] == [RnbResult, RnbResult] and dev.client.has_batch is False

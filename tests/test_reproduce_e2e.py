@@ -42,7 +42,9 @@ def test_reproduce_quick_end_to_end(tmp_path):
     assert sweeps["heading"]["positions"] == 36
     assert sweeps["range"]["measurements"] + sweeps["range"]["failed"] == \
         sum(p.repeats for p in quick_range)
-    assert all(r["rig_time_s"] > r["wall_time_s"] for r in s["sweeps"])
+    # the default world runs the paper's 264557f console: no sim_clock, so the host cannot read
+    # the emulated rig's time and reports the wall time its engine measured (as on hardware)
+    assert all(0 < r["rig_time_s"] <= r["wall_time_s"] for r in s["sweeps"])
 
     again = _cli("--quick", "--seed", "5", "--out", str(out))
     assert again.returncode == 2 and "complete reproduction" in again.stderr

@@ -194,9 +194,13 @@ def test_sweep_with_diagnostics_loses_no_printed_matrix(tmp_path):
     assert res.status == "complete"
     df = load_run(tmp_path / "run")
     assert sorted(zip(df.point, df["repeat"])) == sorted((p.index, r) for p in plan for r in range(6))
+    raw = (tap / "droplet.tap").read_bytes()                   # the diagnostics really happened
+    assert re.search(rb"#ERR[123]#\{Range", raw) and NOT_OK.encode() + b"rnb_c" in raw
+    assert b"\r\nfoo\r\n{Range" in raw and b"IR fixed busy" in raw
     assert accepted(df) == sent_matrices(tap)                  # every printed matrix, no other
     assert read_start(tmp_path / "run")["devices"]["droplet"]["id"] is None
     assert (df[df.status == "ok"].fw_id == 0).all()
+    assert read_stop(tmp_path / "run")["timeouts"] == 0         # no command dropped (5-tick rule)
 
 
 @pytest.mark.slow
@@ -230,3 +234,6 @@ def test_run_emulated_on_the_default_world_uses_the_exact_console(tmp_path):
     assert df.t_virtual_s.isna().all()                       # 264557f has no sim_clock
     dev = read_start(tmp_path / "run")["devices"]["droplet"]
     assert (dev["id"], dev["checksum"], dev["clock"]) == (None, False, False)
+    # the probes (get_id, rnb_ck, sim_clock, rnb_n) and the rnb_c after them were paced: the
+    # console dropped none (a dropped rnb_c would have cost a measurement timeout)
+    assert read_stop(tmp_path / "run")["timeouts"] == 0

@@ -180,7 +180,8 @@ class Engine:
     # -- measuring -----------------------------------------------------------
     def _spurious(self, res: RnbResult, place: Placement) -> bool:
         tx = self.config.measure.tx_id
-        if tx is not None and res.tx_id != tx:
+        # ID-> 0: the 264557f rnb_c path never sets the id; IR sender ids are 8-bit
+        if tx is not None and res.tx_id not in (0, tx, tx & 0xFF):
             return True
         s = res.L.sum(axis=1).astype(float)
         if s.sum() <= 0:

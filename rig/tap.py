@@ -19,12 +19,15 @@ from rig.runstore import INTENSITY_COLUMNS
 __all__ = ["sent_matrices", "accepted_matrices", "is_subsequence"]
 
 _CK = re.compile(rb" \*[0-9A-F]{8}$")
+#: What the 264557f console prints without a line end, so it leads the next line.
+_GLUED = re.compile(rb"^(?:#ERR[123]#|ERROR: RNB request failed\. Not ok to send\.)+")
 
 
 def sent_matrices(tap: str | Path) -> list[tuple[int, ...]]:
     """Every result line the Droplet emulator sent (before faults), in order, as L[s, e] tuples."""
     out = []
     for line in re.split(rb"[\r\n]+", (Path(tap) / "droplet.tap").read_bytes()):
+        line = _GLUED.sub(b"", line)
         if line.startswith(b"{Range"):
             body = strip_checksum(line) if _CK.search(line) else line
             out.append(tuple(parse_result_line(body).L.reshape(-1).tolist()))

@@ -23,7 +23,7 @@ from analysis.errors import InputError
 from rig import load_run
 from rig.cli import main as cli_main
 from rig.config import Measure, RigConfig
-from rig.droplet import format_result_line
+from rig.droplet import firmware_angles_deg, format_result_line
 from rig.link import Link
 from rig.plans import make_plan
 from rig.runstore import (INTENSITY_COLUMNS, RunLocked, RunStore, part_files, read_events,
@@ -132,12 +132,13 @@ def test_a_measurement_whose_echo_names_another_power_is_discarded():
     """On firmware that atoi()s the argument, `rnb_c 255` garbled to `rnb_c 250` measures at the
     wrong power: the echo is the only sign, and the result after it must not be kept."""
     L = np.arange(36).reshape(6, 6) % 200 + 20
-    result = format_result_line(L, 20.0, 0.0, 180.0, 1) + b"\r\n"
+    bearing, heading = firmware_angles_deg(L)       # a line that is self-consistent
+    result = format_result_line(L, 20.0, bearing, heading, 1) + b"\r\n"
     cfg = RigConfig(measure=Measure(batch=False, checksum=False))
     port = ScriptedPort([b"rnb_c 250\r\n" + result, b"rnb_c 255\r\n" + result])
     dev = SerialDroplet(Link("fake", opener=lambda spec: port), cfg)
     first, second = dev.measure(2, 255)
-    assert isinstance(first, EchoMismatch) and "'rnb_c 250'" in str(first)
+    assert isinstance(first, EchoMismatch) and "discarded" in str(first)
     assert np.array_equal(second.L, L)          # the exact echo: kept
 
 

@@ -56,7 +56,9 @@ def test_serial_faults_never_let_a_corrupt_matrix_through(tmp_path, fault):
                         handle_sigint=False)
     assert res.status == "complete"
     start, stop = read_start(tmp_path / "run"), read_stop(tmp_path / "run")
-    assert start["devices"]["droplet"]["checksum"] is True          # the host turned them on
+    # the default world runs the 264557f console: no checksums, so a corrupted line is caught
+    # by its echo and by its printed bearing/heading disagreeing with its matrix
+    assert start["devices"]["droplet"]["checksum"] is False
     df = load_run(tmp_path / "run")
     assert pairs(df) == planned(plan)                                # none missing, none twice
     sent = sent_matrices(tap)
@@ -145,7 +147,8 @@ def test_ports_that_vanish_mid_command_and_return_are_reopened(tmp_path):
 
 def test_a_port_that_never_returns_stops_cleanly_with_a_resume_command(tmp_path, capsys):
     world = tmp_path / "world.toml"
-    world.write_text("[faults.droplet]\nport_vanish = 0.08\nport_return_s = -1\n")
+    world.write_text("[droplet]\nfirmware = \"extended\"\n"   # rnb_n: rows before the vanish
+                     "[faults.droplet]\nport_vanish = 0.08\nport_return_s = -1\n")
     cfg = tmp_path / "rig.toml"
     cfg.write_text("[timeouts]\nreconnect_s = 1.0\n")
     grid = tmp_path / "grid.toml"

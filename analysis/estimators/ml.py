@@ -155,19 +155,21 @@ class _EntryModel:
         constant = np.all(sd == sd[0]) and np.all(np.asarray(m.sd_slope) == 0.0)
         self.sigma0 = float(sd[0]) if constant else False
 
-    def mean(self, lam):
-        """Entry means (M, K) and d mean / d lambda (None: 1) at predictions lam (M, K)."""
-        if self.mean_is_lam:
-            return lam, None
-        m = self.models.entry_moments(np.where(np.isfinite(lam), lam, 0.0))
-        return np.where(np.isfinite(lam), m.mean, lam), np.asarray(m.mean_slope, dtype=float)
-
-    def sigma(self, lam):
-        """The entries' sd at predictions lam (M, K): (1,) when constant, else (M, K)."""
-        if self.sigma0 is not False:
-            return np.full(1, self.sigma0)
-        s = self.models.entry_moments(np.where(np.isfinite(lam), lam, 0.0)).sd
-        return np.array(np.broadcast_to(np.asarray(s, dtype=float), lam.shape))
+    def moments(self, lam):
+        """At predictions lam (M, K), from one call of ``entry_moments``: the entries' means
+        (M, K), d mean / d lambda (None: 1) and sd ((1,) when constant, else (M, K))."""
+        need_mean, need_sd = not self.mean_is_lam, self.sigma0 is False
+        if not (need_mean or need_sd):
+            return lam, None, np.full(1, self.sigma0)
+        finite = np.isfinite(lam)
+        m = self.models.entry_moments(np.where(finite, lam, 0.0))
+        mean, slope = lam, None
+        if need_mean:
+            mean, slope = np.where(finite, m.mean, lam), np.asarray(m.mean_slope, dtype=float)
+        sd = np.full(1, self.sigma0)
+        if need_sd:
+            sd = np.array(np.broadcast_to(np.asarray(m.sd, dtype=float), lam.shape))
+        return mean, slope, sd
 
 
 class _Problem:
@@ -192,11 +194,11 @@ class _Problem:
 
     def sigma(self, lam):
         """The entries' sd at the prediction: (1,) when constant, else (M, K)."""
-        return self.entries.sigma(lam)
+        return self.entries.moments(lam)[2]
 
     def residuals(self, lam, sigma):
         """e (M, K) at predictions lam for weights sigma, without the Jacobian."""
-        return _residuals(self.L, self.cens, self.entries.mean(lam)[0], sigma)[0]
+        return _residuals(self.L, self.cens, self.entries.moments(lam)[0], sigma)[0]
 
     def cost_at(self, p):
         """The objective at poses p (M, 3), without the Jacobian."""
@@ -206,11 +208,13 @@ class _Problem:
 
     def cost_of_prediction(self, lam):
         """The objective of predictions lam (M, K)."""
-        return _cost_of(self.residuals(lam, self.sigma(lam)))
+        mean, _, sd = self.entries.moments(lam)
+        return _cost_of(_residuals(self.L, self.cens, mean, sd)[0])
 
-    def weigh(self, lam, d, sigma):
-        """Residuals e, weighted Jacobian columns J = -de/dp and the cost, for weights sigma."""
-        mean, slope = self.entries.mean(lam)
+    def weigh(self, lam, d, sigma, moments=None):
+        """Residuals e, weighted Jacobian columns J = -de/dp and the cost, for weights sigma;
+        ``moments``: the entries' (mean, slope, ...) at lam when already computed."""
+        mean, slope = (self.entries.moments(lam) if moments is None else moments)[:2]
         e, w = _residuals(self.L, self.cens, mean, sigma)
         with np.errstate(invalid="ignore", over="ignore"):
             if slope is not None:
@@ -237,23 +241,26 @@ class _Weighted:
 
     def linearise(self, p):
         lam, d = self.prob.predict(p)
-        self.sigma = self.prob.sigma(lam)
-        e, J, c = self.prob.weigh(lam, d, self.sigma)
+        moments = self.prob.entries.moments(lam)
+        self.sigma = moments[2]
+        e, J, c = self.prob.weigh(lam, d, self.sigma, moments)
         return lm.Linear(c, *lm.normal_equations(J, e))
 
     def trial(self, p):
         lam, d = self.prob.predict(p)
-        e, J, c = self.prob.weigh(lam, d, self.sigma)
-        self._trial = lam, d, e, J, c
+        moments = self.prob.entries.moments(lam)
+        e, J, c = self.prob.weigh(lam, d, self.sigma, moments)      # weights held
+        self._trial = lam, d, moments, e, J, c
         return c
 
     def accept(self, rows):
-        lam, d, e, J, c = self._trial
+        lam, d, moments, e, J, c = self._trial
         if self.varying:   # refresh the weights at the new prediction
-            sub = self.prob.take(rows)
-            sa = sub.sigma(lam[rows])
-            e, J, c = sub.weigh(lam[rows], [x[rows] for x in d], sa)
-            self.sigma[rows] = sa
+            mean, slope, sa = moments
+            e, J, c = self.prob.take(rows).weigh(
+                lam[rows], [x[rows] for x in d], sa[rows],
+                (mean[rows], None if slope is None else slope[rows]))
+            self.sigma[rows] = sa[rows]
         else:
             e, J, c = e[rows], [j[rows] for j in J], c[rows]
         return lm.Linear(c, *lm.normal_equations(J, e))

@@ -182,37 +182,44 @@ class _Tall:
 
     def __init__(self, fun, jac, loss: str, f_scale: float):
         self.fun, self.jac, self.loss, self.f_scale = fun, jac, loss, f_scale
-        self.x = self.r = self.J = None      # the last linearisation's point, residuals, Jacobian
+        # the last linearisation's point, residuals, Jacobian and the weights' roots it carries
+        self.x = self.r = self.J = self.sd = None
         self._trial = None
 
     def take(self, rows):
         return self
 
-    def _linear(self, x, r, d):
+    def _linear(self, x, r, cost, d):
         J = self.jac(x)
         if self.loss == "linear":
-            A, g = J.T @ J, -(J.T @ r)          # g: minus half the gradient of the cost
+            A, g, sd = J.T @ J, -(J.T @ r), None      # g: minus half the gradient of the cost
         else:
             sd = np.sqrt(d)
-            J *= sd[:, None]                     # in place: jac may hand back one buffer each call
+            J *= sd[:, None]                  # in place: jac may hand back one buffer each call
             A, g = J.T @ J, -(J.T @ (sd * r))
-            J /= sd[:, None]                     # back to the residuals' own Jacobian
-        self.x, self.r, self.J = x, r, J
-        return Linear(np.array([self._cost(r)[0]]), A[None], g[None])
+        self.x, self.r, self.J, self.sd = x, r, J, sd
+        return Linear(np.array([cost]), A[None], g[None])
+
+    def jacobian(self):
+        """The residuals' own Jacobian at the last linearisation (the loss's weights taken out)."""
+        if self.sd is not None:
+            self.J /= self.sd[:, None]
+            self.sd = None
+        return self.J
 
     def _cost(self, r):
         cost, d = _loss_weights(r, self.loss, self.f_scale)
-        return 2.0 * cost, d
+        return (2.0 * cost if np.isfinite(cost) else np.inf), d
 
     def linearise(self, x):
         r = self.fun(x[0])
-        return self._linear(x[0], r, self._cost(r)[1])
+        return self._linear(x[0], r, *self._cost(r))
 
     def trial(self, x):
         r = self.fun(x[0])
         cost, d = self._cost(r)
-        self._trial = x[0], r, d
-        return np.array([cost if np.isfinite(cost) else np.inf])
+        self._trial = x[0], r, cost, d
+        return np.array([cost])
 
     def accept(self, rows):
         return self._linear(*self._trial)
@@ -243,7 +250,7 @@ def lean_least_squares(fun, jac, x0, lower, upper, loss: str = "linear", f_scale
     status = int(fit.status[0])
     x = fit.x[0]
     if row.x is None or not np.array_equal(row.x, x):
-        row.r, row.J = fun(x), jac(x)
+        row.r, row.J, row.sd = fun(x), jac(x), None
     if status == CONVERGED:
         message = "converged: the cost or the parameters stopped changing (ftol, xtol), or every " \
                   "parameter is held on a bound"
@@ -253,4 +260,4 @@ def lean_least_squares(fun, jac, x0, lower, upper, loss: str = "linear", f_scale
         message = f"the number of residual evaluations reached {max_nfev}"
     else:
         message = "the normal equations are singular"
-    return LeanResult(x, row.r, row.J, nfev, status in (CONVERGED, STUCK), message)
+    return LeanResult(x, row.r, row.jacobian(), nfev, status in (CONVERGED, STUCK), message)

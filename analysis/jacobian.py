@@ -7,7 +7,8 @@ The geometry is differentiated by hand: with r_ij = R (cos theta, sin theta) + r
 
 and the models S, E, A by their own ``value_and_slope`` (closed form for the published
 families, a complex step S'(a) = Im S(a + ih) / h for the others: ``analysis.models``).
-Then d lambda = g_i h_j (S' E A d alpha + S E' A d beta + S E A' dr). Values agree with ``analysis.forward.brightness``.
+Then d lambda = g_i h_j (S' E A d alpha + S E' A d beta + S E A' dr). Values agree with
+``analysis.forward.brightness``.
 """
 
 from __future__ import annotations

@@ -7,11 +7,11 @@ the solution, scaled by the residual variance: cov = (J^T J)^-1 * chi2 / dof.
 Two solvers, one objective. Small problems go to scipy.optimize.least_squares (trf);
 tall ones (N * P >= LEAN_ELEMENTS: the joint fit's passes over every clean entry, about
 100,000 entries by 27 parameters) to ``lean_least_squares``, the project's one bounded
-Levenberg-Marquardt (``analysis.lm``) run on the normal equations, holding one Jacobian: trf keeps about six N x P arrays at once (the
-first Jacobian, the current one, the augmented matrix, the SVD's copy, U and its work space),
-which made the fit the peak of ``droplet-rig reproduce``'s memory (docs/performance.md).
-AIC and BIC count the noise scale as a parameter:
-AIC = N ln(chi2 / N) + 2 (p + 1), BIC = N ln(chi2 / N) + (p + 1) ln N.
+Levenberg-Marquardt (``analysis.lm``) run on the normal equations, holding one Jacobian:
+trf keeps about six N x P arrays at once (the first Jacobian, the current one, the augmented
+matrix, the SVD's copy, U and its work space), which made the fit the peak of
+``droplet-rig reproduce``'s memory (docs/performance.md). AIC and BIC count the noise scale
+as a parameter: AIC = N ln(chi2 / N) + 2 (p + 1), BIC = N ln(chi2 / N) + (p + 1) ln N.
 """
 
 from __future__ import annotations

@@ -139,7 +139,7 @@ def _cost_of(e):
 # --- the objective of a batch ----------------------------------------------------------------
 
 #: Noise-free intensities (counts) at which ``_EntryModel`` looks at the models' entry moments.
-_PROBE = np.array([0.0, 0.37, 1.0, 2.5, 10.0, 61.3, 400.0, 1e4])
+_PROBE = np.array([-5.0, 0.0, 0.37, 1.0, 2.5, 10.0, 61.3, 400.0, 1e4])
 
 
 class _EntryModel:
@@ -153,7 +153,7 @@ class _EntryModel:
         self.mean_is_lam = bool(np.array_equal(m.mean, _PROBE) and np.all(m.mean_slope == 1.0))
         sd = np.asarray(m.sd, dtype=float)
         constant = np.all(sd == sd[0]) and np.all(np.asarray(m.sd_slope) == 0.0)
-        self.sigma0 = float(sd[0]) if constant else False
+        self.sigma0 = float(sd[1]) if constant else False
 
     def moments(self, lam):
         """At predictions lam (M, K), from one call of ``entry_moments``: the entries' means

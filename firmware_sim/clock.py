@@ -34,8 +34,8 @@ class Pacer:
     """
 
     def __init__(self, speedup: float, wall=time.monotonic) -> None:
-        if not speedup > 0.0:
-            raise ValueError(f"speedup must be > 0, got {speedup}")
+        if not 0.0 < speedup < float("inf"):
+            raise ValueError(f"speedup must be > 0 and finite, got {speedup} (no pacer is virtual time)")
         self.speedup = float(speedup)
         self._wall = wall
         self._anchor_wall: float | None = None

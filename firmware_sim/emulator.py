@@ -25,7 +25,7 @@ import numpy as np
 from .clock import Pacer, VirtualClock
 from .droplet import DropletPair
 from .faults import DEVICES, SerialFaults, parse_fault_overrides
-from .gantry import Gantry
+from .grbl import Build, Gantry
 from .world import World, load_world
 
 _TWO_PI = 2.0 * math.pi
@@ -57,7 +57,7 @@ class Rig:
 
     world: World, TOML path or None (default world); seed: int or None (the
     world's ``seed``; if that is unset too, fresh entropy, kept in
-    ``self.seed``); speedup: None = virtual time, X = X times real time;
+    ``self.seed``); speedup: None (or inf) = virtual time, X = X times real time;
     realtime: speedup 1; faults: fault overrides as for ``--fault``.
     All methods are safe to call from several threads (``self.lock``).
     """
@@ -72,11 +72,14 @@ class Rig:
         rg, rd, fg, fd = (np.random.default_rng(s) for s in ss.spawn(4))
         if realtime and speedup is None:
             speedup = 1.0
+        if speedup is not None and math.isinf(speedup):
+            speedup = None             # infinitely fast is virtual time: as fast as the host asks
         self.pacer = Pacer(speedup) if speedup is not None else None
         self.lock = threading.RLock()
         self.clock = VirtualClock()
         gf = self.world.faults.gantry
-        self.gantry = Gantry(rg, settings=self.world.gantry.settings_map,
+        build = Build(homing_force_set_origin=self.world.gantry.grbl_build == "force_set_origin")
+        self.gantry = Gantry(rg, settings=self.world.gantry.settings_map, build=build,
                              encoder_resolution_mm=self.world.gantry.encoder_resolution_mm,
                              missed_steps=gf.missed_steps, missed_steps_mm=gf.missed_steps_mm,
                              limit_hit=gf.limit_hit)
@@ -140,13 +143,14 @@ class Rig:
             if device == "gantry":
                 self._emit(device, self.gantry.power_cycle())
 
-    def greet(self, device: str) -> None:
-        """A host has just opened the port: drop stale output; the gantry shows
-        its banner (as an Arduino does after the auto-reset on open)."""
+    def opened(self, device: str) -> None:
+        """A host has just opened the port: stale output is dropped; the gantry's
+        Arduino resets (the DTR pulse of every open: step counters lost, Alarm) and
+        prints its banner. The Droplet, on its own battery, keeps its state."""
         with self.lock:
             self.faults[device].clear()
             if device == "gantry":
-                self._emit(device, self.gantry.greeting())
+                self._emit(device, self.gantry.power_cycle())
 
     def connected(self, device: str) -> bool:
         return self._connected[device]
@@ -172,6 +176,8 @@ class Rig:
 
     def advance(self, dt: float) -> None:
         """Run both devices ``dt`` virtual seconds, stopping at every event."""
+        if not math.isfinite(dt):
+            raise ValueError(f"dt must be finite, got {dt}")
         with self.lock:
             left = max(float(dt), 0.0)
             idle_steps = 0

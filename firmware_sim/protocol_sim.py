@@ -16,8 +16,8 @@ event instead of sleeping (``in_waiting`` advances one event when nothing is
 buffered), and a write from a host that has read everything first advances
 one event (the host was waiting: a ``?`` poll loop sees a move finish); it
 sleeps only when nothing at all is pending, up to the timeout.
-Opening a port shows what a freshly opened serial port shows (the gantry's
-banner). Port-vanish faults raise SerialException on reads and writes; the port
+Opening a port does what opening a real one does: the gantry resets (the
+Arduino's DTR auto-reset) and prints its banner; the Droplet keeps its state. Port-vanish faults raise SerialException on reads and writes; the port
 can be reopened once ``port_return_s`` wall seconds have passed.
 """
 
@@ -98,7 +98,7 @@ class Serial(SerialBase):
             self._gen = _GENERATION.get(key, 0)
         self._rig = rig
         self._buf.clear()
-        rig.greet(self._device)
+        rig.opened(self._device)
         self.is_open = True
 
     def _parse(self, url: str) -> dict:

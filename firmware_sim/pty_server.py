@@ -2,25 +2,31 @@
 
 Each device gets a pty pair (raw mode) and a stable symlink ``<dir>/<device>``
 to the current slave, which a host opens like any serial port:
-``serial.Serial(path, 115200, timeout=...)``. The server keeps no slave fd
-open, so the master reports POLLHUP while no host has the port open; that is
-how it sees a host open the port (and, unless the host speaks first within
-``GREET_DELAY_S``, lets the gantry show its banner: pyserial flushes input on
-open, so a banner written earlier would be lost).
+``serial.Serial(path, 115200, timeout=...)``. Every open of the slave is seen
+(Linux: inotify IN_OPEN on the slave, so a close and a quick reopen is not
+missed; elsewhere: the master's POLLHUP going away), and, as a real Arduino
+resets on the DTR pulse of each open, the gantry resets then
+(``Rig.opened``). Its output, the banner first, is held for ``GREET_DELAY_S``
+(pyserial flushes input on open, so a banner written earlier would be lost);
+bytes the host sends meanwhile are taken and answered after the banner.
 
 When a port vanishes (fault injection) its master is closed, so the host's
 reads and writes fail, and the symlink is removed; when it returns, a new pty
 is created and the symlink re-pointed (``Rig.reconnect``: the gantry resets).
 
 Time: in virtual mode the loop reads what the host sent, then, while no input
-is waiting and no port is backed up, jumps the rig from event to event. With
-a pacer it sleeps until the next event is due in wall time.
+is waiting and no port is backed up, jumps the rig from event to event; with
+nothing pending it blocks in poll() on the ptys. With a pacer it sleeps until
+the next event is due in wall time.
 """
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import os
+import struct
+import sys
 import pty
 import select
 import time
@@ -41,6 +47,70 @@ GREET_DELAY_S = 0.1          # wall seconds after a host opens a port until the 
 _HUP = select.POLLHUP | select.POLLERR | select.POLLNVAL
 
 
+class OpenWatch:
+    """Open events on files (Linux inotify, through ctypes): every ``open()`` of a
+    watched path by any process is queued, so none is missed however quickly a host
+    closes and reopens. `create` returns None where inotify is not available."""
+
+    IN_OPEN = 0x00000020
+    IN_CLOSE = 0x00000008 | 0x00000010    # watched too, so that open-close-open is not coalesced
+    IN_NONBLOCK = 0o4000
+    IN_CLOEXEC = 0o2000000
+    _EVENT = struct.Struct("iIII")
+
+    def __init__(self, libc, fd: int):
+        self._libc = libc
+        self.fd = fd
+        self._paths: dict[int, str] = {}
+
+    @classmethod
+    def create(cls) -> "OpenWatch | None":
+        if not sys.platform.startswith("linux"):
+            return None
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            fd = libc.inotify_init1(cls.IN_NONBLOCK | cls.IN_CLOEXEC)
+        except (OSError, AttributeError):
+            return None
+        return cls(libc, fd) if fd >= 0 else None
+
+    def watch(self, path: str) -> int | None:
+        wd = self._libc.inotify_add_watch(self.fd, os.fsencode(path), self.IN_OPEN | self.IN_CLOSE)
+        if wd < 0:
+            return None
+        self._paths[wd] = path
+        return wd
+
+    def unwatch(self, wd: int | None) -> None:
+        if wd is not None and self._paths.pop(wd, None) is not None:
+            self._libc.inotify_rm_watch(self.fd, wd)
+
+    def opened(self) -> list[int]:
+        """The watch descriptors opened since the last call (in order, repeats kept)."""
+        out = []
+        while True:
+            try:
+                data = os.read(self.fd, 4096)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:
+                return out
+            if not data:
+                return out
+            i = 0
+            while i + self._EVENT.size <= len(data):
+                wd, mask, _, length = self._EVENT.unpack_from(data, i)
+                if mask & self.IN_OPEN and wd in self._paths:
+                    out.append(wd)
+                i += self._EVENT.size + length
+
+    def close(self) -> None:
+        try:
+            os.close(self.fd)
+        except OSError:
+            pass
+
+
 class PtyPort:
     """One device's pty master and its symlink ``link``."""
 
@@ -50,9 +120,10 @@ class PtyPort:
         self.pending = bytearray()
         self.attached = False            # a host has the slave open
         self.greet_at: float | None = None
-        self.heard = False               # the host sent bytes since it opened the port
         self.returns_at: float | None = None
         self.gone_for_good = False
+        self.slave_path: str | None = None
+        self.wd: int | None = None       # the OpenWatch descriptor of the current slave
 
     @property
     def is_open(self) -> bool:
@@ -65,6 +136,7 @@ class PtyPort:
         os.close(slave)
         os.set_blocking(master, False)
         self.master = master
+        self.slave_path = name
         self.attached = False
         self.greet_at = None
         self.pending.clear()
@@ -99,7 +171,11 @@ class PtyPort:
         return not (ev and ev[0][1] & _HUP)
 
     def flush(self) -> None:
-        """Write as much pending output as the pty takes now."""
+        """Write as much pending output as the pty takes now (none while the output
+        is held after an open, none to a port no host has open: a host opening it
+        then could see it after its open-time flush)."""
+        if self.greet_at is not None or not self.attached:
+            return
         while self.pending and self.master is not None:
             try:
                 n = os.write(self.master, self.pending)
@@ -119,6 +195,7 @@ class PtyServer:
         self.rig = rig
         self.directory = directory
         self.ports = {d: PtyPort(os.path.join(directory, d)) for d in DEVICES}
+        self._watch = OpenWatch.create()
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
@@ -131,7 +208,13 @@ class PtyServer:
 
     def open(self) -> None:
         for port in self.ports.values():
-            port.open()
+            self._open_port(port)
+
+    def _open_port(self, port: PtyPort) -> None:
+        port.open()
+        if self._watch is not None:
+            self._watch.unwatch(port.wd)
+            port.wd = self._watch.watch(port.slave_path)
 
     def stop(self) -> None:
         """Ask the loop to return (thread- and signal-safe)."""
@@ -144,6 +227,9 @@ class PtyServer:
     def close(self) -> None:
         for port in self.ports.values():
             port.close()
+        if self._watch is not None:
+            self._watch.close()
+            self._watch = None
         for fd in (self._wake_r, self._wake_w):
             try:
                 os.close(fd)
@@ -163,16 +249,22 @@ class PtyServer:
             busy = any(len(p.pending) > BACKLOG_LIMIT for p in self.ports.values())
             poller = select.poll()
             poller.register(self._wake_r, select.POLLIN)
+            if self._watch is not None:
+                poller.register(self._watch.fd, select.POLLIN)
             fds = {}
             for dev, port in self.ports.items():
                 if port.is_open and port.attached:
                     fds[port.master] = dev
-                    poller.register(port.master,
-                                    select.POLLIN | (select.POLLOUT if port.pending else 0))
+                    want_out = port.pending and port.greet_at is None
+                    poller.register(port.master, select.POLLIN | (select.POLLOUT if want_out else 0))
             timeout = self._timeout(now_wall, busy)
             events = poller.poll(None if timeout is None else max(timeout, 0.0) * 1000.0)
             got_input = False
+            if self._watch is not None and any(fd == self._watch.fd for fd, _ in events):
+                self._host_opened(self._watch.opened())
             for fd, ev in events:
+                if self._watch is not None and fd == self._watch.fd:
+                    continue
                 if fd == self._wake_r:
                     try:
                         os.read(self._wake_r, 4096)
@@ -192,12 +284,11 @@ class PtyServer:
                         data = b""
                     if data:
                         got_input = True
-                        port.heard = True
                         if rig.feed(dev, data):
                             self._vanish(dev)
                             continue
-                if ev & _HUP and not ev & select.POLLIN:
-                    port.attached = False          # the host closed the port
+                if ev & _HUP and not ev & select.POLLIN and not port.check_attached():
+                    port.attached = False          # the host closed the port (and has not reopened it)
             if rig.virtual and not got_input and not busy:
                 self._run_virtual()
 
@@ -207,7 +298,7 @@ class PtyServer:
         for port in self.ports.values():
             if port.returns_at is not None:
                 cands.append(port.returns_at - now_wall)
-            if port.is_open and not port.attached:
+            if port.is_open and not port.attached and self._watch is None:
                 cands.append(ATTACH_POLL_S)
             if port.greet_at is not None:
                 cands.append(port.greet_at - now_wall)
@@ -224,16 +315,30 @@ class PtyServer:
         for dev, port in self.ports.items():
             if port.returns_at is not None and now_wall >= port.returns_at:
                 port.returns_at = None
-                port.open()
+                self._open_port(port)
                 self.rig.reconnect(dev)
-            if port.is_open and not port.attached and port.check_attached():
-                port.attached = True
-                port.heard = False
-                port.greet_at = now_wall + GREET_DELAY_S
+            if self._watch is None and port.is_open and not port.attached and port.check_attached():
+                self._attach(dev, now_wall)             # no inotify: seen by POLLHUP going away
             if port.greet_at is not None and now_wall >= port.greet_at:
-                port.greet_at = None
-                if not port.heard and port.attached:
-                    self.rig.greet(dev)
+                port.greet_at = None                    # the held output may go now
+
+    def _host_opened(self, wds: list[int]) -> None:
+        """inotify saw the slave opened: each open is a new session (reset, banner)."""
+        now_wall = time.monotonic()
+        for wd in wds:
+            for dev, port in self.ports.items():
+                if port.is_open and port.wd == wd:
+                    self._attach(dev, now_wall)
+
+    def _attach(self, dev: str, now_wall: float) -> None:
+        """A host opened ``dev``: the device sees the open now; its output waits
+        ``GREET_DELAY_S`` (until the host's open-time flush is over)."""
+        port = self.ports[dev]
+        port.attached = True
+        port.pending.clear()
+        self.rig.read(dev)                              # stale bytes for the last session
+        self.rig.opened(dev)
+        port.greet_at = now_wall + GREET_DELAY_S
 
     def _run_virtual(self) -> None:
         """Jump through events until output piles up or the budget is spent."""

@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--realtime", action="store_true", help="run at wall-clock speed (speedup 1)")
     pace.add_argument("--speedup", type=float, metavar="X", default=None,
-                      help="run X times faster than real time (default: virtual time, as fast as the host asks)")
+                      help="run X times faster than real time (default, or inf: virtual time, as fast as the host asks)")
     p.add_argument("--fault", action="append", default=[], metavar="DEVICE.KEY=VALUE",
                    help="override a [faults.<device>] key, e.g. droplet.serial_corrupt=1e-3 (repeatable)")
     p.add_argument("--dir", metavar="DIR", default=None,

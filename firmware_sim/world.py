@@ -210,6 +210,7 @@ class GantryMount:
     tx_zero_deg: float = -360.0
     encoder_resolution_mm: float = 0.5
     settings: tuple[tuple[int, float], ...] = ()
+    grbl_build: str = "stock"     # or "force_set_origin": GRBL built with HOMING_FORCE_SET_ORIGIN
 
     @property
     def settings_map(self) -> dict[int, float]:
@@ -562,7 +563,7 @@ def _parse_units(data: Any, n: int) -> Units:
 
 def _parse_gantry(data: Any) -> GantryMount:
     s = _Section("gantry", data, ("r_at_home_cm", "rx_zero_deg", "tx_zero_deg",
-                                  "encoder_resolution_mm", "settings"))
+                                  "encoder_resolution_mm", "settings", "grbl_build"))
     raw = s.data.get("settings", {})
     if not isinstance(raw, Mapping):
         raise s.err("settings", f"must be a table of $n overrides (\"130\" = 265.0), got {_fmt(raw)}")
@@ -579,6 +580,7 @@ def _parse_gantry(data: Any) -> GantryMount:
         tx_zero_deg=s.number("tx_zero_deg", -360.0),
         encoder_resolution_mm=s.number("encoder_resolution_mm", 0.5, lo=0.0, lo_open=True),
         settings=tuple(sorted(settings)),
+        grbl_build=s.string("grbl_build", "stock", ("stock", "force_set_origin")),
     )
 
 

@@ -18,11 +18,12 @@ from typing import Any
 from analysis.errors import InputError
 from rig.tomlfile import load_toml
 
-#: GRBL settings assumed when no gantry is connected (dry run): the architecture
-#: defaults ($100-$102 steps per unit, $130-$132 travel) plus a slow linear
-#: actuator (10 mm/s) and 10 rpm steppers ($110-$112 max rate per minute, $120-$122
-#: acceleration per second squared). A connected gantry's `$$` replaces them.
-DEFAULT_SETTINGS: dict[int, float] = {
+#: Planning assumptions for when no gantry is connected (dry runs, estimates before a
+#: run): the rig as docs/architecture.md describes it ($100-$102 steps per unit,
+#: $130-$132 travel, a 10 mm/s linear actuator and 10 rpm steppers: $110-$112 per
+#: minute, $120-$122 per second squared). A run never uses them: it reads every
+#: setting it needs from the controller (`$$`) and stores those in start.json.
+PLANNING_SETTINGS: dict[int, float] = {
     100: 80.0, 101: 400.0 / 360.0, 102: 400.0 / 360.0,
     110: 600.0, 111: 3600.0, 112: 3600.0,
     120: 50.0, 121: 180.0, 122: 180.0,
@@ -49,10 +50,11 @@ class Mount:
 
 @dataclass(frozen=True)
 class GantryConfig:
-    """Encoder tolerance (mm) and the `$$` settings assumed without a device."""
+    """Encoder tolerance (mm) and the GRBL settings: the planning assumptions until a
+    run replaces them with the controller's `$$` (`RigConfig.with_settings`)."""
 
     encoder_tolerance_mm: float = 1.0
-    settings: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_SETTINGS))
+    settings: dict[int, float] = field(default_factory=lambda: dict(PLANNING_SETTINGS))
 
 
 @dataclass(frozen=True)
@@ -110,10 +112,9 @@ class RigConfig:
         return d
 
     def with_settings(self, settings: dict[int, float]) -> "RigConfig":
-        """This configuration with the gantry's `$$` merged over the assumed settings."""
-        merged = dict(self.gantry.settings)
-        merged.update(settings)
-        return dataclasses.replace(self, gantry=dataclasses.replace(self.gantry, settings=merged))
+        """This configuration with the controller's `$$` in place of the assumed settings
+        (nothing of the assumptions is kept: a setting `$$` lacks stays missing)."""
+        return dataclasses.replace(self, gantry=dataclasses.replace(self.gantry, settings=dict(settings)))
 
 
 _SECTIONS = {
@@ -152,7 +153,7 @@ def _check_value(section: str, name: str, ftype: Any, value: Any) -> Any:
     if t == "dict[int, float]":
         if not isinstance(value, dict):
             raise InputError(f"{where}: expected a table of $n = value, got {value!r}")
-        out = dict(DEFAULT_SETTINGS)
+        out = dict(PLANNING_SETTINGS)
         for k, v in value.items():
             key = k[1:] if k.startswith("$") else k
             if not key.isdigit():

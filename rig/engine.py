@@ -273,7 +273,7 @@ class Engine:
         self.counts = Counts()
         self._last_clock: float | None = None   # the droplet clock read after the last batch
         self._stop = threading.Event()
-        self._pos = MachinePos(0.0, 0.0, 0.0)
+        self._pos = self.kin.home
 
     def request_stop(self) -> None:
         """Finish the current point, then stop cleanly."""
@@ -303,7 +303,7 @@ class Engine:
         self.store.event("home", why=why)
         self.gantry.home()
         self.counts.homings += 1
-        self._pos = MachinePos(0.0, 0.0, 0.0)
+        self._pos = self.kin.home
 
     def _recover(self, exc: Exception, point: int) -> None:
         """Bring the rig back to a known state after `exc` (then the point is redone)."""
@@ -325,7 +325,7 @@ class Engine:
             self.store.event("alarm", point=point, error=str(exc))
             self.gantry.recover()
             self.counts.homings += 1
-            self._pos = MachinePos(0.0, 0.0, 0.0)
+            self._pos = self.kin.home
         elif isinstance(exc, MissedSteps):
             self.counts.missed_steps += 1
             self.store.event("missed_steps", point=point, cmd_x_mm=exc.cmd_x_mm,
@@ -335,7 +335,7 @@ class Engine:
             self.store.event("gantry_timeout", point=point, error=str(exc))
             self.gantry.recover()
             self.counts.homings += 1
-            self._pos = MachinePos(0.0, 0.0, 0.0)
+            self._pos = self.kin.home
 
     def _check_encoder(self, st: Status, place: Placement, when: str) -> None:
         if st.enc_x_mm is None:
@@ -680,7 +680,8 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
                         except PortGone as gone:
                             raise PortLost(str(gone)) from gone
         devices = {"gantry": {"port": gantry_port, **gid}, "droplet": {"port": droplet_port, **did}}
-        kin = Kinematics(config.mount, config.gantry.settings)
+        kin = Kinematics(config.mount, config.gantry.settings,
+                         origin_at_home=gantry.client.origin_at_home)
         check = dry_run(plan, kin)
         if check.violations:
             i, msg = check.violations[0]

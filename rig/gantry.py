@@ -9,6 +9,15 @@ position. Moves are absolute in machine coordinates, ``G53 G0 X.. Y.. Z..``
 Status reports look like ``<Idle|MPos:-10.000,-360.000,-180.000|FS:0,0|Enc:-10.012>``;
 fields may come in any order and unknown fields are kept. ``Enc`` is this rig's
 extension: the linear actuator's encoder in mm.
+
+What stock GRBL 1.1h does that the client allows for: a line holds at most 79
+characters after spaces are dropped (``LINE_MAX``) and the RX buffer 128 bytes
+(``[OPT:...,15,128]``): longer lines are refused here, before sending. After
+ALARM:1 or ALARM:2 the controller answers nothing, not even ``?``, until a soft
+reset: the client remembers the lock and raises GrblAlarm at once instead of
+waiting. Homing leaves the machine at minus the pull-off ($27) unless the build
+sets the origin (``Z`` in ``[OPT:]``): `home_position`. Opening the port resets
+the controller (banner); `wait_banner` / `soft_reset` take it.
 """
 
 from __future__ import annotations
@@ -18,9 +27,13 @@ import re
 import time
 from dataclasses import dataclass, field
 
+from rig.kinematics import home_position
 from rig.link import Link, LinkTimeout
 
 BANNER_RE = re.compile(r"^Grbl (\S+) \['\$' for help\]$")
+OPT_RE = re.compile(r"^\[OPT:([A-Za-z0-9+*$#]*),(\d+),(\d+)\]$")
+LINE_MAX = 79          # characters of a line after spaces are dropped (LINE_BUFFER_SIZE - 1)
+CRITICAL_ALARMS = (1, 2)   # hard and soft limit: nothing is answered until a reset
 ALARM_DRAIN_S = 0.5   # wall seconds to wait for a line's own response after its ALARM:N
 FIRST_POLL_S = 0.0005   # wall seconds before the second status poll of a move (then doubling)
 
@@ -170,6 +183,25 @@ class GrblClient:
         self.messages: list[str] = []   # [MSG:...] and other informational lines seen
         self.banner: str | None = None
         self._wco: tuple[float, ...] | None = None
+        self.options = ""               # the [OPT:] letters of the build ($I)
+        self.rx_buffer_size = 128       # bytes, from [OPT:] (stock: 128)
+        self.last_settings: dict[int, float] | None = None
+        self.locked: int | None = None  # ALARM:1/2 seen: silent until a soft reset
+
+    @property
+    def origin_at_home(self) -> bool:
+        """The build sets machine zero at the homed position (HOMING_FORCE_SET_ORIGIN)."""
+        return "Z" in self.options
+
+    def _alarm(self, reply: str, context: str) -> GrblAlarm:
+        code = _code(reply)
+        if code in CRITICAL_ALARMS:
+            self.locked = code
+        return GrblAlarm(code, context)
+
+    def _check_unlocked(self, context: str) -> None:
+        if self.locked is not None:
+            raise GrblAlarm(self.locked, f"{context} (locked: nothing is answered until a reset)")
 
     # -- lines -----------------------------------------------------------------
     def _readline(self, timeout: float) -> str:
@@ -178,8 +210,16 @@ class GrblClient:
     def command(self, line: str, timeout: float | None = None) -> list[str]:
         """Send one line and wait for ``ok``; return the lines before it.
 
-        Raises GrblError for ``error:N``, GrblAlarm for ``ALARM:N``, LinkTimeout.
+        Raises GrblError for ``error:N``, GrblAlarm for ``ALARM:N`` (at once while the
+        controller is locked by ALARM:1/2), GrblProtocolError for a line GRBL would not
+        take (over 79 characters without spaces, or over its RX buffer), LinkTimeout.
         """
+        self._check_unlocked(repr(line))
+        packed = "".join(line.split())
+        if len(packed) > LINE_MAX or len(line) + 1 > self.rx_buffer_size:
+            raise GrblProtocolError(f"{self.link.name}: line too long for GRBL ({len(packed)} "
+                                    f"characters without spaces, {LINE_MAX} max; "
+                                    f"{self.rx_buffer_size}-byte RX buffer): {line!r}")
         self.link.write(line.encode("ascii") + b"\n")
         return self._wait_ok(line, self.line_timeout if timeout is None else timeout)
 
@@ -223,8 +263,10 @@ class GrblClient:
             if reply.startswith("error:"):
                 raise GrblError(_code(reply), line)
             if reply.startswith("ALARM:"):
-                self._drain_response(line)
-                raise GrblAlarm(_code(reply), line)
+                exc = self._alarm(reply, line)
+                if self.locked is None:
+                    self._drain_response(line)
+                raise exc
             if BANNER_RE.match(reply):
                 self.banner = reply
                 raise GrblAlarm(None, f"{line!r} (the controller reset)")
@@ -237,7 +279,9 @@ class GrblClient:
 
     # -- real-time commands ----------------------------------------------------
     def status(self, timeout: float | None = None) -> Status:
-        """Send ``?`` and parse the report (ALARM lines seen meanwhile raise GrblAlarm)."""
+        """Send ``?`` and parse the report (ALARM lines seen meanwhile raise GrblAlarm;
+        so does a locked controller, which would not answer)."""
+        self._check_unlocked("status")
         timeout = self.line_timeout if timeout is None else timeout
         self.link.write(b"?")
         for reply in self._replies(timeout, "status report"):
@@ -247,7 +291,7 @@ class GrblClient:
                     self._wco = _floats(st.fields["WCO"], "WCO", reply)
                 return st
             if reply.startswith("ALARM:"):
-                raise GrblAlarm(_code(reply), "status")
+                raise self._alarm(reply, "status")
             if BANNER_RE.match(reply):
                 self.banner = reply
             elif reply.startswith("[MSG:"):
@@ -273,14 +317,37 @@ class GrblClient:
             if BANNER_RE.match(reply):
                 self.banner = reply
                 self._wco = None
+                self.locked = None
                 return reply
             if reply.startswith("[MSG:"):
                 self.messages.append(reply)
 
     # -- system commands -------------------------------------------------------
-    def home(self, timeout: float = 180.0) -> None:
-        """``$H``: run the homing cycle (GRBL answers ``ok`` when it is done)."""
+    def home_position(self) -> tuple[float, float, float] | None:
+        """Where homing leaves the machine (from ``$$`` and ``[OPT:]``; None before ``$$``)."""
+        s = self.last_settings
+        if s is None or any(n not in s for n in (27, 100, 101, 102)):
+            return None
+        return home_position(s, origin_at_home=self.origin_at_home).as_tuple()
+
+    def home(self, timeout: float = 180.0) -> Status | None:
+        """``$H``: run the homing cycle (GRBL answers ``ok`` when it is done). Once ``$$``
+        has been read, the position after it is checked (minus the pull-off, or 0 on a
+        build that sets the origin) and the status returned; GrblProtocolError if it is
+        elsewhere (the host would place every pose wrong)."""
         self.command("$H", timeout=timeout)
+        expect = self.home_position()
+        if expect is None:
+            return None
+        st = self.status()
+        tol = [0.5 / self.last_settings[100 + i] + 1e-3 for i in range(3)]
+        if any(abs(a - b) > t for a, b, t in zip(st.mpos, expect, tol)):
+            where = ",".join(f"{v:.3f}" for v in st.mpos[:3])
+            want = ",".join(f"{v:.3f}" for v in expect)
+            raise GrblProtocolError(f"{self.link.name}: after $H the machine is at {where}, "
+                                    f"expected {want} (pull-off $27 = {self.last_settings[27]:g}"
+                                    f"{', origin at home' if self.origin_at_home else ''})")
+        return st
 
     def unlock(self) -> None:
         """``$X``: clear an alarm lock without homing."""
@@ -295,11 +362,19 @@ class GrblClient:
                 out[int(m.group(1))] = float(m.group(2))
         if not out:
             raise GrblProtocolError(f"{self.link.name}: '$$' returned no settings")
+        self.last_settings = out
         return out
 
     def build_info(self) -> str:
-        """``$I``: the build info lines joined (``[VER:1.1h.20190825:]...``)."""
-        return " ".join(self.command("$I"))
+        """``$I``: the build info lines joined (``[VER:1.1h.20190830:] [OPT:V,15,128]``);
+        the ``[OPT:]`` letters and RX buffer size are kept (`options`, `rx_buffer_size`)."""
+        lines = self.command("$I")
+        for text in lines:
+            m = OPT_RE.match(text)
+            if m:
+                self.options = m.group(1)
+                self.rx_buffer_size = int(m.group(3))
+        return " ".join(lines)
 
     # -- motion ----------------------------------------------------------------
     def move_to(self, x_mm: float, y_deg: float, z_deg: float) -> None:
@@ -319,7 +394,7 @@ class GrblClient:
         while True:
             st = self.status()
             if st.state == "Alarm":
-                raise GrblAlarm(None, "move")
+                raise GrblAlarm(self.locked, "move")
             if st.idle and (target is None or all(
                     abs(a - b) <= t for a, b, t in zip(st.mpos, target, tol))):
                 return st

@@ -6,8 +6,12 @@ From architecture.md ("Gantry kinematics") and DESIGN.md 6::
     a_rx_deg = Y - rx_zero_deg                a_tx_deg = Z - tx_zero_deg
     theta    = -a_rx                          phi      = a_tx - a_rx
 
-Machine travel after homing: X in [-$130, 0], Y in [-$131, 0], Z in [-$132, 0].
-A requested pose lands on the nearest whole step ($100 steps/mm, $101/$102
+Machine travel after homing: X in [-$130, 0], Y in [-$131, 0], Z in [-$132, 0]
+(GRBL's soft limits). Homing leaves each axis at minus the pull-off ($27, as
+whole steps) on a stock GRBL build, or at 0 when the build sets the origin
+there (HOMING_FORCE_SET_ORIGIN: ``[OPT:]`` carries ``Z``): `Kinematics.home`.
+The settings come from the controller's ``$$`` (rig.gantry.GrblClient.settings);
+`Kinematics` refuses a table that lacks one it needs. A requested pose lands on the nearest whole step ($100 steps/mm, $101/$102
 steps/deg: 0.9 deg a step); a rotation is taken modulo 360 deg and placed
 nearest the middle of its travel, so any angle fits when the travel spans at
 least 360 deg. Angles are radians in Pose, wrapped to (-pi, pi].
@@ -19,7 +23,15 @@ import math
 from dataclasses import dataclass
 
 from analysis.errors import InputError
-from rig.config import DEFAULT_SETTINGS, Mount
+from rig.config import PLANNING_SETTINGS, Mount
+
+#: The GRBL settings the host needs, with what they are.
+REQUIRED_SETTINGS = {
+    100: "X steps/mm", 101: "Y steps/deg", 102: "Z steps/deg",
+    110: "X max rate", 111: "Y max rate", 112: "Z max rate",
+    120: "X acceleration", 121: "Y acceleration", 122: "Z acceleration",
+    130: "X max travel", 131: "Y max travel", 132: "Z max travel",
+}
 
 
 class LimitError(InputError):
@@ -80,15 +92,35 @@ class Placement:
 
 
 class Kinematics:
-    """Mount offsets plus GRBL settings ($100-$102 steps per unit, $130-$132 travel)."""
+    """Mount offsets plus GRBL settings ($100-$102 steps per unit, $110-$122 rates and
+    accelerations, $130-$132 travel, $27 pull-off).
 
-    def __init__(self, mount: Mount | None = None, settings: dict[int, float] | None = None):
+    ``settings``: the controller's ``$$`` (None: the planning assumptions of
+    rig.config, for dry runs); ``origin_at_home``: the build sets machine zero at
+    the homed position (``[OPT:]`` has ``Z``)."""
+
+    def __init__(self, mount: Mount | None = None, settings: dict[int, float] | None = None, *,
+                 origin_at_home: bool = False):
         self.mount = mount or Mount()
-        s = dict(DEFAULT_SETTINGS)
-        s.update(settings or {})
+        s = dict(PLANNING_SETTINGS if settings is None else settings)
+        missing = [n for n in REQUIRED_SETTINGS if n not in s]
+        if missing:
+            n = missing[0]
+            raise InputError(f"GRBL setting ${n} ({REQUIRED_SETTINGS[n]}) is missing from the "
+                             f"gantry's settings ({len(missing)} missing)")
+        bad = [n for n in REQUIRED_SETTINGS if not (math.isfinite(s[n]) and s[n] > 0)]
+        if bad:
+            raise InputError(f"GRBL setting ${bad[0]} ({REQUIRED_SETTINGS[bad[0]]}) = {s[bad[0]]!r}: "
+                             "the host needs a positive value")
         self.settings = s
         self.steps_per_unit = (s[100], _whole_steps_per_rev(s[101]), _whole_steps_per_rev(s[102]))
         self.travel = (s[130], s[131], s[132])
+        self.origin_at_home = bool(origin_at_home)
+
+    @property
+    def home(self) -> MachinePos:
+        """Where ``$H`` leaves the machine (`home_position`)."""
+        return home_position(self.settings, origin_at_home=self.origin_at_home)
 
     # -- forward -----------------------------------------------------------------
     def pose_of(self, x_mm: float, y_deg: float, z_deg: float,
@@ -154,6 +186,21 @@ def _whole_steps_per_rev(steps_per_deg: float) -> float:
     (400/360 shows as 1.111), so snap to n/360 when n is within 0.5 of a whole number."""
     n = steps_per_deg * 360.0
     return round(n) / 360.0 if abs(n - round(n)) < 0.5 else steps_per_deg
+
+
+def _lround(x: float) -> int:
+    """C lround (half away from zero), as GRBL converts positions to steps."""
+    return int(math.copysign(math.floor(abs(x) + 0.5), x))
+
+
+def home_position(settings: dict[int, float], *, origin_at_home: bool) -> MachinePos:
+    """Where ``$H`` leaves the machine: minus the pull-off $27 in whole steps on each axis
+    (stock GRBL, limits.c), or 0 when the build sets the origin at home (``Z`` in ``[OPT:]``)."""
+    if origin_at_home:
+        return MachinePos(0.0, 0.0, 0.0)
+    pull = settings.get(27, 0.0)
+    spu = (settings[100], _whole_steps_per_rev(settings[101]), _whole_steps_per_rev(settings[102]))
+    return MachinePos(*(_lround(-pull * u) / u for u in spu))
 
 
 def step_size(steps_per_unit: float) -> float:

@@ -7,7 +7,7 @@ import math
 import pytest
 from hypothesis import example, given, settings, strategies as st
 
-from rig.config import Mount
+from rig.config import PLANNING_SETTINGS, Mount
 from rig.kinematics import (Kinematics, LimitError, MachinePos, Pose, trapezoid_time, wrap_deg,
                             wrap_rad)
 
@@ -66,7 +66,8 @@ def test_limits_and_short_rotary_travel():
         KIN.place(Pose.from_deg(4.0, 0, 0))
     with pytest.raises(LimitError):
         KIN.place(Pose.from_deg(31.5, 0, 0))
-    short = Kinematics(Mount(rx_zero_deg=-90.0, tx_zero_deg=-90.0), {131: 180.0, 132: 180.0})
+    short = Kinematics(Mount(rx_zero_deg=-90.0, tx_zero_deg=-90.0),
+                       {**PLANNING_SETTINGS, 131: 180.0, 132: 180.0})
     assert short.place(Pose.from_deg(20.0, 0.0, 0.0)).machine.y_deg == pytest.approx(-90.0)
     with pytest.raises(LimitError, match="RX turn"):
         short.place(Pose.from_deg(20.0, 180.0, 180.0))

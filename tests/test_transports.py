@@ -112,7 +112,8 @@ def test_server_in_a_thread(tmp_path):
         assert g.readline() == b"[MSG:Caution: Unlocked]\r\n"
         assert g.readline() + g.readline() == b"ok\r\nok\r\n"
         wait_idle(g)
-        assert rig.pose()[0] == pytest.approx(31.0 - 5.0)
+        # not homed: the carriage started one pull-off ($27 = 1 mm) short of machine 0
+        assert rig.pose()[0] == pytest.approx(31.0 - 5.0 - 0.1)
         d.write(b"sim_clock\n")
         d.readline()
         clock = float(re.fullmatch(rb"Clock: ([\d.]+) s\r\n", d.readline()).group(1))

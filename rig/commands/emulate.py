@@ -17,7 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, metavar="S", help="random seed")
     speed = p.add_mutually_exclusive_group()
     speed.add_argument("--realtime", action="store_true", help="run the virtual clock in real time")
-    speed.add_argument("--speedup", type=float, metavar="X", help="virtual seconds per wall second")
+    speed.add_argument("--speedup", type=float, metavar="X", help="virtual seconds per wall second (inf: as fast as the host asks, the default)")
     p.add_argument("--fault", action="append", default=[], metavar="DEVICE.KEY=VALUE",
                    help="inject a fault (repeatable), e.g. droplet.serial_corrupt=0.01")
 

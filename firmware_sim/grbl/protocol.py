@@ -1,0 +1,109 @@
+"""Serial receive and line assembly (``serial.c``, ``protocol.c``, ``nuts_bolts.c``).
+
+Realtime bytes are picked out of the stream as they arrive (serial.c's RX
+interrupt) and never reach the line buffer; extended-ASCII bytes GRBL does not
+know are thrown away. Everything else goes into the 128-byte RX buffer (bytes
+beyond it are lost), from which the main loop assembles lines: whitespace and
+control characters dropped, ``(...)`` and ``;...`` comments dropped, letters
+upper-cased, at most LINE_BUFFER_SIZE - 1 = 79 characters (the 80th sets the
+overflow flag: ``error:11``). ``\\r`` and ``\\n`` each end a line.
+"""
+
+from __future__ import annotations
+
+import re
+
+from .config import LINE_BUFFER_SIZE
+
+# realtime commands (config.h CMD_*)
+CMD_RESET = 0x18
+CMD_STATUS_REPORT = 0x3F      # '?'
+CMD_CYCLE_START = 0x7E        # '~'
+CMD_FEED_HOLD = 0x21          # '!'
+CMD_SAFETY_DOOR = 0x84
+CMD_JOG_CANCEL = 0x85
+CMD_FEED_OVR_RESET = 0x90
+CMD_FEED_OVR_COARSE_PLUS = 0x91
+CMD_FEED_OVR_COARSE_MINUS = 0x92
+CMD_FEED_OVR_FINE_PLUS = 0x93
+CMD_FEED_OVR_FINE_MINUS = 0x94
+CMD_RAPID_OVR_RESET = 0x95
+CMD_RAPID_OVR_MEDIUM = 0x96
+CMD_RAPID_OVR_LOW = 0x97
+CMD_SPINDLE_OVR_RESET = 0x99
+CMD_SPINDLE_OVR_COARSE_PLUS = 0x9A
+CMD_SPINDLE_OVR_COARSE_MINUS = 0x9B
+CMD_SPINDLE_OVR_FINE_PLUS = 0x9C
+CMD_SPINDLE_OVR_FINE_MINUS = 0x9D
+CMD_SPINDLE_OVR_STOP = 0x9E
+CMD_COOLANT_FLOOD_OVR_TOGGLE = 0xA0
+CMD_COOLANT_MIST_OVR_TOGGLE = 0xA1   # only with ENABLE_M7
+
+REALTIME = re.compile(rb"[?!~\x18\x80-\xff]")
+EOL = re.compile(rb"[\r\n]")
+MAX_LINE = LINE_BUFFER_SIZE - 1     # characters a line may hold
+
+
+def read_float(s: str, i: int) -> tuple[float, int] | None:
+    """nuts_bolts read_float at ``s[i:]``: optional sign, digits with at most one '.'.
+    Returns (value, index after it), or None when no digit was read."""
+    j = i
+    n = len(s)
+    if j < n and s[j] in "+-":
+        j += 1
+    digits = 0
+    dot = False
+    while j < n:
+        c = s[j]
+        if "0" <= c <= "9":
+            digits += 1
+        elif c == "." and not dot:
+            dot = True
+        else:
+            break
+        j += 1
+    if digits == 0:
+        return None
+    return float(s[i:j]), j
+
+
+class LineAssembler:
+    """protocol_main_loop's character filter: bytes in, one line at a time out."""
+
+    __slots__ = ("chars", "overflow", "paren", "semicolon")
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.chars: list[str] = []
+        self.overflow = False
+        self.paren = False
+        self.semicolon = False
+
+    def push(self, data: bytes) -> None:
+        """Take the bytes of a line (no end-of-line among them)."""
+        chars = self.chars
+        for b in data:
+            if self.overflow or self.paren or self.semicolon:
+                if b == 0x29 and self.paren:              # ')' ends a (comment)
+                    self.paren = False
+                continue
+            if b <= 0x20 or b == 0x2F:                    # whitespace, control, block delete
+                continue
+            if b == 0x28:
+                self.paren = True
+            elif b == 0x3B:
+                self.semicolon = True
+            elif len(chars) >= MAX_LINE:
+                self.overflow = True
+            elif 0x61 <= b <= 0x7A:
+                chars.append(chr(b - 0x20))
+            else:
+                chars.append(chr(b))
+
+    def take(self) -> tuple[str, bool]:
+        """End of line: (the line, overflowed), and start the next."""
+        line, over = "".join(self.chars), self.overflow
+        self.reset()
+        return line, over

@@ -1,4 +1,6 @@
-"""The GRBL 1.1h subset (firmware_sim.gantry) driven directly: bytes in, virtual time."""
+"""The emulated GRBL 1.1h (firmware_sim.grbl) driven directly: bytes in, virtual time.
+
+tests/test_grbl_1_1h.py has the items checked line by line against gnea/grbl's sources."""
 
 import math
 import re
@@ -20,6 +22,14 @@ def make(**kw) -> Gantry:
 def unlocked(**kw) -> Gantry:
     g = make(**kw)
     assert g.feed(b"$X\n") == b"[MSG:Caution: Unlocked]\r\nok\r\n"
+    return g
+
+
+def homed(**kw) -> Gantry:
+    """Homed: the step counters agree with the axes (machine X = minus the pull-off)."""
+    g = make(**kw)
+    g.feed(b"$H\n")
+    assert run_out(g)[1] == b"ok\r\n"
     return g
 
 
@@ -59,14 +69,17 @@ def test_homing_disabled_boots_idle_and_rejects_H():
 
 
 @pytest.mark.parametrize("line, code", [
-    (b"G0 X\n", 2), (b"G0 X-\n", 2), (b"G0 X1.2.3\n", 1), (b"1G0\n", 1), (b"$Q\n", 3), (b"$100\n", 3),
-    (b"G1 X-1\n", 22), (b"G2 X-1 Y-1 R5\n", 20), (b"G28\n", 20), (b"G0 G1 X-1\n", 21),
-    (b"G0 X-1 X-2\n", 25), (b"G4\n", 28), (b"G10 L2 X0\n", 28), (b"G10 L3 P1 X0\n", 20),
+    # gcode.c STEP 2 / STEP 3 order: the first check a block fails is the code
+    (b"G0 X\n", 2), (b"G0 X-\n", 2), (b"G0 X1.2.3\n", 1), (b"1G0\n", 1), (b"$Q\n", 2), (b"$100\n", 3),
+    (b"G1 X-1\n", 22), (b"G2 X-1 Y-1 R5\n", 22), (b"G2 X-1 F100\n", 35), (b"G0 G1 X-1\n", 24),
+    (b"G17 G18\n", 21), (b"G0 X-1 X-2\n", 25), (b"G4\n", 28), (b"G10 X0\n", 28), (b"G10 L3 P1 X0\n", 20),
     (b"G10 L2 P7 X0\n", 29), (b"G10 L2 P1\n", 26), (b"G92\n", 26), (b"G0.5 X-1\n", 23),
-    (b"G80 X-1\n", 31), (b"G0 G92 X-1\n", 24), (b"G1 X-1 F-5\n", 4), (b"N0 G0 X-1\n", 27),
-    (b"G0 X-1 R1\n", 36), (b"M56\n", 20), (b"T300\n", 38), (b"Q1\n", 20), (b"G59.1\n", 29),
-    (b"G0 X-1" + b"0" * 80 + b"\n", 11), (b"$0=2\n", 6), (b"$100=-1\n", 4), (b"$999=1\n", 3),
-    (b"$100=80000\n", 12), (b"$J=G0 X-1 F100\n", 16), (b"$J=X-1\n", 22), (b"$J=X-300 F100\n", 15),
+    (b"G80 X-1\n", 31), (b"G0 G92 X-1\n", 24), (b"G1 X-1 F-5\n", 4), (b"N10000001 G0 X-1\n", 27),
+    (b"G0 X-1 R1\n", 36), (b"M56\n", 20), (b"M7\n", 20), (b"T300\n", 38), (b"Q1\n", 20),
+    (b"G59.1\n", 23), (b"G90.1\n", 20), (b"G43\n", 20), (b"G43.1 X1\n", 37), (b"G38.1 X-1\n", 20),
+    (b"G38.2 F10\n", 26), (b"G0 X-1" + b"0" * 75 + b"\n", 11), (b"$0=2\n", 6), (b"$100=-1\n", 4),
+    (b"$999=1\n", 3), (b"$103=1\n", 3), (b"$J=G0 X-1 F100\n", 16), (b"$J=X-1\n", 22),
+    (b"$J=X-300 F100\n", 15), (b"$HX\n", 3), (b"$SLEEP\n", 3), (b"$RST=x\n", 3), (b"$N2=G0\n", 3),
 ])
 def test_error_codes(line, code):
     g = unlocked()
@@ -82,29 +95,33 @@ def test_line_endings_and_comments_as_grbl():
     assert g.feed(b"\n") == b"ok\r\n"
 
 
-def test_homing_takes_virtual_time_and_ends_at_zero():
+def test_homing_takes_virtual_time_and_ends_at_minus_the_pull_off():
     g = make()
     g.feed(b"$X\nG0 X-100 Y-90 Z-45\n")
     run_out(g)
     assert g.feed(b"$H\n") == b""                          # ok only when the cycle ends
-    assert status(g)[0] == "Home"
+    assert g.feed(b"??") == b""                             # answered once, after the cycle
     t, out = run_out(g)
-    assert out == b"ok\r\n"
+    assert re.fullmatch(rb"<Home\|MPos:-1\.000,-0\.900,-0\.900\|.*>\r\nok\r\n", out)
     s = g.settings
     seek, loc, pull, deb = s[25] / 60, s[24] / 60, s[27], s[26] / 1000
     per = lambda d: d / seek + pull / seek + 2 * pull / loc + 3 * deb
     assert t == pytest.approx(per(45 + pull) + max(per(100 + pull), per(90 + pull)), rel=1e-6)
     st, mpos, enc = status(g)
-    assert (st, mpos, enc) == ("Idle", (0.0, 0.0, 0.0), 0.0)
-    assert g.actual_position() == (0.0, 0.0, 0.0)
+    # limits.c: sys_position = lround(-$27 * $10x); 1.111 steps/deg: -1 step = -0.9 deg
+    assert (st, mpos, enc) == ("Idle", (-1.0, -0.9, -0.9), -1.0)
+    assert g.actual_position() == pytest.approx((-1.0, -1.0, -1.0))
 
 
-def test_soft_limit_alarm_locks_until_unlock():
+def test_soft_limit_alarm_locks_until_reset():
     g = unlocked()
     out = g.feed(b"G0 X-300\n")
-    assert out == b"ALARM:2\r\n[MSG:Reset to continue]\r\nok\r\n"
-    assert status(g)[:2] == ("Alarm", (0.0, 0.0, 0.0))
+    assert out == b"ALARM:2\r\n[MSG:Reset to continue]\r\n"    # no reply to the line
+    assert g.feed(b"?") == b""                              # critical: not even '?'
+    assert g.feed(b"$X\nG0 X-1\n") == b""
     assert g.next_event() is None                          # nothing moved
+    assert g.feed(b"\x18") == BANNER + b"[MSG:'$H'|'$X' to unlock]\r\n"
+    assert status(g)[:2] == ("Alarm", (0.0, 0.0, 0.0))
     assert g.feed(b"G0 X-1\n") == b"error:9\r\n"
     g.feed(b"$X\n")
     assert g.feed(b"G0 X-1\n") == b"ok\r\n"
@@ -117,9 +134,10 @@ def test_soft_limit_while_moving_holds_then_alarms():
     assert g.feed(b"G0 X10\n") == b""                      # decelerating first
     assert status(g)[0] == "Hold:1"
     _, out = run_out(g)
-    assert out == b"ALARM:2\r\n[MSG:Reset to continue]\r\nok\r\n"
+    assert out == b"ALARM:2\r\n[MSG:Reset to continue]\r\n"
+    assert g.feed(b"\x18") == BANNER + b"[MSG:'$H'|'$X' to unlock]\r\n"
     st, mpos, _ = status(g)
-    assert st == "Alarm" and -100.0 < mpos[0] < -10.0
+    assert st == "Alarm" and -100.0 < mpos[0] < -10.0       # stopped in control: position kept
 
 
 def test_hard_limit_fault_raises_alarm_1():
@@ -127,26 +145,33 @@ def test_hard_limit_fault_raises_alarm_1():
     g.feed(b"G0 X-100\n")
     _, out = run_out(g)
     assert out == b"ALARM:1\r\n[MSG:Reset to continue]\r\n"
+    assert g.feed(b"?G0 X-1\n") == b""
+    assert g.feed(b"\x18") == BANNER + b"[MSG:'$H'|'$X' to unlock]\r\n"
     st, mpos, _ = status(g)
     assert st == "Alarm" and -100.0 < mpos[0] < 0.0
     assert g.feed(b"G0 X-1\n") == b"error:9\r\n"
 
 
 def test_physical_limit_switch_without_soft_limits():
-    g = unlocked(settings={"20": 0})
-    g.feed(b"G0 X5\n")                                     # past the home switch at +$27
+    g = homed(settings={"20": 0})
+    g.feed(b"G0 X5\n")                                     # past the home switch at machine 0
     _, out = run_out(g)
-    assert out.startswith(b"ALARM:1")
-    assert g.actual_position()[0] == pytest.approx(g.settings[27], abs=0.02)
+    assert out == b"ALARM:1\r\n[MSG:Reset to continue]\r\n"
+    assert g.actual_position()[0] == pytest.approx(0.0, abs=0.02)
+    # CHECK_LIMITS_AT_INIT: still on the switch after the reset
+    assert g.feed(b"\x18") == BANNER + b"[MSG:Check Limits]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
+    assert b"|Pn:X|" in g.feed(b"?")
 
 
 def test_rotary_axes_quantise_to_whole_steps():
-    g = unlocked()
+    g = homed()
     g.feed(b"G0 Y-1 Z-1.4\n")
     run_out(g)
     _, mpos, _ = status(g)
     assert mpos[1:] == (-0.9, -1.8)                        # 400 steps/rev: 0.9 deg
-    assert g.actual_position()[1:] == pytest.approx((-0.9, -1.8))
+    # homing left the counters at -1 step (-0.9 deg) with the table at -$27 = -1 deg: the
+    # table has moved 0 and 1 whole steps from there
+    assert g.actual_position()[1:] == pytest.approx((-1.0, -1.9))
 
 
 @pytest.mark.parametrize("move, expected", [
@@ -185,8 +210,8 @@ def test_feed_hold_and_resume():
     assert g.next_event() is None
     g.advance(5.0)
     assert status(g)[1] == held                           # stays put while held
-    assert g.feed(b"G0 X-50\n") == b"ok\r\n"               # lines still plan during hold
-    g.feed(b"~")
+    assert g.feed(b"G0 X-50\n") == b""                      # suspended: the line waits in RX
+    assert g.feed(b"~") == b"ok\r\n"                         # resumed, then G0 planned
     assert status(g)[0] == "Run"
     t, _ = run_out(g)
     assert status(g)[:2] == ("Idle", (-50.0, 0.0, 0.0))
@@ -257,7 +282,7 @@ def test_world_settings_override_and_parser_state():
     assert "$130=100.000" in g.feed(b"$$\n").decode()
     g.feed(b"$X\n")
     assert g.feed(b"G0 X-150\n").startswith(b"ALARM:2")
-    g.feed(b"$X\n")
+    g.feed(b"\x18$X\n")
     assert g.feed(b"$G\n") == b"[GC:G0 G54 G17 G21 G90 G94 M5 M9 T0 F0 S0]\r\nok\r\n"
     g.feed(b"G1 G91 F250 X-1\nM3 S100\n")
     run_out(g)
@@ -268,20 +293,20 @@ def test_world_settings_override_and_parser_state():
 
 
 def test_enc_field_after_missed_steps():
-    g = unlocked(missed_steps=1.0, missed_steps_mm=0.5)
+    g = homed(missed_steps=1.0, missed_steps_mm=0.5)
     g.feed(b"G0 X-100\n")
     run_out(g)
     st, mpos, enc = status(g)
-    assert mpos == (-100.0, 0.0, 0.0)
+    assert mpos == (-100.0, -0.9, -0.9)
     assert enc == -99.5                                    # the carriage fell 0.5 mm short
     assert g.actual_position()[0] == pytest.approx(-99.5)
     g.feed(b"G0 X-150 Y-9\n")                              # short again; Y never slips
     run_out(g)
-    assert status(g)[1:] == ((-150.0, -9.0, 0.0), -149.0)
+    assert status(g)[1:] == ((-150.0, -9.0, -0.9), -149.0)
 
 
 def test_encoder_resolution():
-    g = unlocked(encoder_resolution_mm=0.5)
+    g = homed(encoder_resolution_mm=0.5)
     g.feed(b"G0 X-10.3\n")
     run_out(g)
     st, mpos, enc = status(g)
@@ -330,10 +355,10 @@ def test_power_cycle_loses_step_counters_not_the_carriage():
     out = g.power_cycle()
     assert out == BANNER + b"[MSG:'$H'|'$X' to unlock]\r\n"
     st, mpos, enc = status(g)
-    assert (st, mpos, enc) == ("Alarm", (0.0, 0.0, 0.0), -40.0)
+    assert (st, mpos, enc) == ("Alarm", (0.0, 0.0, 0.0), -41.0)   # -40 from 1 mm short of 0
     g.feed(b"$H\n")
     run_out(g)
-    assert status(g)[1:] == ((0.0, 0.0, 0.0), 0.0)
+    assert status(g)[1:] == ((-1.0, -0.9, -0.9), -1.0)
 
 
 def test_program_pause_and_end():

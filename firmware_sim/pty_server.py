@@ -259,6 +259,8 @@ class PtyServer:
                     poller.register(port.master, select.POLLIN | (select.POLLOUT if want_out else 0))
             timeout = self._timeout(now_wall, busy)
             events = poller.poll(None if timeout is None else max(timeout, 0.0) * 1000.0)
+            if not rig.virtual:
+                rig.sync()                 # paced: input arrives now, not when the poll began
             got_input = False
             if self._watch is not None and any(fd == self._watch.fd for fd, _ in events):
                 self._host_opened(self._watch.opened())

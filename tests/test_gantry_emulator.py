@@ -9,44 +9,15 @@ import numpy as np
 import pytest
 
 from firmware_sim.gantry import BANNER, Gantry
+from grbl_device import homed, make, run_out, unlocked
 
 STATUS = re.compile(rb"<([A-Za-z]+(?::\d)?)\|MPos:([-\d.]+),([-\d.]+),([-\d.]+)\|.*Enc:([-\d.]+)>\r\n")
-
-
-def make(**kw) -> Gantry:
-    g = Gantry(np.random.default_rng(kw.pop("seed", 0)), **kw)
-    g.advance(0.0)        # boot banner
-    return g
-
-
-def unlocked(**kw) -> Gantry:
-    g = make(**kw)
-    assert g.feed(b"$X\n") == b"[MSG:Caution: Unlocked]\r\nok\r\n"
-    return g
-
-
-def homed(**kw) -> Gantry:
-    """Homed: the step counters agree with the axes (machine X = minus the pull-off)."""
-    g = make(**kw)
-    g.feed(b"$H\n")
-    assert run_out(g)[1] == b"ok\r\n"
-    return g
 
 
 def status(g):
     m = STATUS.fullmatch(g.feed(b"?"))
     assert m, "bad status report"
     return m.group(1).decode(), tuple(float(v) for v in m.groups()[1:4]), float(m.group(5))
-
-
-def run_out(g, limit=1000.0):
-    """Advance until idle; returns (virtual seconds, output)."""
-    t, out = 0.0, b""
-    while (ne := g.next_event()) is not None:
-        out += g.advance(ne)
-        t += ne
-        assert t < limit
-    return t, out
 
 
 def test_boot_banner_and_alarm_lock():

@@ -6,40 +6,15 @@ host sends, what comes back, in virtual time.
 
 import re
 
-import numpy as np
 import pytest
 
 from firmware_sim.grbl import BANNER, Build, Gantry
+from grbl_device import LOCK, homed, make, run_out, unlocked
 
-LOCK = b"[MSG:'$H'|'$X' to unlock]\r\n"
-
-
-def make(**kw) -> Gantry:
-    g = Gantry(np.random.default_rng(kw.pop("seed", 0)), **kw)
-    assert g.advance(0.0) == BANNER + LOCK
-    return g
-
-
-def run_out(g, limit=1000.0):
-    t, out = 0.0, b""
-    while (ne := g.next_event()) is not None:
-        out += g.advance(ne)
-        t += ne
-        assert t < limit
-    return t, out
-
-
-def homed(**kw) -> Gantry:
-    g = make(**kw)
-    g.feed(b"$H\n")
-    assert run_out(g)[1] == b"ok\r\n"
-    return g
 
 
 def idle(**kw) -> Gantry:
-    g = make(**kw)
-    assert g.feed(b"$X\n") == b"[MSG:Caution: Unlocked]\r\nok\r\n"
-    return g
+    return unlocked(**kw)
 
 
 def field(report: bytes, name: str) -> str | None:

@@ -7,7 +7,6 @@ banner on every open of the port.
 """
 
 import os
-import threading
 import time
 from pathlib import Path
 
@@ -15,8 +14,6 @@ import pytest
 import serial
 
 import firmware_sim
-from firmware_sim.emulator import Rig
-from firmware_sim.pty_server import PtyServer
 from firmware_sim.world import default_world_path, load_world
 from rig.engine import run_sweep
 from rig.gantry import GrblAlarm, GrblClient, GrblProtocolError
@@ -114,23 +111,15 @@ def test_sim_port_reopen_resets_and_prints_the_banner():
     g.link.close()
 
 
-def test_pty_close_and_quick_reopen_is_seen(tmp_path):
-    rig = Rig(seed=5)
-    server = PtyServer(rig, str(tmp_path))
-    server.open()
-    t = threading.Thread(target=server.serve, daemon=True)
-    t.start()
-    try:
+def test_pty_close_and_quick_reopen_is_seen():
+    """Each open of the pty resets the controller, however quickly it follows a close."""
+    with firmware_sim.start_emulator(seed=5) as emu:
         for k in range(3):
-            port = serial.Serial(server.paths["gantry"], 115200, timeout=5)
+            port = serial.Serial(emu.gantry_port, 115200, timeout=5)
             assert port.read_until(b"unlock]\r\n").endswith(b"[MSG:'$H'|'$X' to unlock]\r\n"), k
             port.write(b"$X\n")
             assert port.read_until(b"ok\r\n").endswith(b"ok\r\n")
             port.close()                                   # and at once open again
-    finally:
-        server.stop()
-        t.join(10)
-        server.close()
 
 
 def test_sweep_runs_on_both_builds(tmp_path):

@@ -20,14 +20,10 @@ from ..jobs import EPS_S, JobRunner
 from . import gcode, limits, protocol, report, system
 from .axes import Axes
 from .config import (DEFAULT_FEED_OVERRIDE, DEFAULT_RAPID_OVERRIDE, DEFAULT_SPINDLE_SPEED_OVERRIDE,
-                     FEED_OVERRIDE_COARSE_INCREMENT as F_COARSE, FEED_OVERRIDE_FINE_INCREMENT as F_FINE,
-                     MAX_FEED_RATE_OVERRIDE, MAX_SPINDLE_SPEED_OVERRIDE, MIN_FEED_RATE_OVERRIDE,
-                     MIN_SPINDLE_SPEED_OVERRIDE, N_AXIS, RAPID_OVERRIDE_LOW, RAPID_OVERRIDE_MEDIUM,
-                     RX_BUFFER_SIZE, SAFETY_DOOR_COOLANT_DELAY_S, SAFETY_DOOR_SPINDLE_DELAY_S,
-                     SPINDLE_OVERRIDE_COARSE_INCREMENT as S_COARSE,
-                     SPINDLE_OVERRIDE_FINE_INCREMENT as S_FINE, Build)
+                     N_AXIS, RX_BUFFER_SIZE,
+                     SAFETY_DOOR_COOLANT_DELAY_S, SAFETY_DOOR_SPINDLE_DELAY_S, Build)
 from .planner import Block, Planner, Ramp, lround
-from .protocol import EOL, REALTIME, LineAssembler
+from .protocol import EOL, OVERRIDE_BYTES, OVERRIDE_LIMITS, REALTIME, LineAssembler
 from .report import BANNER, Alarm, Status
 from .settings import DEFAULTS, Settings
 from .system import State
@@ -487,9 +483,9 @@ class Gantry:
                 self._jog_cancel = True
                 if self._ramp is None:
                     self._cycle_stop()
-        elif 0x90 <= c <= 0x97:
-            self._motion_override(c)
-        elif 0x99 <= c <= 0x9E or c == protocol.CMD_COOLANT_FLOOD_OVR_TOGGLE:
+        elif c in OVERRIDE_BYTES:
+            self._override(c)
+        elif c in (protocol.CMD_SPINDLE_OVR_STOP, protocol.CMD_COOLANT_FLOOD_OVR_TOGGLE):
             self._accessory_override(c)
         # anything else above 0x7F is thrown away (0xA1 needs ENABLE_M7)
 
@@ -568,33 +564,22 @@ class Gantry:
         self._flood_out = False
         self.say_msg(report.MSG_SLEEP_MODE)
 
-    def _motion_override(self, c: int) -> None:
-        f, r = self.f_override, self.r_override
-        if c == protocol.CMD_FEED_OVR_RESET:
-            f = DEFAULT_FEED_OVERRIDE
-        elif c == protocol.CMD_FEED_OVR_COARSE_PLUS:
-            f += F_COARSE
-        elif c == protocol.CMD_FEED_OVR_COARSE_MINUS:
-            f -= F_COARSE
-        elif c == protocol.CMD_FEED_OVR_FINE_PLUS:
-            f += F_FINE
-        elif c == protocol.CMD_FEED_OVR_FINE_MINUS:
-            f -= F_FINE
-        elif c == protocol.CMD_RAPID_OVR_RESET:
-            r = DEFAULT_RAPID_OVERRIDE
-        elif c == protocol.CMD_RAPID_OVR_MEDIUM:
-            r = RAPID_OVERRIDE_MEDIUM
-        elif c == protocol.CMD_RAPID_OVR_LOW:
-            r = RAPID_OVERRIDE_LOW
-        f = max(min(f, MAX_FEED_RATE_OVERRIDE), MIN_FEED_RATE_OVERRIDE)
-        if (f, r) != (self.f_override, self.r_override):
-            self.f_override, self.r_override = f, r
-            self.report_ovr_counter = 0
-            if self._ramp is not None and not self._holding:     # replan the running block
-                b = self.planner.blocks[0]
-                s, v = self._ramp.state(self._t)
-                self._ramp = Ramp.replan(s, v, b.length - s, b.nominal_speed(f, r), b.accel)
-                self._t = 0.0
+    def _override(self, c: int) -> None:
+        """The feed, rapid and spindle override bytes (protocol_exec_rt_system's tables)."""
+        which, step, value = OVERRIDE_BYTES[c]
+        lo, hi = OVERRIDE_LIMITS[which]
+        old = getattr(self, which)
+        new = max(min(old + step if value is None else value, hi), lo)
+        if new == old:
+            return
+        setattr(self, which, new)
+        self.report_ovr_counter = 0
+        if which != "spindle_override" and self._ramp is not None and not self._holding:
+            b = self.planner.blocks[0]                       # re-plan the running block
+            s, v = self._ramp.state(self._t)
+            self._ramp = Ramp.replan(s, v, b.length - s,
+                                     b.nominal_speed(self.f_override, self.r_override), b.accel)
+            self._t = 0.0
 
     def _accessory_override(self, c: int) -> None:
         st = self.state
@@ -609,27 +594,9 @@ class Gantry:
                     if self.gc.modal.spindle != 5:
                         self._spindle_out = self.gc.modal.spindle
                         self.say_msg(report.MSG_SPINDLE_RESTORE)
-            return
-        if c == protocol.CMD_COOLANT_FLOOD_OVR_TOGGLE:
-            if st is State.IDLE or st in (State.CYCLE, State.HOLD, State.JOG):
-                self.gc.modal.coolant_flood = not self.gc.modal.coolant_flood
-                self._flood_out = self.gc.modal.coolant_flood
-                self.report_ovr_counter = 0
-            return
-        s = self.spindle_override
-        if c == protocol.CMD_SPINDLE_OVR_RESET:
-            s = DEFAULT_SPINDLE_SPEED_OVERRIDE
-        elif c == protocol.CMD_SPINDLE_OVR_COARSE_PLUS:
-            s += S_COARSE
-        elif c == protocol.CMD_SPINDLE_OVR_COARSE_MINUS:
-            s -= S_COARSE
-        elif c == protocol.CMD_SPINDLE_OVR_FINE_PLUS:
-            s += S_FINE
-        elif c == protocol.CMD_SPINDLE_OVR_FINE_MINUS:
-            s -= S_FINE
-        s = max(min(s, MAX_SPINDLE_SPEED_OVERRIDE), MIN_SPINDLE_SPEED_OVERRIDE)
-        if s != self.spindle_override:
-            self.spindle_override = s
+        elif st is State.IDLE or st in (State.CYCLE, State.HOLD, State.JOG):   # 0xA0
+            self.gc.modal.coolant_flood = not self.gc.modal.coolant_flood
+            self._flood_out = self.gc.modal.coolant_flood
             self.report_ovr_counter = 0
 
     def spindle_output(self, spindle: int, flood: bool) -> None:

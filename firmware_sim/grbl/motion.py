@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 
 from . import limits
-from .config import N_AXIS
 from .report import Alarm, Status, probe_parameters
 
 KEEP_POSITION = "keep"        # GC_UPDATE_POS_NONE

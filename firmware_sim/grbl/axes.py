@@ -46,15 +46,17 @@ class Axes:
 
     def actual(self, block, f: float) -> tuple[float, float, float]:
         """Where the axes are: at rest, or fraction ``f`` through ``block``."""
-        out = []
-        for i in range(N_AXIS):
-            if block is None:
-                a = self.steps[i] / self.spu[i] + self.offset[i]
-            else:
-                st = block.start[i] + (block.target[i] - block.start[i]) * f
-                a = st / self.spu[i] + self.offset[i] + block.miss[i] * f
-            out.append(self.clamp(i, a))
-        return tuple(out)
+        spu, off, lo, hi = self.spu, self.offset, self.lo, self.hi
+        if block is None:
+            steps = self.steps
+            x, y, z = (steps[0] / spu[0] + off[0], steps[1] / spu[1] + off[1],
+                       steps[2] / spu[2] + off[2])
+        else:
+            s0, s1, miss = block.start, block.target, block.miss
+            x = (s0[0] + (s1[0] - s0[0]) * f) / spu[0] + off[0] + miss[0] * f
+            y = (s0[1] + (s1[1] - s0[1]) * f) / spu[1] + off[1] + miss[1] * f
+            z = (s0[2] + (s1[2] - s0[2]) * f) / spu[2] + off[2] + miss[2] * f
+        return (min(max(x, lo[0]), hi[0]), min(max(y, lo[1]), hi[1]), min(max(z, lo[2]), hi[2]))
 
     def encoder(self, x: float) -> float:
         """The X encoder reading for actual X (quantised to ``encoder_resolution_mm``)."""

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 
 from . import motion
+from .planner import lround
 from .config import AXES, MAX_LINE_NUMBER, MAX_TOOL_NUMBER, MM_PER_INCH, N_AXIS, N_COORDINATE_SYSTEM
 from .protocol import read_float
 from .report import Status
@@ -49,11 +50,7 @@ _JOG_GROUPS = (1 << G3_DISTANCE) | (1 << G6_UNITS) | (1 << G0_NON_MODAL)
 
 _VALUE_LETTERS = "FIJKLNPRSTXYZ"
 W = {c: 1 << i for i, c in enumerate(_VALUE_LETTERS)}   # value_words bits
-
-
-def _lround(x: float) -> int:
-    """C round(): half away from zero."""
-    return int(math.copysign(math.floor(abs(x) + 0.5), x))
+W_F, W_I, W_J, W_K, W_L, W_N, W_P, W_R, W_S, W_T, W_X, W_Y, W_Z = (W[c] for c in _VALUE_LETTERS)
 
 
 class Modal:
@@ -76,8 +73,11 @@ class Modal:
 
     def copy(self) -> "Modal":
         m = Modal.__new__(Modal)
-        for k in Modal.__slots__:
-            setattr(m, k, getattr(self, k))
+        m.motion, m.feed_mode, m.units, m.distance, m.plane = \
+            self.motion, self.feed_mode, self.units, self.distance, self.plane
+        m.coord_select, m.tool_length_dynamic, m.spindle, m.coolant_flood, m.program_flow = \
+            self.coord_select, self.tool_length_dynamic, self.spindle, self.coolant_flood, \
+            self.program_flow
         return m
 
 
@@ -144,7 +144,7 @@ def execute_line(g, line: str, *, jog: bool = False):
             return Status.BAD_NUMBER_FORMAT
         value, i = num
         int_value = int(value)
-        mantissa = _lround(100 * (value - int_value))
+        mantissa = lround(100 * (value - int_value))     # C round(): catches G0.5 and 1e-7 noise
         if letter == "G":
             if int_value in (10, 28, 30, 92) or int_value in (4, 53):
                 if int_value in (10, 28, 30, 92) and mantissa == 0:
@@ -272,30 +272,30 @@ def execute_line(g, line: str, *, jog: bool = False):
     # -- STEP 3: check the block, convert to machine mm
     if axis_words and not axis_command:
         axis_command = AXIS_COMMAND_MOTION_MODE
-    if value_words & W["N"] and block.n > MAX_LINE_NUMBER:
+    if value_words & W_N and block.n > MAX_LINE_NUMBER:
         return Status.GCODE_INVALID_LINE_NUMBER
     m = block.modal
     if jog:
-        if not value_words & W["F"]:
+        if not value_words & W_F:
             return Status.GCODE_UNDEFINED_FEED_RATE
         if m.units == 20:
             block.f *= MM_PER_INCH
     elif m.feed_mode == 93:
         if axis_command == AXIS_COMMAND_MOTION_MODE and m.motion not in (MOTION_NONE, MOTION_SEEK):
-            if not value_words & W["F"]:
+            if not value_words & W_F:
                 return Status.GCODE_UNDEFINED_FEED_RATE
     elif gc.modal.feed_mode == 94:
-        if value_words & W["F"]:
+        if value_words & W_F:
             if m.units == 20:
                 block.f *= MM_PER_INCH
         else:
             block.f = gc.feed_rate
-    if not value_words & W["S"]:
+    if not value_words & W_S:
         block.s = gc.spindle_speed
     if block.non_modal == NON_MODAL_DWELL:
-        if not value_words & W["P"]:
+        if not value_words & W_P:
             return Status.GCODE_VALUE_WORD_MISSING
-        value_words &= ~W["P"]
+        value_words &= ~W_P
     axis_0, axis_1, axis_linear = {17: (0, 1, 2), 18: (2, 0, 1), 19: (1, 2, 0)}[m.plane]
     if m.units == 20:
         for a in range(N_AXIS):
@@ -312,15 +312,15 @@ def execute_line(g, line: str, *, jog: bool = False):
     if nm == NON_MODAL_SET_COORDINATE_DATA:
         if not axis_words:
             return Status.GCODE_NO_AXIS_WORDS
-        if not value_words & (W["P"] | W["L"]):
+        if not value_words & (W_P | W_L):
             return Status.GCODE_VALUE_WORD_MISSING
         coord_select = int(block.p)
         if coord_select > N_COORDINATE_SYSTEM:
             return Status.GCODE_UNSUPPORTED_COORD_SYS
         if block.l != 20:
-            if block.l != 2 or value_words & W["R"]:
+            if block.l != 2 or value_words & W_R:
                 return Status.GCODE_UNSUPPORTED_COMMAND
-        value_words &= ~(W["L"] | W["P"])
+        value_words &= ~(W_L | W_P)
         coord_select = coord_select - 1 if coord_select > 0 else m.coord_select
         block.ijk = list(gc.coord_data[coord_select])
         for a in range(N_AXIS):
@@ -383,7 +383,7 @@ def execute_line(g, line: str, *, jog: bool = False):
                 code = _check_arc(gc, block, m, axis_words, ijk_words, value_words, axis_0, axis_1)
                 if code:
                     return code
-                value_words &= ~(W["R"] | W["I"] | W["J"] | W["K"])
+                value_words &= ~(W_R | W_I | W_J | W_K)
             else:                                       # G38.x
                 probe_no_error = m.motion in (MOTION_PROBE_TOWARD_NO_ERROR, MOTION_PROBE_AWAY_NO_ERROR)
                 probe_away = m.motion in (MOTION_PROBE_AWAY, MOTION_PROBE_AWAY_NO_ERROR)
@@ -392,11 +392,11 @@ def execute_line(g, line: str, *, jog: bool = False):
                 if block.xyz == gc.position:
                     return Status.GCODE_INVALID_TARGET
     if jog:
-        value_words &= ~(W["N"] | W["F"])
+        value_words &= ~(W_N | W_F)
     else:
-        value_words &= ~(W["N"] | W["F"] | W["S"] | W["T"])
+        value_words &= ~(W_N | W_F | W_S | W_T)
     if axis_command:
-        value_words &= ~(W["X"] | W["Y"] | W["Z"])
+        value_words &= ~(W_X | W_Y | W_Z)
     if value_words:
         return Status.GCODE_UNUSED_WORDS
 
@@ -500,7 +500,7 @@ def _check_arc(gc, block, m, axis_words, ijk_words, value_words, axis_0, axis_1)
         return Status.GCODE_NO_AXIS_WORDS_IN_PLANE
     x = block.xyz[axis_0] - gc.position[axis_0]
     y = block.xyz[axis_1] - gc.position[axis_1]
-    if value_words & W["R"]:
+    if value_words & W_R:
         if block.xyz == gc.position:
             return Status.GCODE_INVALID_TARGET
         if m.units == 20:

@@ -18,7 +18,7 @@ from .config import BLOCK_BUFFER_SIZE, N_AXIS
 
 def lround(x: float) -> int:
     """C lround: half away from zero (GRBL converts targets to steps with it)."""
-    return int(math.copysign(math.floor(abs(x) + 0.5), x))
+    return int(x + 0.5) if x >= 0.0 else -int(0.5 - x)
 
 
 class Ramp:
@@ -158,7 +158,7 @@ class Planner:
         """plan_buffer_line's geometry: the block to ``target`` (machine units) from the
         planner position, or None when it has no steps. ``feed`` units/min (None: rapid)."""
         spu = settings.steps_per_mm
-        tsteps = tuple(lround(target[i] * spu[i]) for i in range(N_AXIS))
+        tsteps = (lround(target[0] * spu[0]), lround(target[1] * spu[1]), lround(target[2] * spu[2]))
         start = tuple(self.position)
         delta = [(tsteps[i] - start[i]) / spu[i] for i in range(N_AXIS)]
         length = math.sqrt(sum(d * d for d in delta))

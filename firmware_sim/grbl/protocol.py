@@ -70,66 +70,68 @@ EOL = re.compile(rb"[\r\n]")
 MAX_LINE = LINE_BUFFER_SIZE - 1     # characters a line may hold
 
 
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)")
+
+
 def read_float(s: str, i: int) -> tuple[float, int] | None:
     """nuts_bolts read_float at ``s[i:]``: optional sign, digits with at most one '.'.
     Returns (value, index after it), or None when no digit was read."""
-    j = i
-    n = len(s)
-    if j < n and s[j] in "+-":
-        j += 1
-    digits = 0
-    dot = False
-    while j < n:
-        c = s[j]
-        if "0" <= c <= "9":
-            digits += 1
-        elif c == "." and not dot:
-            dot = True
-        else:
-            break
-        j += 1
-    if digits == 0:
+    m = _NUMBER.match(s, i)
+    if m is None:
         return None
-    return float(s[i:j]), j
+    return float(m.group()), m.end()
+
+
+_DROPPED = bytes(range(0x21)) + b"/"     # whitespace, control characters, block delete
 
 
 class LineAssembler:
     """protocol_main_loop's character filter: bytes in, one line at a time out."""
 
-    __slots__ = ("chars", "overflow", "paren", "semicolon")
+    __slots__ = ("buf", "overflow", "paren", "semicolon")
 
     def __init__(self) -> None:
         self.reset()
 
     def reset(self) -> None:
-        self.chars: list[str] = []
+        self.buf = bytearray()
         self.overflow = False
         self.paren = False
         self.semicolon = False
 
     def push(self, data: bytes) -> None:
         """Take the bytes of a line (no end-of-line among them)."""
-        chars = self.chars
+        if not (self.overflow or self.paren or self.semicolon) and b"(" not in data \
+                and b";" not in data:
+            kept = data.translate(None, _DROPPED).upper()    # the common case, at C speed
+            room = MAX_LINE - len(self.buf)
+            if len(kept) > room:
+                self.buf += kept[:room]
+                self.overflow = True
+            else:
+                self.buf += kept
+            return
+        buf = self.buf
         for b in data:
             if self.overflow or self.paren or self.semicolon:
                 if b == 0x29 and self.paren:              # ')' ends a (comment)
                     self.paren = False
                 continue
-            if b <= 0x20 or b == 0x2F:                    # whitespace, control, block delete
+            if b <= 0x20 or b == 0x2F:
                 continue
             if b == 0x28:
                 self.paren = True
             elif b == 0x3B:
                 self.semicolon = True
-            elif len(chars) >= MAX_LINE:
+            elif len(buf) >= MAX_LINE:
                 self.overflow = True
             elif 0x61 <= b <= 0x7A:
-                chars.append(chr(b - 0x20))
+                buf.append(b - 0x20)
             else:
-                chars.append(chr(b))
+                buf.append(b)
 
     def take(self) -> tuple[str, bool]:
         """End of line: (the line, overflowed), and start the next."""
-        line, over = "".join(self.chars), self.overflow
+        line, over = self.buf.decode("latin-1"), self.overflow
         self.reset()
         return line, over

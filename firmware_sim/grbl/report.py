@@ -102,7 +102,8 @@ def axis_values(g, v) -> str:
     """report_util_axis_values: mm with 3 decimals, or inches with 4 when $13 = 1."""
     if g.settings.report_inches:
         return ",".join(fmt_float(x / MM_PER_INCH, 4) for x in v)
-    return ",".join(fmt_float(x, 3) for x in v)
+    s = ",".join([f"{x:.3f}" for x in v])
+    return s if "-0.000" not in s else ",".join(fmt_float(x, 3) for x in v)
 
 
 def rate_value(g, r: float) -> str:
@@ -130,7 +131,8 @@ def realtime_status(g) -> str:
     if s.status_report_mask & 2:
         parts.append(f"Bf:{g.planner.available()},{g.rx_available()}")
     parts.append(f"FS:{rate_value(g, g.realtime_rate())},{fmt_float(g.spindle_speed_now(), 0)}")
-    pins = g.pin_state()
+    actual = g.actual_position()
+    pins = g.axes.pressed(actual)
     if pins:
         parts.append("Pn:" + pins)
     # phase 3: work offset and overrides, refreshed every so many reports
@@ -150,7 +152,7 @@ def realtime_status(g) -> str:
         acc = g.accessory_state()
         if acc:
             parts.append("A:" + acc)
-    parts.append("Enc:" + fmt_float(g.encoder_mm(), 3))
+    parts.append("Enc:" + fmt_float(g.axes.encoder(actual[0]), 3))
     return "<" + "|".join(parts) + ">"
 
 

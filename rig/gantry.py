@@ -27,6 +27,7 @@ import re
 import time
 from dataclasses import dataclass, field
 
+from analysis.errors import InputError
 from rig.kinematics import home_position
 from rig.link import Link, LinkTimeout
 
@@ -111,6 +112,11 @@ class GrblAlarm(RuntimeError):
 
 class GrblProtocolError(RuntimeError):
     """A reply that is not GRBL (a garbled status report or an unexpected line)."""
+
+
+class GrblUnsupported(GrblProtocolError, InputError):
+    """A controller this host cannot work with as it is (homing leaves the machine
+    where its own $27 and [OPT:] say it should not); the CLI prints it on one line."""
 
 
 @dataclass(frozen=True)
@@ -344,7 +350,7 @@ class GrblClient:
         if any(abs(a - b) > t for a, b, t in zip(st.mpos, expect, tol)):
             where = ",".join(f"{v:.3f}" for v in st.mpos[:3])
             want = ",".join(f"{v:.3f}" for v in expect)
-            raise GrblProtocolError(f"{self.link.name}: after $H the machine is at {where}, "
+            raise GrblUnsupported(f"{self.link.name}: after $H the machine is at {where}, "
                                     f"expected {want} (pull-off $27 = {self.last_settings[27]:g}"
                                     f"{', origin at home' if self.origin_at_home else ''})")
         return st

@@ -312,3 +312,27 @@ def test_link_lost_on_read_failure_and_reconnect_gives_up():
         link.readline(1.0)
     with pytest.raises(LinkLost, match="did not come back"):
         link.reconnect(total_s=0.05, first_delay_s=0.01)
+
+
+def test_grbl_home_position_checked_against_pull_off_and_options():
+    """Stock 1.1h homes to minus $27 (whole steps); a build with 'Z' in [OPT:] to 0; a
+    controller elsewhere is one the host cannot place poses on: one clear error."""
+    dump = b"$27=1.000\r\n$100=80.000\r\n$101=1.111\r\n$102=1.111\r\nok\r\n"
+    stock = [(b"$$\n", dump), (b"$H\n", b"ok\r\n"),
+             (b"?", b"<Idle|MPos:-1.000,-0.900,-0.900|FS:0,0|Enc:-1.000>\r\n")]
+    with expected_protocol(GrblClient, stock) as g:
+        g.settings()
+        assert g.home(timeout=1.0).mpos == (-1.0, -0.9, -0.9)
+    origin = [(b"$I\n", b"[VER:1.1h.20190830:]\r\n[OPT:VZ,15,128]\r\nok\r\n"), (b"$$\n", dump),
+              (b"$H\n", b"ok\r\n"), (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n")]
+    with expected_protocol(GrblClient, origin) as g:
+        g.build_info()
+        g.settings()
+        assert g.origin_at_home and g.home(timeout=1.0).mpos == (0.0, 0.0, 0.0)
+    wrong = [(b"$$\n", dump), (b"$H\n", b"ok\r\n"),
+             (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n")]
+    with expected_protocol(GrblClient, wrong) as g:
+        g.settings()
+        with pytest.raises(InputError, match=r"after \$H the machine is at 0.000,0.000,0.000, "
+                                              r"expected -1.000,-0.900,-0.900"):
+            g.home(timeout=1.0)

@@ -150,14 +150,17 @@ def test_emulate_speedup_inf_idles_and_stops_on_signals(tmp_path):
     import signal
     import subprocess
     import sys
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        d = tmp_path / f"ports-{int(sig)}"
-        proc = subprocess.Popen([sys.executable, "-m", "firmware_sim", "--speedup", "inf",
-                                 "--dir", str(d)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    commands = {signal.SIGINT: [sys.executable, "-m", "rig.cli", "emulate", "--speedup", "inf"],
+                signal.SIGTERM: [sys.executable, "-m", "firmware_sim", "--speedup", "inf"]}
+    for sig, cmd in commands.items():
+        if cmd[2] == "firmware_sim":                     # `droplet-rig emulate` picks its own
+            cmd = cmd + ["--dir", str(tmp_path / "ports")]  # directory; both print the ports
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         try:
-            assert proc.stdout.readline().startswith(b"gantry: ")
-            assert proc.stdout.readline().startswith(b"droplet: ")
-            port = serial.Serial(str(d / "gantry"), 115200, timeout=5)   # one host, then idle
+            first = proc.stdout.readline()
+            assert first.startswith(b"gantry: ") and proc.stdout.readline().startswith(b"droplet: ")
+            gantry = first.split(b": ", 1)[1].strip().decode()
+            port = serial.Serial(gantry, 115200, timeout=5)              # one host, then idle
             assert port.read_until(b"unlock]\r\n").endswith(b"unlock]\r\n")
             ticks = os.sysconf("SC_CLK_TCK")
 
@@ -171,7 +174,7 @@ def test_emulate_speedup_inf_idles_and_stops_on_signals(tmp_path):
             port.close()
             proc.send_signal(sig)
             assert proc.wait(timeout=10) == 0
-            assert not (d / "gantry").exists()              # its symlinks removed
+            assert not Path(gantry).exists()                # its symlinks removed
         finally:
             if proc.poll() is None:
                 proc.kill()

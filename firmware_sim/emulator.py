@@ -143,14 +143,17 @@ class Rig:
             if device == "gantry":
                 self._emit(device, self.gantry.power_cycle())
 
-    def opened(self, device: str) -> None:
+    def opened(self, device: str) -> bool:
         """A host has just opened the port: stale output is dropped; the gantry's
         Arduino resets (the DTR pulse of every open: step counters lost, Alarm) and
-        prints its banner. The Droplet, on its own battery, keeps its state."""
+        prints its banner. The Droplet, on its own battery, keeps its state.
+        Returns True when the device reset."""
         with self.lock:
             self.faults[device].clear()
             if device == "gantry":
                 self._emit(device, self.gantry.power_cycle())
+                return True
+            return False
 
     def connected(self, device: str) -> bool:
         return self._connected[device]

@@ -7,8 +7,9 @@ to the current slave, which a host opens like any serial port:
 missed; elsewhere: the master's POLLHUP going away), and, as a real Arduino
 resets on the DTR pulse of each open, the gantry resets then
 (``Rig.opened``). Its output, the banner first, is held for ``GREET_DELAY_S``
-(pyserial flushes input on open, so a banner written earlier would be lost);
-bytes the host sends meanwhile are taken and answered after the banner.
+(pyserial flushes input on open, so a banner written earlier would be lost),
+and bytes the host sends meanwhile are lost, as they are to an Arduino still
+in its bootloader.
 
 When a port vanishes (fault injection) its master is closed, so the host's
 reads and writes fail, and the symlink is removed; when it returns, a new pty
@@ -123,6 +124,7 @@ class PtyPort:
         self.returns_at: float | None = None
         self.gone_for_good = False
         self.slave_path: str | None = None
+        self.booting_until: float | None = None   # wall time: input is lost until then
         self.wd: int | None = None       # the OpenWatch descriptor of the current slave
 
     @property
@@ -284,6 +286,11 @@ class PtyServer:
                         data = os.read(fd, READ_CHUNK)
                     except OSError:
                         data = b""
+                    if data and port.booting_until is not None:
+                        if time.monotonic() < port.booting_until:
+                            data = b""                 # the bootloader does not listen
+                        else:
+                            port.booting_until = None
                     if data:
                         got_input = True
                         if rig.feed(dev, data):
@@ -339,8 +346,9 @@ class PtyServer:
         port.attached = True
         port.pending.clear()
         self.rig.read(dev)                              # stale bytes for the last session
-        self.rig.opened(dev)
+        reset = self.rig.opened(dev)
         port.greet_at = now_wall + GREET_DELAY_S
+        port.booting_until = port.greet_at if reset else None
 
     def _run_virtual(self) -> None:
         """Jump through events until output piles up or the budget is spent."""

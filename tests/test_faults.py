@@ -160,6 +160,7 @@ def test_pty_dropped_reply():
         assert g.read(200) == b""
     with start_emulator(seed=1) as h:
         g = serial.Serial(h.gantry_port, 115200, timeout=3)
+        g.read_until(b"unlock]\r\n")                     # opening reset it: wait for the banner
         g.write(b"$I\n")
         assert g.read_until(b"ok\r\n").endswith(b"[OPT:V,15,128]\r\nok\r\n")
 

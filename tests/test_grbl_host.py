@@ -181,3 +181,18 @@ def test_emulate_speedup_inf_idles_and_stops_on_signals(tmp_path):
                 proc.wait()
             proc.stdout.close()
             proc.stderr.close()
+
+
+def test_bytes_sent_while_the_controller_boots_are_lost():
+    """Opening the pty resets the Arduino: what a host sends before the banner is lost
+    (its bootloader does not listen), so a sender's early soft reset gives no second
+    banner; after the banner every line is answered."""
+    with firmware_sim.start_emulator(seed=6) as emu:
+        port = serial.Serial(emu.gantry_port, 115200, timeout=1)
+        port.write(b"\x18$I\n")                            # at once: lost
+        out = port.read_until(b"unlock]\r\n")
+        assert out.count(b"Grbl 1.1h") == 1
+        assert port.read(200) == b""                       # no second banner, no $I reply
+        port.write(b"$I\n")
+        assert port.read_until(b"ok\r\n").endswith(b"[OPT:V,15,128]\r\nok\r\n")
+        port.close()

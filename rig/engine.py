@@ -83,7 +83,7 @@ class Engine:
         self.recovery = Recovery(perform=self._perform, budget=self.config.run.max_recoveries)
         self._last_clock: float | None = None   # the droplet clock read after the last batch
         self._stop = threading.Event()
-        self._pos = MachinePos(0.0, 0.0, 0.0)
+        self._pos = self.kin.home
         self._rejected_in_a_row = 0
         self._last_rejected: BaseException | None = None
         self._last_refusal: str | None = None
@@ -111,7 +111,7 @@ class Engine:
     # -- recovery ------------------------------------------------------------
     def _homed(self) -> None:
         self.tally.homings += 1
-        self._pos = MachinePos(0.0, 0.0, 0.0)
+        self._pos = self.kin.home
 
     def _home(self, why: str) -> None:
         self.store.event("home", why=why)

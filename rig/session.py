@@ -307,7 +307,8 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
         droplet = SerialDroplet(dlink, config)
         gid, did, config = _handshake(gantry, droplet, glink, dlink, config)
         devices = {"gantry": {"port": gantry_port, **gid}, "droplet": {"port": droplet_port, **did}}
-        kin = Kinematics(config.mount, config.gantry.settings)
+        kin = Kinematics(config.mount, config.gantry.settings,
+                         origin_at_home=gantry.client.origin_at_home)
         check = dry_run(plan, kin)
         if check.violations:
             i, msg = check.violations[0]

@@ -49,6 +49,13 @@ class EmulatorHandle:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
+    def clock(self) -> float | None:
+        """The emulated rig's virtual seconds so far (the rig time a real rig would have
+        spent), read from the clock file the server keeps beside the ports; None if it
+        cannot be read."""
+        from .clock import CLOCK_FILE, read_clock_file
+        return read_clock_file(os.path.join(os.path.dirname(self.gantry_port), CLOCK_FILE))
+
     def stderr_text(self) -> str:
         """What the child wrote on stderr so far."""
         try:

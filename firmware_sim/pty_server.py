@@ -33,6 +33,7 @@ import select
 import time
 import tty
 
+from .clock import CLOCK_FILE, ClockFile
 from .emulator import Rig
 from .faults import DEVICES
 
@@ -202,6 +203,7 @@ class PtyServer:
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
         self._stopping = False
+        self.clock_file = ClockFile(os.path.join(directory, CLOCK_FILE))
 
     @property
     def paths(self) -> dict[str, str]:
@@ -227,6 +229,7 @@ class PtyServer:
             pass
 
     def close(self) -> None:
+        self.clock_file.close()
         for port in self.ports.values():
             port.close()
         if self._watch is not None:
@@ -368,6 +371,7 @@ class PtyServer:
         self._collect()
 
     def _collect(self, write: bool = True) -> None:
+        self.clock_file.write(self.rig.now)       # before the output it goes with
         for dev, port in self.ports.items():
             data = self.rig.read(dev)
             if data and port.is_open:

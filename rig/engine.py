@@ -75,6 +75,9 @@ class Engine:
     kin: Kinematics | None = None
     progress: Callable[[Tally], None] | None = None
     on_row: Callable[[dict[str, Any]], None] | None = None
+    #: the emulated rig's virtual clock (``EmulatorHandle.clock``), read instead of the
+    #: Droplet's ``sim_clock`` (which the 264557f console does not have)
+    rig_clock: Callable[[], float | None] | None = None
 
     def __post_init__(self) -> None:
         if self.kin is None:
@@ -256,6 +259,13 @@ class Engine:
             raise EngineError(f"the Droplet refuses the request: {self._last_refusal}")
         self._last_refusal = refused[0] if refused else None
 
+    def _read_clock(self) -> float | None:
+        """Virtual seconds (s): the emulated rig's clock when given, else the Droplet's
+        ``sim_clock`` (None on hardware, where rig time is the wall clock)."""
+        if self.rig_clock is not None:
+            return self.rig_clock()
+        return tag("droplet", self.droplet.clock)
+
     def _measure(self, pt: Point, place: Placement, st: Status, pending: list[int],
                  attempts: dict[int, int], rows: list[dict[str, Any]]) -> None:
         """Take matrices until every repeat in `pending` is ok or out of attempts."""
@@ -263,7 +273,7 @@ class Engine:
         while pending:
             outcomes = tag("droplet", self.droplet.measure, len(pending), pt.power)
             t_wall = time.time()
-            t_virtual = tag("droplet", self.droplet.clock)
+            t_virtual = self._read_clock()
             self._last_clock = t_virtual
             self._check_refusals(outcomes)
             used = 0
@@ -358,7 +368,7 @@ class Engine:
         t0 = time.monotonic()
         clock0 = None
         for _ in range(CLOCK_READS):   # a garbled answer reads None, like a Droplet without one
-            clock0 = self._guard(-1, tag, "droplet", self.droplet.clock)
+            clock0 = self._guard(-1, self._read_clock)
             if clock0 is not None:
                 break
         self._guard(-1, self._home, "start")
@@ -382,7 +392,7 @@ class Engine:
                 # status poll after it), else ask: one round trip a point saved
                 clk = self._last_clock
                 if clk is None and clock0 is not None:
-                    clk = self._guard(pt.index, tag, "droplet", self.droplet.clock)
+                    clk = self._guard(pt.index, self._read_clock)
                 if clk is not None:
                     if clock0 is None:     # the clock answered only now: rig time from here
                         clock0 = clk - tally.rig_time_s

@@ -271,6 +271,7 @@ def plan_for(name: str, quick: bool):
 
 
 def _sweep(name: str, *, opts: Options, ports: tuple[str, str], config: RigConfig,
+           rig_clock=None,
            reporter: Reporter, extra: dict, outputs: Outputs) -> str:
     """Run (or resume, or skip when complete) one plan into DIR/runs/<name>; its status."""
     rel = _run_rel(name)
@@ -304,7 +305,8 @@ def _sweep(name: str, *, opts: Options, ports: tuple[str, str], config: RigConfi
     reporter.start_sweep(name, **total)
     try:
         res = run_sweep(plan, ports[0], ports[1], run_dir, config=None if resume else config,
-                        seed=opts.seed, progress=reporter.sweep, resume=resume, extra=extra)
+                        seed=opts.seed, progress=reporter.sweep, resume=resume, extra=extra,
+                        rig_clock=rig_clock)
     finally:
         reporter.close()
         if (run_dir / "start.json").is_file():
@@ -414,10 +416,10 @@ def reproduce(opts: Options, *, reporter: Reporter | None = None,
     config = RigConfig()
     extra = {"reproduce": {"quick": opts.quick}}
 
-    def run_all(ports):
+    def run_all(ports, rig_clock=None):
         for name in PLANS:
             status = _sweep(name, opts=opts, ports=ports, config=config, reporter=reporter,
-                            extra=extra, outputs=outputs)
+                            extra=extra, outputs=outputs, rig_clock=rig_clock)
             manifest["stages"][name] = status
             _write_manifest(out, manifest)
             if status != "complete":
@@ -434,7 +436,8 @@ def reproduce(opts: Options, *, reporter: Reporter | None = None,
             reporter.line("reproduce: starting the embedded emulator on ptys")
             extra["emulator"] = {"world": opts.world, "seed": opts.seed}
             with starter(world=opts.world, seed=opts.seed) as emu:
-                status = run_all((emu.gantry_port, emu.droplet_port))
+                status = run_all((emu.gantry_port, emu.droplet_port),
+                                 rig_clock=getattr(emu, "clock", None))
         else:
             status = run_all((opts.gantry, opts.droplet))
     except (EngineError, KeyboardInterrupt) as exc:

@@ -233,9 +233,12 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
               md: dict[str, Any] | None = None, extra: dict[str, Any] | None = None,
               handle_sigint: bool = True, opener: Callable[[str], Any] | None = None,
               resume_hint: str | None = None, emulator: dict[str, Any] | None = None,
-              store: RunStore | None = None) -> SweepResult:
+              store: RunStore | None = None,
+              rig_clock: Callable[[], float | None] | None = None) -> SweepResult:
     """Run `plan` on the rig behind two serial ports into the run directory `out_dir`.
 
+    `rig_clock()`: virtual seconds of an emulated rig (``EmulatorHandle.clock``); without
+    it rig time is the Droplet's ``sim_clock`` when it has one, else the wall clock.
     `md`: the user's metadata (JSON values), stored as start.json ``md`` and in every part.
     `on_row(row)`: called with each row as it is stored. `progress(tally)`: after each point.
     With `resume`, `out_dir` is an existing run: its plan and configuration come from
@@ -341,7 +344,7 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
             store.event("session_start", resume=False)
             started = True
         engine = Engine(gantry=gantry, droplet=droplet, store=store, config=config, kin=kin,
-                        progress=progress, on_row=on_row)
+                        progress=progress, on_row=on_row, rig_clock=rig_clock)
         with _stop_on_sigint(engine, handle_sigint):
             engine.run(plan)
         status = "interrupted" if engine.stop_requested else "complete"
@@ -415,7 +418,7 @@ def run_emulated(plan: Plan | None, out_dir: str | Path, *, world: str | Path | 
             raise EngineError(str(exc).splitlines()[0]) from None
         with emu:
             return run_sweep(plan, emu.gantry_port, emu.droplet_port, out_dir,
-                             seed=record["seed"], resume=resume, store=store,
+                             seed=record["seed"], resume=resume, store=store, rig_clock=emu.clock,
                              emulator=given if resume else record, **kwargs)
     finally:
         if store is not None:

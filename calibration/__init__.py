@@ -11,4 +11,8 @@ from calibration.modelfile import load_models, save_models
 from calibration.report import fit_report_text
 from calibration.runs import load_runs
 
+import logging as _logging
+
+_logging.getLogger(__name__).addHandler(_logging.NullHandler())
+
 __all__ = ["FitReport", "fit_runs", "fit_report_text", "load_models", "load_runs", "save_models"]

@@ -10,6 +10,7 @@ usually comes back at the same /dev path).
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Callable
 
@@ -25,6 +26,9 @@ except ImportError:  # not POSIX
 
 BAUDRATE = 115200
 MAX_LINE = 4096  # bytes without a terminator before the buffer is cut into a line
+
+
+log = logging.getLogger(__name__)
 
 
 class LinkError(RuntimeError):
@@ -101,6 +105,8 @@ class Link:
     # -- raw I/O -------------------------------------------------------------
     def write(self, data: bytes) -> None:
         """Write all of `data` (raises LinkLost if the port is gone)."""
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("%s > %r", self.name, data)
         try:
             self._port.write(data)
             flush = getattr(self._port, "flush", None)
@@ -140,6 +146,8 @@ class Link:
         while True:
             line = self._pop_line()
             if line is not None:
+                if log.isEnabledFor(logging.DEBUG):
+                    log.debug("%s < %r", self.name, line)
                 return line
             if time.monotonic() >= deadline:
                 raise LinkTimeout(f"{self.name}: no reply within {timeout:g} s")
@@ -161,6 +169,8 @@ class Link:
                 last = now
             elif now - last >= quiet_s:
                 break
+        if got and log.isEnabledFor(logging.DEBUG):
+            log.debug("%s < %r (drained)", self.name, bytes(got))
         return bytes(got)
 
     # -- lifecycle -----------------------------------------------------------

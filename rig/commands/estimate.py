@@ -14,7 +14,7 @@ from analysis.models import ModelSet
 from analysis.table import matrices_from_frame, read_table, table_format, write_table
 
 NAME = "estimate"
-HELP = "estimate range, bearing and heading from brightness matrices (CSV or Parquet)"
+HELP = "estimate range, bearing and heading from brightness matrices (CSV, Parquet or a run)"
 DESCRIPTION = (
     "Read a table whose 36 columns l_s{i}_e{j} hold brightness matrices (i = RX sensor, "
     "j = TX emitter, 0-based), estimate range, bearing and heading for every row, and write "
@@ -28,7 +28,8 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    p.add_argument("input", metavar="INPUT", help="CSV or Parquet file with the l_s{i}_e{j} columns")
+    p.add_argument("input", metavar="INPUT",
+                   help="CSV or Parquet file with the l_s{i}_e{j} columns, or a run directory")
     p.add_argument("-o", "--output", metavar="OUTPUT",
                    help="output file (.csv or .parquet); default: CSV on stdout")
     p.add_argument("--method", default="paper", metavar="METHOD",
@@ -42,6 +43,14 @@ def add_arguments(p) -> None:
                    "pose: crlb_range_cm, crlb_bearing_deg, crlb_heading_deg")
 
 
+def _read_input(path: str):
+    """A table file, or a run directory's rows (``rig.load_run``; failed rows estimate as nan)."""
+    if Path(path).is_dir():
+        from rig.runstore import load_run
+        return load_run(path)
+    return read_table(path)
+
+
 def run(args) -> int:
     if args.method not in ESTIMATORS:
         raise InputError(f"unknown method {args.method!r}; choose from {', '.join(sorted(ESTIMATORS))}")
@@ -50,7 +59,7 @@ def run(args) -> int:
         if Path(args.output).resolve() == Path(args.input).resolve():
             raise InputError("the output file must not be the input file")
     models = ModelSet.load(args.models)
-    df = read_table(args.input)
+    df = _read_input(args.input)
     L = matrices_from_frame(df, models.platform.n)
     if "power" in df.columns:
         power = df["power"].to_numpy()

@@ -1,37 +1,83 @@
-"""`droplet-rig export RUNDIR --csv FILE`: a run's rows as CSV."""
+"""`droplet-rig export RUNDIR (--csv | --parquet | --netcdf) FILE`: a run's rows in the formats people load."""
 
 from __future__ import annotations
 
 import argparse
-import os
+import io
+import sys
 from pathlib import Path
 
 from analysis.errors import InputError
+from analysis.files import write_atomic_with
 from rig.runstore import load_run
 
 NAME = "export"
-HELP = "export a run directory's rows to CSV"
+HELP = "export a run directory's rows to CSV, Parquet or netCDF ('-' for stdout)"
+DESCRIPTION = (
+    "Write a run's rows, sorted by (point, repeat), as CSV or Parquet (one row a "
+    "measurement; a failed measurement's l_s{i}_e{j} are empty/null), or as netCDF "
+    "(dims point, repeat, sensor, emitter; the requested pose as coordinates; needs the "
+    "optional xarray extra). FILE '-' writes CSV or Parquet to stdout. An existing FILE is "
+    "kept unless --force."
+)
+EXAMPLES = """\
+examples:
+  droplet-rig export r1 --csv r1.csv
+  droplet-rig export r1 --csv - | head
+  droplet-rig export r1 --parquet r1.parquet
+  droplet-rig export r1 --netcdf r1.nc        (pip install 'droplet-rig[xarray]')
+"""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("rundir", metavar="RUNDIR", help="run directory")
-    p.add_argument("--csv", required=True, metavar="FILE", help="CSV file to write")
+    fmt = p.add_mutually_exclusive_group(required=True)
+    fmt.add_argument("--csv", metavar="FILE", help="CSV file to write ('-': stdout)")
+    fmt.add_argument("--parquet", metavar="FILE", help="Parquet file to write ('-': stdout)")
+    fmt.add_argument("--netcdf", metavar="FILE", help="netCDF file to write (xarray extra)")
     p.add_argument("--force", action="store_true", help="overwrite an existing FILE")
 
 
+def _writer(kind: str, df, netcdf=None):
+    if kind == "csv":
+        return lambda tmp: df.to_csv(tmp, index=False)
+    if kind == "parquet":
+        return lambda tmp: df.to_parquet(tmp, index=False)
+    return lambda tmp: netcdf.to_netcdf(tmp, engine="scipy")
+
+
 def run(args: argparse.Namespace) -> int:
-    dest = Path(args.csv)
-    if dest.exists() and not args.force:
-        raise InputError(f"{dest}: already exists (use --force to overwrite)")
-    if not dest.parent.is_dir():
-        raise InputError(f"{dest.parent}: no such directory")
+    kind, dest = next((k, getattr(args, k)) for k in ("csv", "parquet", "netcdf")
+                      if getattr(args, k) is not None)
+    to_stdout = dest == "-"
+    if to_stdout and kind == "netcdf":
+        raise InputError("--netcdf needs a file name (netCDF cannot be streamed to stdout)")
+    if not to_stdout:
+        dest = Path(dest)
+        if dest.is_dir():
+            raise InputError(f"{dest}: is a directory")
+        if dest.exists() and not args.force:
+            raise InputError(f"{dest}: already exists (use --force to overwrite)")
+        if not dest.parent.is_dir():
+            raise InputError(f"{dest.parent}: no such directory")
     df = load_run(args.rundir)
-    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
+    ds = None
+    if kind == "netcdf":
+        from rig.xr import to_xarray
+        ds = to_xarray(df)
+    if to_stdout:
+        if kind == "csv":
+            df.to_csv(sys.stdout, index=False)
+        else:
+            buf = io.BytesIO()
+            df.to_parquet(buf, index=False)
+            sys.stdout.flush()
+            sys.stdout.buffer.write(buf.getvalue())
+            sys.stdout.buffer.flush()
+        return 0
     try:
-        df.to_csv(tmp, index=False)
-        os.replace(tmp, dest)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+        write_atomic_with(dest, _writer(kind, df, ds))
+    except OSError as exc:
+        raise InputError(f"{dest}: cannot write: {exc.strerror or exc}") from None
     print(f"{dest}: {len(df)} rows")
     return 0

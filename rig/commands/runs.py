@@ -1,18 +1,44 @@
-"""`droplet-rig runs RUNDIR`: a run directory's summary."""
+"""`droplet-rig runs PATH...`: summaries of run directories, or a catalog of every run below a folder."""
 
 from __future__ import annotations
 
 import argparse
 
+from analysis.errors import InputError
+from rig.catalog import catalog, find_runs, to_json_records
 from rig.plans import format_duration
 from rig.runstore import summarize
 
 NAME = "runs"
-HELP = "summarise run directories (plan, positions, ok/failed/spurious, times, state)"
+HELP = "summarise run directories, or catalog every run below a folder (--json for machines)"
+DESCRIPTION = (
+    "Summarise each PATH: a run directory, or a folder searched for run directories "
+    "(any folder holding start.json). The text form gives plan, positions, ok/failed/"
+    "spurious, retries, faults, rig and wall time and state; --json prints the catalog "
+    "(uid, plan, world or ports, seed, metadata, state, counts, rig time) as a JSON array. "
+    "--where KEY=VALUE keeps the runs whose metadata (sweep --meta) has that value."
+)
+EXAMPLES = """\
+examples:
+  droplet-rig runs r1                         one run
+  droplet-rig runs lab/                       every run below lab/
+  droplet-rig runs lab/ --where pair=D07-D12 --json > pair.json
+"""
+
+
+def _key_value(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return key.strip(), value
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("rundirs", nargs="+", metavar="RUNDIR", help="run directory")
+    p.add_argument("rundirs", nargs="+", metavar="PATH",
+                   help="run directory, or a folder to search for run directories")
+    p.add_argument("--json", action="store_true", help="print the catalog as a JSON array")
+    p.add_argument("--where", action="append", type=_key_value, default=[], metavar="KEY=VALUE",
+                   help="keep runs whose metadata KEY equals VALUE (repeatable)")
 
 
 def format_summary(s: dict) -> list[str]:
@@ -53,6 +79,22 @@ def _faults(f: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    where = dict(args.where)
+    if args.json:
+        import pandas as pd
+        frames = [catalog(d, **where) for d in args.rundirs]
+        print(to_json_records(pd.concat(frames, ignore_index=True)))
+        return 0
+    found = 0
     for d in args.rundirs:
-        print("\n".join(format_summary(summarize(d))))
+        runs = catalog(d, **where)["run_dir"] if where else list(find_runs(d))
+        for rd in runs:
+            if found:
+                print()
+            print("\n".join(format_summary(summarize(rd))))
+            found += 1
+    if not found:
+        raise InputError(f"no run directory (no start.json) in {', '.join(args.rundirs)}"
+                         + (" matching " + ", ".join(f"{k}={v}" for k, v in where.items())
+                            if where else ""))
     return 0

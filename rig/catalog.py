@@ -1,0 +1,96 @@
+"""A catalog of run directories: every run below a root as one DataFrame row.
+
+``catalog(root, **md)`` finds the run directories (those holding ``start.json``)
+below ``root``, summarises each (``rig.runstore.summarize``) and returns one row a
+run: its uid, plan, where it ran (world file or ports), seed, the user's metadata,
+state, counts and rig time. Keyword arguments filter on metadata:
+``catalog("lab", operator="ana", pair="D07-D12")`` keeps the runs whose ``md``
+holds those values (compared as strings, so ``batch=3`` matches ``"3"``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Iterator
+
+import pandas as pd
+
+from analysis.errors import InputError
+from rig.runstore import read_start, summarize
+
+__all__ = ["catalog", "find_runs", "COLUMNS"]
+
+#: The catalog's columns, in order.
+COLUMNS = ("uid", "run_dir", "plan", "state", "world", "gantry_port", "droplet_port", "seed",
+           "md", "started", "positions_planned", "positions_measured", "measurements_planned",
+           "ok", "failed", "spurious", "retries", "rig_time_s", "wall_s")
+
+
+def find_runs(root: str | Path) -> Iterator[Path]:
+    """Run directories at or below ``root``, in sorted order (a run's own subfolders
+    are not searched)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root}: no such directory")
+    if (root / "start.json").is_file():
+        yield root
+        return
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames.sort()
+        if "start.json" in filenames and Path(dirpath) != root:
+            dirnames.clear()                     # parts/ and the like are the run's own
+            yield Path(dirpath)
+
+
+def _where(start: dict[str, Any]) -> dict[str, Any]:
+    emu = start.get("emulator") if isinstance(start.get("emulator"), dict) else {}
+    devices = start.get("devices") if isinstance(start.get("devices"), dict) else {}
+
+    def port(name: str) -> Any:
+        d = devices.get(name)
+        return d.get("port") if isinstance(d, dict) else None
+
+    return {"world": emu.get("world"), "gantry_port": port("gantry"),
+            "droplet_port": port("droplet"),
+            "seed": start.get("seed") if start.get("seed") is not None else emu.get("seed")}
+
+
+def _row(path: Path) -> dict[str, Any]:
+    start = read_start(path)
+    s = summarize(path)
+    md = start.get("md")
+    row = {
+        "uid": start.get("uid"),
+        "run_dir": str(path),
+        "plan": s["plan"],
+        "state": s["state"],
+        **_where(start),
+        "md": md if isinstance(md, dict) else {},
+        "started": start.get("created"),
+    }
+    for k in COLUMNS:
+        if k not in row:
+            row[k] = s.get(k)
+    return row
+
+
+def catalog(root: str | Path, **md: Any) -> pd.DataFrame:
+    """One row a run directory below ``root`` (columns ``COLUMNS``), filtered on metadata.
+
+    A directory that is not a readable run (a broken start.json) raises InputError
+    naming it: a catalog must not hide a damaged run.
+    """
+    rows = []
+    for path in find_runs(root):
+        row = _row(path)
+        if all(str(row["md"].get(k)) == str(v) and k in row["md"] for k, v in md.items()):
+            rows.append(row)
+    return pd.DataFrame(rows, columns=list(COLUMNS))
+
+
+def to_json_records(df: pd.DataFrame) -> str:
+    """The catalog as a JSON array (NaN as null), for ``droplet-rig runs --json``."""
+    from analysis.jsonsafe import json_safe
+    return json.dumps(json_safe(df.to_dict(orient="records")), indent=2, allow_nan=False)

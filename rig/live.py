@@ -1,0 +1,266 @@
+"""Live views of a sweep: the quantity against the swept axis, the model's curve beside it.
+
+- :class:`SweepView` turns a sweep's rows (so far) into a ``matplotlib.figure.Figure``:
+  on a calibration plan (sensor, emitter, amplitude) the aligned entries of the
+  brightness matrix against the swept axis with the models' prediction at the requested
+  pose; on a validation plan (range, bearing, heading, grid) the paper estimator's
+  estimate of the swept quantity against the rig's truth, with the ideal line.
+- :func:`write_watch_page` writes a self-refreshing HTML page of a run directory from its
+  parts (``droplet-rig watch``): no server and no socket, a file the user opens.
+- :class:`LiveWindow` redraws a pyplot window from the engine's per-row callback
+  (``droplet-rig sweep --live``), when a display is available.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import logging
+import time
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+
+from analysis.files import write_atomic
+from rig.runstore import INTENSITY_COLUMNS
+
+log = logging.getLogger(__name__)
+
+N = 6
+AXES = {"req_range_cm": ("R (cm)", "range_cm"),
+        "req_theta_deg": ("bearing theta (deg)", "theta_deg"),
+        "req_phi_deg": ("heading phi (deg)", "phi_deg")}
+
+
+def swept_axis(df: pd.DataFrame) -> str:
+    """The requested-pose column the plan varies most (ties: range, then theta, then phi)."""
+    counts = {c: df[c].nunique() for c in AXES if c in df.columns}
+    if not counts:
+        raise ValueError("rows carry no requested pose (req_range_cm, req_theta_deg, req_phi_deg)")
+    return max(counts, key=lambda c: (counts[c], -list(AXES).index(c)))
+
+
+def _matrices(df: pd.DataFrame) -> np.ndarray:
+    L = df[INTENSITY_COLUMNS].to_numpy(dtype=float, na_value=np.nan).reshape(-1, N, N)
+    if "status" in df.columns:
+        L[df["status"].to_numpy() != "ok"] = np.nan
+    return L
+
+
+def _aligned_entries(df: pd.DataFrame) -> list[tuple[str, np.ndarray, Any]]:
+    """(label, selector over rows) pairs: which (sensor, emitter) entries a calibration plan
+    aligned. Returns [] on a validation plan."""
+    has_s = "aligned_sensor" in df.columns and df["aligned_sensor"].notna().any()
+    has_e = "aligned_emitter" in df.columns and df["aligned_emitter"].notna().any()
+    if not (has_s or has_e):
+        return []
+    s = df["aligned_sensor"].to_numpy() if has_s else None
+    e = df["aligned_emitter"].to_numpy() if has_e else None
+    out = []
+    if has_s and has_e:                  # amplitude: one entry a pair of sensor and emitter
+        out.append(("aligned entry L[i,j]", s.astype(int), e.astype(int)))
+    elif has_e:                          # sensor sweep: every sensor under the aligned emitter
+        for i in range(N):
+            out.append((f"sensor {i}", np.full(len(df), i), e.astype(int)))
+    else:                                # emitter sweep: the aligned sensor under every emitter
+        for j in range(N):
+            out.append((f"emitter {j}", s.astype(int), np.full(len(df), j)))
+    return out
+
+
+class SweepView:
+    """A figure of a sweep so far; ``models`` (an ``analysis.models.ModelSet``) draws the
+    prediction (default: the published constants)."""
+
+    def __init__(self, models=None, title: str = ""):
+        if models is None:
+            from analysis.models import ModelSet
+            models = ModelSet.published()
+        self.models = models
+        self.title = title
+
+    def figure(self, df: pd.DataFrame) -> Figure:
+        """A new ``Figure`` of the rows ``df``."""
+        fig = Figure(figsize=(7.5, 4.2), layout="constrained")
+        return self.draw(fig, df)
+
+    def draw(self, fig, df: pd.DataFrame):
+        """Draw the rows ``df`` onto ``fig`` (cleared first); returns ``fig``."""
+        fig.clf()
+        ax = fig.add_subplot()
+        ax.set_title(self.title or "sweep so far", fontsize=10)
+        if len(df) == 0:
+            ax.text(0.5, 0.5, "no rows yet", ha="center", va="center", transform=ax.transAxes)
+            return fig
+        x_col = swept_axis(df)
+        x_label, truth_col = AXES[x_col]
+        L = _matrices(df)
+        entries = _aligned_entries(df)
+        if entries:
+            self._calibration(ax, df, L, x_col, entries)
+            ax.set_ylabel("brightness (ADC counts)")
+        else:
+            self._validation(ax, df, L, x_col, truth_col)
+        ax.set_xlabel(x_label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2, loc="best")
+        return fig
+
+    def _predicted(self, df: pd.DataFrame) -> np.ndarray:
+        power = df["power"].to_numpy(dtype=int) if "power" in df.columns else np.full(len(df), 255)
+        lam = np.full((len(df), N, N), np.nan)
+        R = df["req_range_cm"].to_numpy(float)
+        th = np.deg2rad(df["req_theta_deg"].to_numpy(float))
+        ph = np.deg2rad(df["req_phi_deg"].to_numpy(float))
+        from analysis.forward import brightness
+        for p in np.unique(power):
+            if int(p) not in self.models.powers:
+                continue
+            m = power == p
+            lam[m] = brightness(self.models, R[m], th[m], ph[m], int(p))
+        mean = getattr(self.models, "entry_mean", None)
+        return mean(lam) if callable(mean) else lam
+
+    def _calibration(self, ax, df, L, x_col, entries) -> None:
+        x = df[x_col].to_numpy(float)
+        pred = self._predicted(df)
+        rows = np.arange(len(df))
+        top, bottom = 0.0, 0.0
+        for k, (label, si, ej) in enumerate(entries):
+            colour = f"C{k % 10}"
+            y = L[rows, si, ej]
+            ax.plot(x, y, ".", ms=3, color=colour, alpha=0.6, label=label)
+            if np.isfinite(y).any():
+                top, bottom = max(top, float(np.nanmax(y))), min(bottom, float(np.nanmin(y)))
+            model = pred[rows, si, ej]
+            for pair in np.unique(si * N + ej):          # one curve a (sensor, emitter) pair
+                m = (si * N + ej) == pair
+                order = np.argsort(x[m], kind="stable")
+                ax.plot(x[m][order], model[m][order], "-", lw=0.8, color=colour, alpha=0.7)
+        ax.plot([], [], "-", color="0.3", lw=1, label="model")
+        if top > 0:
+            ax.set_ylim(bottom=bottom - 0.05 * top, top=1.25 * top)
+
+    def _validation(self, ax, df, L, x_col, truth_col) -> None:
+        from analysis.estimators import paper
+        power = df["power"].to_numpy(dtype=int) if "power" in df.columns else 255
+        est = paper.estimate(L, self.models, power=power)
+        truth = df[truth_col].to_numpy(float) if truth_col in df.columns else df[x_col].to_numpy(float)
+        if x_col == "req_range_cm":
+            y, ylabel = est.range_cm, "estimated R (cm)"
+        else:
+            y = np.rad2deg(est.bearing if x_col == "req_theta_deg" else est.heading)
+            ylabel = "estimated " + ("bearing" if x_col == "req_theta_deg" else "heading") + " (deg)"
+        ax.plot(truth, y, ".", ms=3, alpha=0.6, label="paper estimator")
+        lo, hi = np.nanmin(truth), np.nanmax(truth)
+        ax.plot([lo, hi], [lo, hi], "-", color="0.3", lw=1, label="truth (ideal)")
+        ax.set_ylabel(ylabel)
+
+
+def _png(fig: Figure) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+PAGE = """<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8">{refresh}
+<title>{title}</title>
+<style>body{{font:14px system-ui,sans-serif;margin:1.5em;max-width:60em}}
+table{{border-collapse:collapse}}td{{padding:.1em .8em .1em 0}}
+.state{{font-weight:bold}}img{{max-width:100%}}</style></head>
+<body><h1>{title}</h1>
+<p class="state" id="state">{state}</p>
+<table id="counts">{rows}</table>
+<p><img id="figure" alt="the sweep so far" src="data:image/png;base64,{png}"></p>
+<p><small>written {written} by droplet-rig watch{refresh_note}</small></p>
+</body></html>
+"""
+
+
+def render_watch_page(summary: Mapping[str, Any], df: pd.DataFrame, *, models=None,
+                      refresh_s: float | None = 5.0) -> str:
+    """The watch page's HTML for a run summary (``rig.runstore.summarize``) and its rows."""
+    from analysis.durations import format_duration
+    title = f"{summary.get('plan') or 'run'}: {summary.get('run_dir')}"
+    fig = SweepView(models, title=str(summary.get("plan") or "")).figure(df)
+    planned = summary.get("measurements_planned")
+    done = (summary.get("ok") or 0) + (summary.get("failed") or 0)
+    facts = [("measurements", f"{done}" + (f" of {planned}" if planned else "")),
+             ("ok / failed / spurious",
+              f"{summary.get('ok', 0)} / {summary.get('failed', 0)} / {summary.get('spurious', 0)}"),
+             ("positions", f"{summary.get('positions_measured')}"
+              + (f" of {summary['positions_planned']}" if summary.get("positions_planned") else "")),
+             ("rig time (sessions that ended)", format_duration(summary.get("rig_time_s")))]
+    rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>"
+                   for k, v in facts)
+    running = refresh_s is not None
+    return PAGE.format(
+        refresh=f'\n<meta http-equiv="refresh" content="{refresh_s:g}">' if running else "",
+        title=html.escape(title), state=html.escape(str(summary.get("state"))), rows=rows,
+        png=_png(fig), written=time.strftime("%Y-%m-%d %H:%M:%S"),
+        refresh_note=f"; refreshes every {refresh_s:g} s" if running else "; the run has ended")
+
+
+def write_watch_page(run_dir: str | Path, out: str | Path, *, models=None,
+                     refresh_s: float | None = 5.0) -> dict[str, Any]:
+    """Write the page for ``run_dir`` to ``out`` atomically; returns the run's summary."""
+    from rig.runstore import load_run, summarize
+    s = summarize(run_dir)
+    df = load_run(run_dir)
+    write_atomic(out, render_watch_page(s, df, models=models, refresh_s=refresh_s))
+    return s
+
+
+def run_finished(run_dir: str | Path) -> bool:
+    """True when the run's last session has ended (stop.json newer than its last start)."""
+    from rig.runstore import read_events
+    events = read_events(run_dir)
+    last_start = max((i for i, e in enumerate(events) if e.get("event") == "session_start"),
+                     default=-1)
+    return any(e.get("event") == "session_end" for e in events[last_start + 1:])
+
+
+class LiveWindow:
+    """A pyplot window redrawn from the engine's per-row callback, at most every
+    ``every_s`` seconds of wall time. ``available()`` says whether pyplot has an
+    interactive backend (a display)."""
+
+    def __init__(self, *, models=None, title: str = "", every_s: float = 0.5):
+        import matplotlib.pyplot as plt          # the CLI's own process: pyplot is fine here
+        self._plt = plt
+        self.view = SweepView(models, title=title)
+        self.every_s = every_s
+        self.rows: list[dict[str, Any]] = []
+        self._last = 0.0
+        self._fig = None
+
+    @staticmethod
+    def available() -> bool:
+        import matplotlib
+        from matplotlib import rcsetup
+        backend = matplotlib.get_backend()
+        return backend.lower() not in {b.lower() for b in rcsetup.non_interactive_bk}
+
+    def __call__(self, row: Mapping[str, Any]) -> None:
+        self.rows.append(dict(row))
+        now = time.monotonic()
+        if now - self._last >= self.every_s:
+            self._last = now
+            self.redraw()
+
+    def redraw(self) -> None:
+        if self._fig is None:
+            self._fig = self._plt.figure(figsize=(7.5, 4.2), layout="constrained")
+        self.view.draw(self._fig, pd.DataFrame(self.rows))
+        self._fig.canvas.draw_idle()
+        self._plt.pause(0.001)
+
+    def close(self) -> None:
+        """Draw the last rows and leave the window (pyplot closes it at exit)."""
+        if self._fig is not None and self.rows:
+            self.redraw()

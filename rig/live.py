@@ -264,3 +264,37 @@ class LiveWindow:
         """Draw the last rows and leave the window (pyplot closes it at exit)."""
         if self._fig is not None and self.rows:
             self.redraw()
+
+
+class LivePage:
+    """The engine's per-row callback that keeps a watch page of the rows so far (for
+    ``sweep --live`` without a display): rewritten at most every ``every_s`` seconds,
+    and once more, without the reload, by :meth:`close`."""
+
+    def __init__(self, out: str | Path, *, plan: str, run_dir: str | Path, models=None,
+                 every_s: float = 2.0, planned: int | None = None):
+        self.out = Path(out)
+        self.models = models
+        self.every_s = every_s
+        self.rows: list[dict[str, Any]] = []
+        self._summary = {"plan": plan, "run_dir": str(run_dir), "state": "running",
+                         "measurements_planned": planned}
+        self._last = 0.0
+
+    def _write(self, refresh_s: float | None, state: str) -> None:
+        df = pd.DataFrame(self.rows)
+        ok = int((df["status"] == "ok").sum()) if len(df) else 0
+        s = dict(self._summary, state=state, ok=ok, failed=len(df) - ok,
+                 spurious=int(df["spurious"].sum()) if "spurious" in df.columns else 0,
+                 positions_measured=int(df["point"].nunique()) if len(df) else 0)
+        write_atomic(self.out, render_watch_page(s, df, models=self.models, refresh_s=refresh_s))
+
+    def __call__(self, row: Mapping[str, Any]) -> None:
+        self.rows.append(dict(row))
+        now = time.monotonic()
+        if now - self._last >= self.every_s:
+            self._last = now
+            self._write(self.every_s, "running")
+
+    def close(self, state: str = "ended") -> None:
+        self._write(None, state)

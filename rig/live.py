@@ -17,6 +17,7 @@ import base64
 import html
 import io
 import logging
+import sys
 import time
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -239,12 +240,15 @@ class LiveWindow:
         self._last = 0.0
         self._fig = None
 
+    #: matplotlib's backends that draw to files only (no window)
+    FILE_BACKENDS = frozenset({"agg", "cairo", "pdf", "pgf", "ps", "svg", "template"})
+
     @staticmethod
     def available() -> bool:
+        """Whether pyplot would open a window (it falls back to Agg without a display)."""
         import matplotlib
-        from matplotlib import rcsetup
-        backend = matplotlib.get_backend()
-        return backend.lower() not in {b.lower() for b in rcsetup.non_interactive_bk}
+        import matplotlib.pyplot  # noqa: F401  (resolves the automatic backend choice)
+        return matplotlib.get_backend().lower() not in LiveWindow.FILE_BACKENDS
 
     def __call__(self, row: Mapping[str, Any]) -> None:
         self.rows.append(dict(row))
@@ -261,9 +265,12 @@ class LiveWindow:
         self._plt.pause(0.001)
 
     def close(self) -> None:
-        """Draw the last rows and leave the window (pyplot closes it at exit)."""
+        """Draw the last rows; on a terminal, keep the window until the user closes it."""
         if self._fig is not None and self.rows:
             self.redraw()
+        if self._fig is not None and sys.stdin is not None and sys.stdin.isatty():
+            log.warning("--live: the sweep has ended; close the window to exit")
+            self._plt.show(block=True)
 
 
 class LivePage:

@@ -262,3 +262,15 @@ def test_watch_page_in_headless_chromium(lab, tmp_path):
     assert len(sizes) == 1
     complete, w, h = sizes[0]
     assert complete and w > 300 and h > 200
+
+
+def test_sweep_live_without_a_display_keeps_a_page_beside_the_run(tmp_path, capsys):
+    out = tmp_path / "live-run"
+    assert cli_main(["sweep", "--plan", "grid", "--grid", str(_grid(tmp_path)), "--emulate",
+                     "--seed", "3", "--out", str(out), "--live"]) == 0
+    page = Path(f"{out}.live.html")
+    text = page.read_text()
+    assert "data:image/png;base64," in text and 'http-equiv="refresh"' not in text
+    assert "no display" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == [".lock", "events.jsonl", "parts", "start.json",
+                                                     "stop.json"]

@@ -86,6 +86,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--meta", action="append", default=None, metavar="KEY=VALUE",
                    help="metadata for the run, stored in start.json 'md' and in every part "
                         "(repeatable; VALUE is parsed as JSON when it can be, else kept as text)")
+    p.add_argument("--live", action="store_true",
+                   help="draw the sweep as it runs: a matplotlib window when a display is "
+                        "available, else RUNDIR.live.html beside it, a page that reloads itself")
+    p.add_argument("--models", metavar="FILE",
+                   help="models.json for --live's curves (default: the published constants)")
     p.add_argument("--force-resume", action="store_true",
                    help="resume even where the options or the rows on disk differ from what "
                         "start.json recorded (the differences are recorded)")
@@ -134,6 +139,22 @@ class _Bar:
             self.bar.close()
 
 
+def _live_view(args: argparse.Namespace, plan, out: Path):
+    """``--live``: a pyplot window fed by the engine's per-row callback when a display is
+    available, else a self-reloading page RUNDIR.live.html (logged where it is)."""
+    import logging
+
+    from analysis.models import ModelSet
+    from rig.live import LivePage, LiveWindow
+    models = ModelSet.load(args.models)
+    name = plan.name if plan is not None else read_start(out).get("plan", {}).get("name", "run")
+    if LiveWindow.available():
+        return LiveWindow(models=models, title=f"{name}: {out}")
+    page = Path(f"{out}.live.html")              # beside the run: a run directory has one writer
+    logging.getLogger("rig").warning("--live: no display; open %s (it reloads itself)", page)
+    return LivePage(page, plan=name, run_dir=out, models=models)
+
+
 def run(args: argparse.Namespace) -> int:
     config = load_config(args.config) if args.config else RigConfig()
     if args.resume:
@@ -180,8 +201,9 @@ def run(args: argparse.Namespace) -> int:
     bar = _Bar()
     if args.resume and md:
         raise InputError("--meta cannot change a resumed run (its metadata is in start.json)")
+    live = _live_view(args, plan, out) if args.live else None
     common = dict(config=cfg, progress=bar, resume=bool(args.resume),
-                  force_resume=args.force_resume, md=md,
+                  force_resume=args.force_resume, md=md, on_row=live,
                   resume_hint=_resume_command(args, out))
     try:
         if args.emulate:
@@ -205,6 +227,8 @@ def run(args: argparse.Namespace) -> int:
             result = run_sweep(plan, gport, dport, out, seed=args.seed, **common)
     except EngineError as exc:
         bar.close()
+        if live is not None:
+            live.close()
         msg = " ".join(str(exc).split())
         if (out / "start.json").is_file():   # there is a run to resume: say exactly how
             saved = "the data so far is saved" if isinstance(exc, PortLost) else "data saved"
@@ -212,6 +236,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"droplet-rig: error: {msg}", file=sys.stderr)
         return 1
     bar.close()
+    if live is not None:
+        live.close()
     c = result.counts
     print(f"{result.run_dir}: {result.status}; {c.ok} ok, {c.failed} failed, "
           f"{c.spurious} spurious, {c.retries} retries")

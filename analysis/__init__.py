@@ -1,8 +1,9 @@
-"""Geometry, models, forward model and estimators for infrared range and bearing."""
+"""Geometry, models, forward model and estimators for infrared range and bearing.
 
-from analysis.allocator import keep_freed_memory
+Importing it changes nothing in the process (no allocator, thread-pool or plotting-backend
+setting); the command-line entry points set what they need (docs/architecture.md).
+"""
+
 from analysis.errors import InputError
-
-keep_freed_memory()
 
 __all__ = ["InputError"]

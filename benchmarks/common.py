@@ -2,19 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
 
-# one core for numpy's BLAS before numpy is imported anywhere (the targets are per core);
-# what the environment had is kept, so a command run as a subprocess gets its own threading
+from analysis.files import write_atomic
+from analysis.jsonsafe import json_safe
+
 _BLAS_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-ORIGINAL_ENV = {_var: os.environ.get(_var) for _var in _BLAS_VARS}
-for _var in _BLAS_VARS:
-    os.environ.setdefault(_var, "1")
-
-import json  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
-from dataclasses import asdict, dataclass, field  # noqa: E402
 
 
 def best_time(func, repeat: int = 3, min_time: float = 0.0) -> float:
@@ -64,6 +61,16 @@ def load_average() -> list[float] | None:
         return None
 
 
+def blas_info() -> list[dict]:
+    """The BLAS libraries numpy and scipy loaded (threadpoolctl): library, version, threads."""
+    import numpy  # noqa: F401  (loads numpy's BLAS)
+    import scipy.linalg  # noqa: F401  (and scipy's)
+    from threadpoolctl import threadpool_info
+
+    return [{k: i.get(k) for k in ("internal_api", "version", "num_threads", "threading_layer")}
+            for i in threadpool_info() if i.get("user_api") == "blas"]
+
+
 def machine_info() -> dict:
     import numpy
 
@@ -76,8 +83,9 @@ def machine_info() -> dict:
         "affinity_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         # set by the environment, not by us: recorded, never changed
         "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE", "(not set)"),
-        "blas_threads": {v: os.environ.get(v) for v in
-                         _BLAS_VARS},
+        # the environment's threading (the benchmarks limit BLAS with threadpoolctl instead)
+        "blas_threads_env": {v: os.environ.get(v) for v in _BLAS_VARS},
+        "blas": blas_info(),
         "load_average_at_start": load_average(),
     }
 
@@ -100,6 +108,6 @@ class Results:
 
     def write(self, path: str, command: str = "") -> None:
         machine = {**self.machine, "load_average_at_end": load_average()}
-        with open(path, "w") as fh:
-            json.dump({"command": command, "machine": machine,
-                       "figures": [asdict(f) for f in self.figures]}, fh, indent=2)
+        write_atomic(path, json.dumps(json_safe({"command": command, "machine": machine,
+                                                 "figures": [asdict(f) for f in self.figures]}),
+                                      indent=2) + "\n")

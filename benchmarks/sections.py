@@ -148,6 +148,116 @@ def ml_estimator(res: Results, quick: bool = False) -> None:
                                    f"{unit}, paper {k * rms(err_pp):.3g} {unit}")
 
 
+# --- the allocator: the entry points' tuning, with and without ----------------------------
+
+_ALLOCATOR_PROBE = r"""
+import json, resource, sys, time
+import numpy as np
+from analysis import allocator
+
+mode, quick = sys.argv[1], sys.argv[2] == "1"
+if mode == "tuned":                     # what rig.cli.main and benchmarks.run set
+    assert allocator.keep_freed_memory()
+elif mode == "top-pad-only":            # what `import analysis` set before, right after numpy
+    assert allocator._glibc().mallopt(allocator.M_TOP_PAD, allocator.TOP_PAD_BYTES) == 1
+from threadpoolctl import threadpool_limits
+from analysis.estimators import ml, paper
+from analysis.forward import brightness
+from analysis.models import ModelSet
+
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+def best(func, repeat, calls=1):
+    out, f_best = float("inf"), float("inf")
+    for _ in range(repeat):
+        f0, t0 = faults(), time.perf_counter()
+        for _ in range(calls):
+            func()
+        out = min(out, (time.perf_counter() - t0) / calls)
+        f_best = min(f_best, (faults() - f0) / calls)
+    return out, f_best
+
+res = {}
+for kib in (256, 1024, 4096, 16384):
+    x = np.ones(kib * 1024 // 8)
+    for _ in range(3):
+        y = x * 2 + 1
+    t, f = best(lambda: x * 2 + 1, 5, calls=max(4, 4096 // kib * 4))
+    res[f"numpy {kib}"] = {"s": t, "faults": f}
+    del x, y
+m = ModelSet.published()
+rng = np.random.default_rng(5)
+N, M = (10 ** 5, 2000) if quick else (10 ** 6, 10 ** 4)
+R, th, ph = rng.uniform(6, 30, N), rng.uniform(-np.pi, np.pi, N), rng.uniform(-np.pi, np.pi, N)
+L = brightness(m, R, th, ph)
+Ln = np.maximum(L[:M] + rng.normal(0.0, 2.0, (M, 6, 6)), 0.0)
+with threadpool_limits(limits=1, user_api="blas"):
+    ml.estimate(Ln[:10], m)
+    res["paper"] = dict(zip(("s", "faults"), best(lambda: paper.estimate(L, m), 3)), n=N)
+    res["forward"] = dict(zip(("s", "faults"), best(lambda: brightness(m, R, th, ph), 3)), n=N)
+    res["ml"] = dict(zip(("s", "faults"), best(lambda: ml.estimate(Ln, m), 2)), n=M)
+with open("/proc/self/status") as fh:
+    res["peak_rss_mb"] = next(int(l.split()[1]) for l in fh if l.startswith("VmHWM")) / 1024
+print(json.dumps(res))
+"""
+
+
+def allocator(res: Results, quick: bool = False) -> None:
+    """The entry points' allocator tuning (``analysis.allocator.keep_freed_memory``): the
+    estimators' throughput with glibc's defaults, with the tuning, and with the top pad alone
+    (what importing ``analysis`` used to set), each in a fresh process; and ordinary numpy
+    code (``y = x * 2 + 1`` on 256 KiB-16 MiB arrays), which the tuning must not slow."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from analysis.allocator import _glibc, user_chose_heap_settings
+
+    if _glibc() is None or user_chose_heap_settings():
+        res.add("allocator: not measured", float("nan"), "",
+                note="not glibc, or MALLOC_*_ set in the environment")
+        return
+    runs: dict[str, dict] = {}
+    for _round in range(2):                 # alternating, best of two: others share the cores
+        for mode in ("defaults", "tuned", "top-pad-only"):
+            out = subprocess.run([sys.executable, "-c", _ALLOCATOR_PROBE, mode,
+                                  "1" if quick else "0"], capture_output=True, text=True,
+                                 env=dict(os.environ))
+            if out.returncode != 0:
+                res.add(f"allocator: {mode} failed", float(out.returncode), "exit status",
+                        passed=False, note=(out.stderr.strip().splitlines() or [""])[-1][:200])
+                return
+            got = json.loads(out.stdout.strip().splitlines()[-1])
+            if mode in runs:
+                got = {k: v if not isinstance(v, dict) or v["s"] < runs[mode][k]["s"]
+                       else runs[mode][k] for k, v in got.items()}
+            runs[mode] = got
+    d, t, p = runs["defaults"], runs["tuned"], runs["top-pad-only"]
+    for key, label in (("paper", "paper estimator"), ("forward", "forward model"),
+                       ("ml", "ML estimator")):
+        n = d[key]["n"]
+        res.add(f"allocator: {label}, batch {n:g}, tuned", n / t[key]["s"], "matrices/s",
+                note=f"{t[key]['faults']:.0f} page faults a call")
+        res.add(f"allocator: {label}, batch {n:g}, glibc defaults", n / d[key]["s"], "matrices/s",
+                note=f"{d[key]['faults']:.0f} page faults a call")
+        res.add(f"allocator: {label}, tuned / defaults", d[key]["s"] / t[key]["s"], "x",
+                note=f"top pad alone: {d[key]['s'] / p[key]['s']:.2f}x")
+    for kib in (256, 1024, 4096, 16384):
+        k = f"numpy {kib}"
+        ratio = t[k]["s"] / d[k]["s"]
+        res.add(f"allocator: y = x*2+1, {kib} KiB, time tuned / defaults", ratio, "ratio",
+                "<= 1.1", ratio <= 1.1,
+                note=f"{1e6 * t[k]['s']:.0f} vs {1e6 * d[k]['s']:.0f} us; faults/op "
+                     f"{t[k]['faults']:.0f} vs {d[k]['faults']:.0f}")
+        res.add(f"allocator: y = x*2+1, {kib} KiB, top pad alone / defaults",
+                p[k]["s"] / d[k]["s"], "ratio",
+                note=f"{1e6 * p[k]['s']:.0f} us, {p[k]['faults']:.0f} faults/op (the old setting)")
+    res.add("allocator: probe peak memory, tuned / defaults", t["peak_rss_mb"] / d["peak_rss_mb"],
+            "ratio", note=f"{t['peak_rss_mb']:.0f} vs {d['peak_rss_mb']:.0f} MB (VmHWM)")
+
+
 # --- the sweep over real ptys -----------------------------------------------------------------
 
 def _rusage():
@@ -354,19 +464,12 @@ def reproduce(res: Results, quick: bool = False) -> None:
     except ImportError as exc:
         res.add("reproduce: not available", float("nan"), "", note=str(exc))
         return
-    from benchmarks.common import ORIGINAL_ENV
-
     tmp = Path(tempfile.mkdtemp(prefix="bench-reproduce-"))
     out = tmp / "out"
     cmd = [sys.executable, "-m", "rig.cli", "reproduce", "--seed", "2013", "--out", str(out)]
     if quick:
         cmd.append("--quick")
-    env = dict(os.environ)
-    for var, value in ORIGINAL_ENV.items():     # the command's own threading, not our pin
-        if value is None:
-            env.pop(var, None)
-        else:
-            env[var] = value
+    env = dict(os.environ)                      # the command's own threading and allocator
     lines: list[tuple[float, str]] = []
     peak = [0]
     try:
@@ -434,6 +537,7 @@ SECTIONS = {
     "forward": forward_model,
     "scaling": forward_scaling,
     "ml": ml_estimator,
+    "allocator": allocator,
     "sweep": sweep,
     "sweep-scaling": sweep_scaling,
     "fit": fit,

@@ -8,6 +8,7 @@ import pkgutil
 import sys
 
 import rig.commands
+from analysis.allocator import keep_freed_memory
 from analysis.errors import InputError
 
 
@@ -40,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``droplet-rig`` command. As the process's entry point it tunes glibc's allocator
+    for batched numpy work (``analysis.allocator``); no library module does that at import."""
+    keep_freed_memory()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

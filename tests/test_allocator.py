@@ -1,5 +1,6 @@
-"""analysis.allocator: glibc keeps freed temporaries, so batched numpy work stops re-faulting
-its pages on every call."""
+"""analysis.allocator: at the entry points glibc keeps freed temporaries, so batched numpy
+work stops re-faulting its pages on every call (tests/test_process_settings.py: importing
+sets nothing)."""
 
 from __future__ import annotations
 
@@ -13,9 +14,12 @@ import pytest
 glibc = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc only")
 
 FAULTS = """
-import resource, numpy as np
-from analysis.allocator import _done
+import resource, sys, numpy as np
+from analysis import allocator
 from analysis.jacobian import PoseJacobian
+if sys.argv[1] == "cli":
+    from rig.cli import main
+    main(["runs", "/nonexistent-run-dir"])           # an error (exit 2); the tuning is done first
 from analysis.models import ModelSet
 rng = np.random.default_rng(0)
 fwd = PoseJacobian(ModelSet.published())
@@ -25,40 +29,48 @@ for _ in range(3):
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for _ in range(20):
     fwd.evaluate(R, th, ph)
-print(_done, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 20)
+print(allocator._done, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 20)
 """
 
 
-def _run(env_extra: dict) -> tuple[str, float]:
-    env = {k: v for k, v in os.environ.items() if k != "MALLOC_TOP_PAD_"}
-    env.update(env_extra)
-    out = subprocess.run([sys.executable, "-c", FAULTS], env=env, capture_output=True, text=True,
-                         check=True).stdout.split()
-    return out[0], float(out[1])
+def _run(how: str, env_extra: dict | None = None) -> tuple[str, float]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    env.update(env_extra or {})
+    out = subprocess.run([sys.executable, "-c", FAULTS, how], env=env, capture_output=True,
+                         text=True, check=True).stdout.split()
+    return out[-2], float(out[-1])
 
 
 @glibc
-def test_importing_analysis_stops_the_page_faults():
-    on, faults_on = _run({})
-    off, faults_off = _run({"MALLOC_TOP_PAD_": "0"})     # the user's setting wins: left alone
-    assert (on, off) == ("True", "False")
+def test_the_command_line_entry_point_stops_the_page_faults():
+    on, faults_on = _run("cli")
+    off, faults_off = _run("import")                     # a library user's process: untouched
+    mine, faults_mine = _run("cli", {"MALLOC_TOP_PAD_": "0"})   # the user's setting wins
+    assert (on, off, mine) == ("True", "False", "False")
     assert faults_off > 100                  # ~1,000 a call at M = 512 with glibc's defaults
+    assert faults_mine > 100
     assert faults_on < faults_off / 5
 
 
 def test_a_second_call_and_the_environment_are_respected(monkeypatch):
     from analysis import allocator
 
-    assert allocator.keep_freed_memory() is False        # already done at import (or not glibc)
+    monkeypatch.setattr(allocator, "_done", True)
+    assert allocator.keep_freed_memory() is False        # done once per process
     monkeypatch.setattr(allocator, "_done", False)
+    for var in ("MALLOC_TOP_PAD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"):
+        assert allocator.user_chose_heap_settings({var: "131072"})
+    assert allocator.user_chose_heap_settings({"GLIBC_TUNABLES": "glibc.malloc.top_pad=0"})
+    assert not allocator.user_chose_heap_settings({"GLIBC_TUNABLES": "glibc.cpu.x86_ibt=on"})
     monkeypatch.setenv("MALLOC_TOP_PAD_", "131072")
     assert allocator.keep_freed_memory() is False
+    assert allocator._done is False
 
 
 TRIM = """
 import numpy as np
-import analysis
-from analysis.allocator import release_freed_memory
+from analysis.allocator import keep_freed_memory, release_freed_memory
+keep_freed_memory()                              # as the entry points do
 
 def rss():
     with open("/proc/self/status") as f:

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import os
 import sys
-import tempfile
 from pathlib import Path
 
+from threadpoolctl import threadpool_limits
+
 from analysis.errors import InputError
+from analysis.files import write_atomic
 
 NAME = "fit"
 HELP = "fit the sensor, emitter, amplitude and noise models (and per-unit gains) to sweep runs"
@@ -65,13 +66,20 @@ def run(args) -> int:
 
     frames = load_runs(args.runs, reader=_reader())
     progress(f"fit: read {sum(len(f) for f in frames)} rows from {len(frames)} run(s)")
-    report = fit_runs(frames, adc_ceiling=args.adc_ceiling, fit_units=not args.no_units,
-                      offset_gauge=args.offset_gauge, stand_ins=not args.no_stand_ins, progress=progress)
+    # one BLAS thread: the fit's cost is SVDs of tall, narrow Jacobians, where more threads
+    # only contend (about 5x slower on a loaded 2-core machine)
+    with threadpool_limits(limits=1, user_api="blas"):
+        report = fit_runs(frames, adc_ceiling=args.adc_ceiling, fit_units=not args.no_units,
+                          offset_gauge=args.offset_gauge, stand_ins=not args.no_stand_ins,
+                          progress=progress)
     text = fit_report_text(report)
     save_models(report, out, force=args.force)
     progress(f"fit: wrote {out}")
     if args.report:
-        _write_text(Path(args.report), text)
+        try:
+            write_atomic(Path(args.report), text, exclusive=not args.force)
+        except FileExistsError:
+            raise InputError(f"{args.report} exists (use --force to overwrite)") from None
         progress(f"fit: wrote {args.report}")
     if args.figures:
         from calibration.figures import save_figures
@@ -79,12 +87,3 @@ def run(args) -> int:
         progress(f"fit: wrote {len(paths)} figure files to {args.figures}")
     return 0
 
-
-def _write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)

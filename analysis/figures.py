@@ -4,21 +4,19 @@ Fig. 5: range error (cm) vs actual range (cm); Fig. 6: bearing error (deg) vs ac
 bearing (deg); Fig. 7: heading error (deg) vs actual heading (deg). Points are the
 per-position mean error, error bars one sd, one marker and colour per estimator;
 the shaded band is +-1 Cramer-Rao sd around zero (the smallest sd any unbiased
-estimator can reach there) when the evaluation carries it. Matplotlib Agg only.
+estimator can reach there) when the evaluation carries it. Built as
+``matplotlib.figure.Figure`` (no pyplot, no backend switch).
 """
 
 from __future__ import annotations
 
 import io
 
-import matplotlib
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-
-from analysis.evaluation import VALIDATION, Evaluation  # noqa: E402
+from analysis.evaluation import VALIDATION, Evaluation
 
 #: figure number -> (sweep, x column, x label, y label)
 FIGURES = {

@@ -1,4 +1,4 @@
-"""Figures 4a, 4b, 4c as the paper draws them, from a FitReport (matplotlib, Agg).
+"""Figures 4a, 4b, 4c as the paper draws them, from a FitReport (``matplotlib.figure.Figure``).
 
 Each data point of a figure is one entry projected onto its factor with the
 fitted others divided out: for 4a S = lambda / (g h E(beta) A(r)) over the
@@ -15,15 +15,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from analysis.errors import InputError  # noqa: E402
-from analysis.models import InverseSquare, SqrtCosine  # noqa: E402
-from analysis.platform import wrap_angle  # noqa: E402
+from analysis.errors import InputError
+from analysis.models import InverseSquare, SqrtCosine
+from analysis.platform import wrap_angle
 
 FULL_POWER = 255
 
@@ -104,7 +101,8 @@ def _angular_figure(report, which: str, bin_deg: float):
             x = s.beta[idx]
             model, label, title, sym = m.emitter_model, "emitter model E", "(b) emitter model", "\\beta"
     used = report.used[idx] & np.isfinite(proj)
-    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    fig = Figure(figsize=(6.0, 4.0))
+    ax = fig.add_subplot()
     xc, mean, sd = binned(np.rad2deg(x[used]), proj[used], bin_deg)
     ax.errorbar(xc, mean, yerr=sd, fmt="o", ms=2.5, lw=0.8, color="0.35", ecolor="0.6", capsize=0,
                 label=f"data, mean +- 1 sd ({int(used.sum())} entries)")
@@ -154,7 +152,8 @@ def figure_4c(report, bin_cm: float = 0.2):
         proj = s.y[idx] / (gh * S * E)
     r, power = s.r[idx], s.power[idx]
     used_here = report.used[idx]
-    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    fig = Figure(figsize=(6.0, 4.0))
+    ax = fig.add_subplot()
     powers = m.powers
     full = FULL_POWER if FULL_POWER in powers else max(powers)
     r_lo = float(r.min()) if idx.size else 2.0
@@ -210,5 +209,4 @@ def save_figures(report, directory: str | Path, formats=("png", "svg")) -> list[
             p = d / f"fig{name}.{fmt}"
             fig.savefig(p, dpi=150)
             out.append(p)
-        plt.close(fig)
     return out

@@ -233,8 +233,3 @@ def check_claims(evaluation: Evaluation, estimator: str = "paper", platform=None
                                     heading_sweep_bearing=quantity("heading", "bearing")),
         heading_periodicity(hdg, n, estimator=estimator),
     ]
-
-
-def claims_table(claims: list[Claim]) -> pd.DataFrame:
-    """The claims as a DataFrame (one row each)."""
-    return pd.DataFrame([c.to_dict() for c in claims])

@@ -13,11 +13,16 @@ from analysis.errors import InputError
 DROPLET_ANGLES_DEG = (-30.0, -90.0, -150.0, 150.0, 90.0, 30.0)
 
 
-def wrap_angle(a):
-    """Wrap angles (rad) to (-pi, pi]."""
+def wrap_angle(a, *, half_turn: float = np.pi):
+    """Wrap angles (rad) to (-pi, pi]; an array (0-d for a scalar).
+
+    The one angle wrap of analysis, calibration and rig. ``half_turn=180.0`` wraps degrees
+    to (-180, 180] with the same arithmetic (exact for whole degrees, no trip through
+    radians).
+    """
     a = np.asarray(a, dtype=float)
-    w = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
-    return np.where(w == -np.pi, np.pi, w)
+    w = np.mod(a + half_turn, 2.0 * half_turn) - half_turn
+    return np.where(w == -half_turn, half_turn, w)
 
 
 @dataclass(frozen=True)

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from analysis.errors import InputError
+from analysis.files import write_atomic_with
 
 FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet"}
 
@@ -88,18 +88,11 @@ def frame_from_matrices(L: np.ndarray) -> pd.DataFrame:
 
 
 def write_table(df: pd.DataFrame, path: str | Path) -> None:
-    """Write CSV or Parquet atomically: a temporary file beside it, then rename."""
+    """Write CSV or Parquet atomically (``analysis.files``: fsynced, renamed, mode 0644)."""
     p = Path(path)
     fmt = table_format(p)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    os.close(fd)
-    try:
-        if fmt == "parquet":
-            df.to_parquet(tmp, index=False)
-        else:
-            df.to_csv(tmp, index=False)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    if fmt == "parquet":
+        write_atomic_with(p, lambda tmp: df.to_parquet(tmp, index=False))
+    else:
+        write_atomic_with(p, lambda tmp: df.to_csv(tmp, index=False))

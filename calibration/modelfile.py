@@ -7,45 +7,25 @@ through ``ModelSet.from_dict``, its extra keys ("fit", "provenance",
 JSON, NaN, unknown family, missing keys) is an InputError naming the problem.
 
 ``save_models(models, path, force=False)``: a ModelSet, a FitReport or a dict;
-checked by loading it back, written to a temporary file beside the target and
-renamed; an existing file is kept unless ``force``.
+checked by loading it back and written with ``analysis.files.write_atomic`` (fsynced, mode
+0644 like the report); an existing file is kept unless ``force``, even one that appears while
+the new one is written.
 """
 
 from __future__ import annotations
 
 import json
-import math
-import os
-import tempfile
 from pathlib import Path
 
-import numpy as np
-
 from analysis.errors import InputError
+from analysis.files import write_atomic
+from analysis.jsonsafe import json_safe
 from analysis.models import ModelSet
 
 
 def load_models(path: str | Path | None = None) -> ModelSet:
     """The ModelSet in ``path`` (None: the published Droplet constants)."""
     return ModelSet.load(path)
-
-
-def _plain(obj):
-    """JSON-ready: numpy scalars and arrays to Python, non-finite floats to None."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return [_plain(v) for v in obj.tolist()]
-    if isinstance(obj, (np.bool_, bool)):
-        return bool(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    return obj
 
 
 _CORE_KEYS = ("platform", "sensor", "emitter", "amplitude", "noise", "adc_ceiling", "units")
@@ -63,10 +43,10 @@ def models_dict(models) -> dict:
         raise InputError(f"cannot save {type(models).__name__} as models")
     core = {k: d[k] for k in _CORE_KEYS if k in d}
     try:
-        json.dumps(core, allow_nan=False, default=_plain)
+        json.dumps(core, allow_nan=False, default=json_safe)
     except ValueError:
         raise InputError("models: a model parameter is NaN or infinite") from None
-    out = _plain(d)
+    out = json_safe(d)
     ModelSet.from_dict(out, "models")   # refuse to write what cannot be read back
     return out
 
@@ -83,19 +63,7 @@ def save_models(models, path: str | Path, force: bool = False) -> Path:
     if not parent.is_dir():
         raise InputError(f"{parent}: no such directory")
     text = json.dumps(d, indent=2, allow_nan=False) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=parent)
     try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        if force:
-            os.replace(tmp, p)
-        else:
-            try:
-                os.link(tmp, p)          # fails if the file appeared meanwhile
-            except FileExistsError:
-                raise InputError(f"{p} exists (use --force to overwrite)") from None
-            except OSError:
-                os.replace(tmp, p)       # no hard links on this file system
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-    return p
+        return write_atomic(p, text, exclusive=not force)
+    except FileExistsError:
+        raise InputError(f"{p} exists (use --force to overwrite)") from None

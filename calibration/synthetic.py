@@ -18,6 +18,7 @@ import pandas as pd
 
 from analysis.forward import brightness
 from analysis.models import ModelSet
+from analysis.platform import wrap_angle
 from analysis.table import intensity_columns
 
 
@@ -32,7 +33,8 @@ def sensor_poses(psi_deg, ranges_cm=(13.0, 18.0, 23.0, 28.0), step_deg=0.9, emit
     R, T = np.meshgrid(np.asarray(ranges_cm, float), th, indexing="ij")
     T = T.ravel()
     return pd.DataFrame({"sweep": "sensor", "range_cm": R.ravel(), "theta_deg": T,
-                         "phi_deg": _wrap_deg(T + 180.0 - psi_deg[emitter]), "power": 255,
+                         "phi_deg": wrap_angle(T + 180.0 - psi_deg[emitter], half_turn=180.0),
+                         "power": 255,
                          "aligned_sensor": -1, "aligned_emitter": emitter})
 
 
@@ -42,7 +44,8 @@ def emitter_poses(psi_deg, ranges_cm=(13.0, 18.0, 23.0, 28.0), step_deg=0.9, sen
     R, B = np.meshgrid(np.asarray(ranges_cm, float), b, indexing="ij")
     theta = np.full(R.size, float(psi_deg[sensor]))
     return pd.DataFrame({"sweep": "emitter", "range_cm": R.ravel(), "theta_deg": theta,
-                         "phi_deg": _wrap_deg(theta + 180.0 - B.ravel()), "power": 255,
+                         "phi_deg": wrap_angle(theta + 180.0 - B.ravel(), half_turn=180.0),
+                         "power": 255,
                          "aligned_sensor": sensor, "aligned_emitter": -1})
 
 
@@ -56,13 +59,11 @@ def amplitude_poses(psi_deg, r_from_cm=8.0, r_to_cm=30.0, step_cm=0.2, pairs=Non
     for i, j in pairs:
         th = float(psi_deg[i])
         out.append(pd.DataFrame({"sweep": sweep, "range_cm": R, "theta_deg": th,
-                                 "phi_deg": float(_wrap_deg(th + 180.0 - psi_deg[j])), "power": power,
+                                 "phi_deg": float(wrap_angle(th + 180.0 - psi_deg[j],
+                                                             half_turn=180.0)),
+                                 "power": power,
                                  "aligned_sensor": i, "aligned_emitter": j}))
     return pd.concat(out, ignore_index=True)
-
-
-def _wrap_deg(a):
-    return (np.asarray(a, dtype=float) + 180.0) % 360.0 - 180.0
 
 
 def simulate(truth: ModelSet, poses: pd.DataFrame, rng: np.random.Generator, sigma: float = 2.0,

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 from analysis.errors import InputError
+from analysis.platform import wrap_angle
 from rig.config import DEFAULT_SETTINGS, Mount
 
 
@@ -27,13 +28,13 @@ class LimitError(InputError):
 
 
 def wrap_deg(d: float) -> float:
-    """Wrap degrees to (-180, 180]."""
-    return -((-d + 180.0) % 360.0 - 180.0)
+    """Wrap degrees to (-180, 180] (``analysis.platform.wrap_angle``)."""
+    return float(wrap_angle(d, half_turn=180.0))
 
 
 def wrap_rad(a: float) -> float:
-    """Wrap radians to (-pi, pi]."""
-    return -((-a + math.pi) % (2 * math.pi) - math.pi)
+    """Wrap radians to (-pi, pi] (``analysis.platform.wrap_angle``)."""
+    return float(wrap_angle(a))
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from analysis.durations import format_duration  # noqa: F401  (rig.reproduce imports it here)
 from analysis.errors import InputError
 from rig.tomlfile import load_toml
 from rig.kinematics import Kinematics, LimitError, MachinePos, Pose, wrap_deg
@@ -413,17 +414,3 @@ def dry_run(plan: Plan, kin: Kinematics) -> DryRun:
     measure_s = n_meas * SECONDS_PER_MATRIX
     retry_s = n_meas * RETRY_FRACTION * RETRY_SECONDS
     return DryRun(plan.name, n_pos, n_meas, move_s, measure_s, retry_s, bad)
-
-
-def format_duration(seconds: float) -> str:
-    """``1 h 02 min 03 s`` style."""
-    if not math.isfinite(seconds):
-        return "inf"
-    s = int(round(seconds))
-    h, rem = divmod(s, 3600)
-    m, sec = divmod(rem, 60)
-    if h:
-        return f"{h} h {m:02d} min {sec:02d} s"
-    if m:
-        return f"{m} min {sec:02d} s"
-    return f"{seconds:.1f} s"

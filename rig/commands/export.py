@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from analysis.errors import InputError
+from analysis.files import write_atomic_with
 from rig.runstore import load_run
 
 NAME = "export"
@@ -26,12 +26,9 @@ def run(args: argparse.Namespace) -> int:
     if not dest.parent.is_dir():
         raise InputError(f"{dest.parent}: no such directory")
     df = load_run(args.rundir)
-    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
     try:
-        df.to_csv(tmp, index=False)
-        os.replace(tmp, dest)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+        write_atomic_with(dest, lambda tmp: df.to_csv(tmp, index=False), exclusive=not args.force)
+    except FileExistsError:
+        raise InputError(f"{dest}: already exists (use --force to overwrite)") from None
     print(f"{dest}: {len(df)} rows")
     return 0

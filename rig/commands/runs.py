@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from rig.plans import format_duration
+from analysis.durations import format_duration
 from rig.runstore import summarize
 
 NAME = "runs"

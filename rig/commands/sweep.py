@@ -7,11 +7,12 @@ import shlex
 import sys
 from pathlib import Path
 
+from analysis.durations import format_duration
 from analysis.errors import InputError
 from rig.config import RigConfig, load_config
 from rig.engine import EngineError, PortLost, Progress, run_emulated, run_sweep
 from rig.kinematics import Kinematics
-from rig.plans import dry_run, format_duration, make_plan, plan_from_params, plan_names
+from rig.plans import dry_run, make_plan, plan_from_params, plan_names
 from rig.runstore import read_start, summarize
 
 NAME = "sweep"

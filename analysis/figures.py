@@ -92,7 +92,8 @@ def _draw(ax, data: pd.DataFrame, xcol: str, estimators: list[str], number: str,
         d = data[data["estimator"] == name].sort_values(xcol)
         marker, colour = style_for(name, k)
         dodge = (k - (len(names) - 1) / 2) * width / max(1, len(names))
-        ax.errorbar(d[xcol] + dodge, d["mean"], yerr=d["sd"].fillna(0.0), fmt=marker,
+        ax.errorbar(d[xcol].to_numpy(float) + dodge, d["mean"].to_numpy(float),
+                    yerr=d["sd"].fillna(0.0).to_numpy(float), fmt=marker,
                     color=colour, markersize=4, capsize=2, elinewidth=0.8, linewidth=0,
                     label=name, zorder=3 + k)
     ax.legend(fontsize=8, loc="best", framealpha=0.85)

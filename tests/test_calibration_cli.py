@@ -81,6 +81,33 @@ def test_save_refuses_to_overwrite(tmp_path):
     assert load_models(p).sensor_model == load_models().sensor_model
 
 
+def test_save_keeps_a_file_that_appears_while_writing_and_writes_mode_0644(tmp_path, monkeypatch):
+    import os
+    import stat
+
+    from analysis import files
+
+    p = tmp_path / "models.json"
+    real = files.write_atomic_with
+
+    def racing(path, writer, **kw):          # someone else's models.json lands meanwhile
+        p.write_text("theirs")
+        return real(path, writer, **kw)
+
+    monkeypatch.setattr(files, "write_atomic_with", racing)
+    with pytest.raises(InputError, match="exists"):
+        save_models(load_models(), p)
+    assert p.read_text() == "theirs"
+    assert [q.name for q in tmp_path.iterdir()] == ["models.json"]
+    monkeypatch.setattr(files, "write_atomic_with", real)
+    old = os.umask(0o077)
+    try:
+        save_models(load_models(), tmp_path / "mine.json")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "mine.json").stat().st_mode) == 0o644   # like the report
+
+
 def _published_dict():
     return load_models().to_dict()
 
@@ -145,6 +172,7 @@ def test_cli_fit_writes_models_report_and_figures(tmp_path, run_dirs, capsys):
     assert prov["entries_used"] > 1000
     assert str(tmp_path) not in out.read_text()      # no machine paths in the file
     assert "Goodness of fit" in (tmp_path / "fit.txt").read_text()
+    assert {oct(p.stat().st_mode & 0o777) for p in (out, tmp_path / "fit.txt")} == {"0o644"}
     assert (tmp_path / "figs" / "fig4c.svg").is_file()
     # the fitted file drives an estimator
     assert m.amplitude(15.0, 255) == pytest.approx(14000 / 144 - 1, rel=0.05)

@@ -33,6 +33,13 @@ def test_wrapped_angles_differ_by_whole_turns_and_lie_in_the_interval(a):
     assert abs((a - d) / 360.0 - round((a - d) / 360.0)) < 1e-9 * max(1.0, abs(a))
 
 
+@given(st.floats(-1e6, 1e6, allow_nan=False), st.sampled_from([math.pi, 180.0]))
+def test_a_single_number_wraps_bit_for_bit_as_an_array_does(a, half_turn):
+    one = wrap_angle(a, half_turn=half_turn)
+    assert isinstance(one, float)
+    assert one == float(wrap_angle(np.array([a]), half_turn=half_turn)[0])
+
+
 def test_whole_degrees_wrap_exactly():
     deg = np.arange(-1080.0, 1081.0, 0.9 * 10)
     w = wrap_angle(deg, half_turn=180.0)

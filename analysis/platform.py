@@ -14,14 +14,15 @@ DROPLET_ANGLES_DEG = (-30.0, -90.0, -150.0, 150.0, 90.0, 30.0)
 
 
 def wrap_angle(a, *, half_turn: float = np.pi):
-    """Wrap angles (rad) to (-pi, pi]: a float for a Python number, else an array.
+    """Wrap angles (rad) to (-pi, pi]: a float for a Python float or int, else an array
+    (0-d for a numpy scalar, which keeps numpy's arithmetic downstream).
 
     The one angle wrap of analysis, calibration and rig. ``half_turn=180.0`` wraps degrees
     to (-180, 180] with the same arithmetic (exact for whole degrees, no trip through
-    radians). A single number takes Python's float ``%``, which rounds exactly as
-    ``np.mod`` does, without numpy's per-call cost (the rig wraps a few angles a point).
+    radians). A Python number takes Python's float ``%``, which rounds exactly as ``np.mod``
+    does, without numpy's per-call cost (the rig wraps a few angles a point).
     """
-    if isinstance(a, (int, float)):
+    if type(a) is float or type(a) is int:
         w = (float(a) + half_turn) % (2.0 * half_turn) - half_turn
         return half_turn if w == -half_turn else w
     a = np.asarray(a, dtype=float)

@@ -38,6 +38,8 @@ def test_a_single_number_wraps_bit_for_bit_as_an_array_does(a, half_turn):
     one = wrap_angle(a, half_turn=half_turn)
     assert isinstance(one, float)
     assert one == float(wrap_angle(np.array([a]), half_turn=half_turn)[0])
+    as_numpy = wrap_angle(np.float64(a), half_turn=half_turn)    # numpy in, numpy out
+    assert isinstance(as_numpy, np.ndarray) and float(as_numpy) == one
 
 
 def test_whole_degrees_wrap_exactly():

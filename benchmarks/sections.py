@@ -169,14 +169,14 @@ def faults():
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 def best(func, repeat, calls=1):
-    out, f_best = float("inf"), float("inf")
+    # (best wall time a call, mean page faults a call over all the calls)
+    out, f0 = float("inf"), faults()
     for _ in range(repeat):
-        f0, t0 = faults(), time.perf_counter()
+        t0 = time.perf_counter()
         for _ in range(calls):
             func()
         out = min(out, (time.perf_counter() - t0) / calls)
-        f_best = min(f_best, (faults() - f0) / calls)
-    return out, f_best
+    return out, (faults() - f0) / (repeat * calls)
 
 res = {}
 for kib in (256, 1024, 4096, 16384):
@@ -188,7 +188,7 @@ for kib in (256, 1024, 4096, 16384):
     del x, y
 m = ModelSet.published()
 rng = np.random.default_rng(5)
-N, M = (10 ** 5, 2000) if quick else (10 ** 6, 10 ** 4)
+N, M = (10 ** 5, 2000) if quick else (2 * 10 ** 5, 10 ** 4)
 R, th, ph = rng.uniform(6, 30, N), rng.uniform(-np.pi, np.pi, N), rng.uniform(-np.pi, np.pi, N)
 L = brightness(m, R, th, ph)
 Ln = np.maximum(L[:M] + rng.normal(0.0, 2.0, (M, 6, 6)), 0.0)

@@ -169,13 +169,15 @@ def faults():
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 def best(func, repeat, calls=1):
-    # (best wall time a call, mean page faults a call over all the calls)
+    # (best CPU time a call, mean page faults a call over all the calls); CPU time of this
+    # one-threaded process, kernel time (the faults) included: on a shared machine wall time
+    # mostly measures the neighbours
     out, f0 = float("inf"), faults()
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(calls):
             func()
-        out = min(out, (time.perf_counter() - t0) / calls)
+        out = min(out, (time.process_time() - t0) / calls)
     return out, (faults() - f0) / (repeat * calls)
 
 res = {}
@@ -238,20 +240,21 @@ def allocator(res: Results, quick: bool = False) -> None:
     for key, label in (("paper", "paper estimator"), ("forward", "forward model"),
                        ("ml", "ML estimator")):
         n = d[key]["n"]
-        res.add(f"allocator: {label}, batch {n:g}, tuned", n / t[key]["s"], "matrices/s",
+        res.add(f"allocator: {label}, batch {n:g}, tuned", n / t[key]["s"], "matrices/cpu-s",
                 note=f"{t[key]['faults']:.0f} page faults a call")
-        res.add(f"allocator: {label}, batch {n:g}, glibc defaults", n / d[key]["s"], "matrices/s",
+        res.add(f"allocator: {label}, batch {n:g}, glibc defaults", n / d[key]["s"],
+                "matrices/cpu-s",
                 note=f"{d[key]['faults']:.0f} page faults a call")
         res.add(f"allocator: {label}, tuned / defaults", d[key]["s"] / t[key]["s"], "x",
                 note=f"top pad alone: {d[key]['s'] / p[key]['s']:.2f}x")
     for kib in (256, 1024, 4096, 16384):
         k = f"numpy {kib}"
         ratio = t[k]["s"] / d[k]["s"]
-        res.add(f"allocator: y = x*2+1, {kib} KiB, time tuned / defaults", ratio, "ratio",
+        res.add(f"allocator: y = x*2+1, {kib} KiB, CPU tuned / defaults", ratio, "ratio",
                 "<= 1.1", ratio <= 1.1,
                 note=f"{1e6 * t[k]['s']:.0f} vs {1e6 * d[k]['s']:.0f} us; faults/op "
                      f"{t[k]['faults']:.0f} vs {d[k]['faults']:.0f}")
-        res.add(f"allocator: y = x*2+1, {kib} KiB, top pad alone / defaults",
+        res.add(f"allocator: y = x*2+1, {kib} KiB, CPU top pad alone / defaults",
                 p[k]["s"] / d[k]["s"], "ratio",
                 note=f"{1e6 * p[k]['s']:.0f} us, {p[k]['faults']:.0f} faults/op (the old setting)")
     res.add("allocator: probe peak memory, tuned / defaults", t["peak_rss_mb"] / d["peak_rss_mb"],

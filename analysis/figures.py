@@ -4,21 +4,19 @@ Fig. 5: range error (cm) vs actual range (cm); Fig. 6: bearing error (deg) vs ac
 bearing (deg); Fig. 7: heading error (deg) vs actual heading (deg). Points are the
 per-position mean error, error bars one sd, one marker and colour per estimator;
 the shaded band is +-1 Cramer-Rao sd around zero (the smallest sd any unbiased
-estimator can reach there) when the evaluation carries it. Matplotlib Agg only.
+estimator can reach there) when the evaluation carries it. Built as
+``matplotlib.figure.Figure`` (no pyplot, no backend switch).
 """
 
 from __future__ import annotations
 
 import io
 
-import matplotlib
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-
-from analysis.evaluation import VALIDATION, Evaluation  # noqa: E402
+from analysis.evaluation import VALIDATION, Evaluation
 
 #: figure number -> (sweep, x column, x label, y label)
 FIGURES = {
@@ -94,7 +92,8 @@ def _draw(ax, data: pd.DataFrame, xcol: str, estimators: list[str], number: str,
         d = data[data["estimator"] == name].sort_values(xcol)
         marker, colour = style_for(name, k)
         dodge = (k - (len(names) - 1) / 2) * width / max(1, len(names))
-        ax.errorbar(d[xcol] + dodge, d["mean"], yerr=d["sd"].fillna(0.0), fmt=marker,
+        ax.errorbar(d[xcol].to_numpy(float) + dodge, d["mean"].to_numpy(float),
+                    yerr=d["sd"].fillna(0.0).to_numpy(float), fmt=marker,
                     color=colour, markersize=4, capsize=2, elinewidth=0.8, linewidth=0,
                     label=name, zorder=3 + k)
     ax.legend(fontsize=8, loc="best", framealpha=0.85)

@@ -9,6 +9,7 @@ import sys
 
 import rig
 import rig.commands
+from analysis.allocator import keep_freed_memory
 from analysis.errors import InputError
 from rig import logs
 
@@ -74,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``droplet-rig`` command. As the process's entry point it tunes glibc's allocator
+    for batched numpy work (``analysis.allocator``); no library module does that at import."""
+    keep_freed_memory()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -78,7 +78,9 @@ def run(args: argparse.Namespace) -> int:
             sys.stdout.buffer.flush()
         return 0
     try:
-        write_atomic_with(dest, _writer(kind, df, ds))
+        write_atomic_with(dest, _writer(kind, df, ds), exclusive=not args.force)
+    except FileExistsError:                      # it appeared while we were writing
+        raise InputError(f"{dest}: already exists (use --force to overwrite)") from None
     except OSError as exc:
         raise InputError(f"{dest}: cannot write: {exc.strerror or exc}") from None
     print(f"{dest}: {len(df)} rows")

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from analysis.durations import format_duration
 from analysis.errors import InputError
 from rig.catalog import catalog, find_runs, to_json_records
-from rig.plans import format_duration
 from rig.runstore import summarize
 
 NAME = "runs"

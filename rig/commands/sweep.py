@@ -10,13 +10,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from analysis.durations import format_duration
 from analysis.errors import InputError
 from rig.config import RigConfig, load_config
 from rig.recovery import EngineError, PortLost
 from rig.session import check_rows_against_plan, run_emulated, run_sweep
 from rig.tally import Tally
 from rig.kinematics import Kinematics
-from rig.plans import dry_run, format_duration, make_plan, plan_from_params, plan_names
+from rig.plans import dry_run, make_plan, plan_from_params, plan_names
 from rig.runstore import read_start, summarize
 
 NAME = "sweep"

@@ -127,8 +127,8 @@ def test_ir_loss_every_position_measured_or_reported_failed(tmp_path, loss):
 
 def test_ports_that_vanish_mid_command_and_return_are_reopened(tmp_path):
     world = tmp_path / "world.toml"
-    world.write_text("[faults.droplet]\nport_vanish = 0.05\nport_return_s = 0.3\n"
-                     "[faults.gantry]\nport_vanish = 0.03\nport_return_s = 0.3\n")
+    world.write_text("[faults.droplet]\nport_vanish = 0.08\nport_return_s = 0.3\n"
+                     "[faults.gantry]\nport_vanish = 0.08\nport_return_s = 0.3\n")
     plan = make_plan("grid", grid={**GRID, "repeats": 8})
     res = run_emulated(plan, tmp_path / "run", world=world, seed=3, handle_sigint=False,
                        config=RigConfig(timeouts=Timeouts(reconnect_s=10.0)))
@@ -156,7 +156,7 @@ def test_a_port_that_never_returns_stops_cleanly_with_a_resume_command(tmp_path,
     grid = tmp_path / "grid.toml"
     grid.write_text("range_cm = [10.0, 15.0]\ntheta_deg = [0.0, 30.0, 60.0]\nrepeats = 20\n")
     out = tmp_path / "run"
-    rc = cli_main(["sweep", "--plan", "grid", "--grid", str(grid), "--emulate", "--seed", "1",
+    rc = cli_main(["sweep", "--plan", "grid", "--grid", str(grid), "--emulate", "--seed", "5",
                    "--world", str(world), "--config", str(cfg), "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 1

@@ -11,12 +11,14 @@ estimator can reach there) when the evaluation carries it. Built as
 from __future__ import annotations
 
 import io
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
 from analysis.evaluation import VALIDATION, Evaluation
+from analysis.files import write_atomic_with
 
 #: figure number -> (sweep, x column, x label, y label)
 FIGURES = {
@@ -114,8 +116,10 @@ def figure_bytes(fig: Figure, fmt: str = "png", dpi: int = 110) -> bytes:
 
 
 def save_figure(fig: Figure, path, dpi: int = 110) -> None:
-    """Save as SVG or PNG (by the file's suffix)."""
-    fig.savefig(path, dpi=dpi)
+    """Save as SVG or PNG (by the file's suffix; PNG without one), atomically
+    (``analysis.files``)."""
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    write_atomic_with(path, lambda tmp: fig.savefig(tmp, format=fmt, dpi=dpi))
 
 
 __all__ = ["FIGURES", "VALIDATION", "error_figure", "error_figures", "figure_bytes", "save_figure",

@@ -19,6 +19,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from analysis.errors import InputError
+from analysis.files import write_atomic_with
 from analysis.models import InverseSquare, SqrtCosine
 from analysis.platform import wrap_angle
 
@@ -198,7 +199,8 @@ def figures(report) -> dict:
 
 
 def save_figures(report, directory: str | Path, formats=("png", "svg")) -> list[Path]:
-    """Write fig4a/4b/4c as PNG and SVG into ``directory`` (created); the paths written."""
+    """Write fig4a/4b/4c as PNG and SVG into ``directory`` (created, each file atomically);
+    the paths written."""
     d = Path(directory)
     if d.exists() and not d.is_dir():
         raise InputError(f"{d}: not a directory")
@@ -207,6 +209,6 @@ def save_figures(report, directory: str | Path, formats=("png", "svg")) -> list[
     for name, fig in figures(report).items():
         for fmt in formats:
             p = d / f"fig{name}.{fmt}"
-            fig.savefig(p, dpi=150)
+            write_atomic_with(p, lambda tmp, fig=fig, fmt=fmt: fig.savefig(tmp, format=fmt, dpi=150))
             out.append(p)
     return out

@@ -1,0 +1,226 @@
+"""The fit's passes: each a declared record, all run by one loop over a shared state.
+
+A ``Pass`` says which entries it fits (``entries``: a mask of the state), how they are
+weighted (``weights``: unit weights, the robust noise scale, or the noise model), the
+robust loss and its scale (in whitened residuals: counts under unit weights, noise sd
+otherwise), and what it leaves for the next pass (``then``: noise scale, outlier rows,
+cuts). ``run_passes(state, passes)`` runs them in order, each pass starting where the
+previous one stopped (parameters shared by name).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from calibration import cuts
+from calibration.fitting import FitResult, fit_least_squares
+from calibration.joint import JointModel, Units
+from calibration.samples import Samples
+
+INITIAL_MIN_COUNTS = 6.0     # pass 0/1: entries measured below this are left out
+START_SCALE_COUNTS = 20.0    # pass 0: robust loss scale from the generic start
+SOFT_L1_SCALE_COUNTS = 5.0   # pass 1: robust loss scale before the noise is known
+HUBER_SCALE_SD = 3.0         # pass 2: robust loss scale in noise sd
+OUTLIER_SD = 5.0             # an entry this many sd off the fit is an outlier
+OUTLIER_ROW_FRACTION = 0.25  # a row with this fraction of outlier entries is an outlier row
+SUBSAMPLE_ENTRIES = 60000    # passes 0 and 1 use every k-th row to stay near this many entries
+START_SD_COUNTS = 2.0        # the noise sd assumed for the saturation cut before any fit
+
+
+@dataclass
+class FitState:
+    """What the passes share: the data, the factors, the masks and noise scales found so far.
+
+    Masks are (N,) bool over ``samples`` (``clean``: entries not in an outlier row;
+    ``candidates``: clean, not saturated, not tiny by the robust fit); ``sd`` is the per-entry weight (counts) of the
+    current pass; ``values`` the last pass's parameters by name."""
+
+    samples: Samples
+    comps: tuple                    # (S, E, {power: A_p}) components
+    top: float | None               # the ADC ceiling (counts)
+    fit_units: bool
+    offset_gauge: str
+    noise_fitter: Callable          # (residual counts, lambda) -> a noise fit with .sd_at
+    progress: Callable[[str], None] | None = None
+    subsample: np.ndarray | None = None
+    candidates: np.ndarray | None = None
+    clean: np.ndarray | None = None
+    used: np.ndarray | None = None
+    sat: np.ndarray | None = None
+    small: np.ndarray | None = None
+    pole: np.ndarray | None = None
+    outlier_entries: np.ndarray | None = None
+    bad_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    mad_sd: float = 1.0
+    sd: np.ndarray | float = 1.0
+    noise: object = None
+    values: dict | None = None
+    joint: JointModel | None = None
+    result: FitResult | None = None
+
+    def log(self, msg: str) -> None:
+        if self.progress is not None:
+            self.progress(msg)
+
+
+@dataclass(frozen=True)
+class Pass:
+    """One least-squares pass: entries and weights (state attribute names), loss and scale,
+    and ``then``, what it derives from its solution for the passes after it."""
+
+    name: str
+    entries: str                    # "subsample" | "candidates" | "used"
+    weights: str                    # "unit" | "mad_sd" | "sd"
+    loss: str                       # "linear" | "huber" | "soft_l1"
+    f_scale: float                  # robust scale, in whitened residuals
+    then: Callable[[FitState], None] | None = None
+
+
+def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | None, loss: str,
+             f_scale: float, fit_units: bool, fixed_units: Units | None, offset_gauge: str,
+             extra_params: int = 0) -> tuple[JointModel, FitResult]:
+    """One least-squares fit of the joint model to the entries ``keep`` (sd in counts)."""
+    S, E, amps = comps
+    sub = samples.subset(keep)
+    joint = JointModel(sub, S, E, amps, fit_units=fit_units, fixed_units=fixed_units,
+                       offset_gauge=offset_gauge)
+    x0 = joint.x0 if start is None else start_for(joint, start)
+    sd_sub = np.broadcast_to(np.asarray(sd, dtype=float), samples.y.shape)[keep]
+    res = fit_least_squares(joint, sub.y, sd_sub, x0, loss=loss, f_scale=f_scale,
+                            extra_params=extra_params)
+    return joint, res
+
+
+def start_for(joint: JointModel, values_by_name: dict) -> np.ndarray:
+    """A start vector for ``joint`` taking every parameter it shares by name from a previous fit."""
+    x = joint.x0.copy()
+    for k, name in enumerate(joint.names):
+        if name in values_by_name:
+            x[k] = values_by_name[name]
+    return np.clip(x, joint.lower, joint.upper)
+
+
+def by_name(joint: JointModel, res: FitResult) -> dict:
+    return dict(zip(joint.names, res.values))
+
+
+def run_passes(state: FitState, passes) -> FitState:
+    """Run ``passes`` in order on ``state`` (the loop of the fit)."""
+    for p in passes:
+        keep = getattr(state, p.entries)
+        sd = 1.0 if p.weights == "unit" else getattr(state, p.weights)
+        state.joint, state.result = fit_pass(
+            samples=state.samples, keep=keep, comps=state.comps, sd=sd, start=state.values,
+            loss=p.loss, f_scale=p.f_scale, fit_units=state.fit_units, fixed_units=None,
+            offset_gauge=state.offset_gauge)
+        state.values = by_name(state.joint, state.result)
+        if p.then is not None:
+            p.then(state)
+    return state
+
+
+# -- what each pass leaves for the next ------------------------------------------------------
+
+def mad_sd(e: np.ndarray) -> float:
+    return float(1.4826 * np.median(np.abs(e - np.median(e))))
+
+
+def outlier_rows(samples: Samples, z: np.ndarray, considered: np.ndarray) -> np.ndarray:
+    """Rows where at least OUTLIER_ROW_FRACTION of the considered entries are beyond OUTLIER_SD."""
+    n_rows = len(samples.rows)
+    total = np.bincount(samples.row[considered], minlength=n_rows)
+    bad = np.bincount(samples.row[considered & (np.abs(z) > OUTLIER_SD)], minlength=n_rows)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(total > 0, bad / np.maximum(total, 1), 0.0)
+    return np.flatnonzero((bad >= 1) & (frac >= OUTLIER_ROW_FRACTION))
+
+
+def _clean_rows(st: FitState, lam: np.ndarray, z: np.ndarray, sd: float, pole: np.ndarray) -> None:
+    """Outlier rows (their entries disagree with the fit wherever signal is expected) and the
+    clean mask of the other rows."""
+    expected_sat = cuts.saturated(np.zeros_like(lam), lam, st.top, sd) | pole
+    considered = ~expected_sat & (~cuts.tiny(lam, sd) | (np.abs(z) > OUTLIER_SD))
+    st.bad_rows = outlier_rows(st.samples, z, considered)
+    st.clean = ~np.isin(st.samples.row, st.bad_rows)
+
+
+def after_robust(st: FitState) -> None:
+    """After the soft_l1 passes: the noise scale (MAD), outlier rows, entries by fitted intensity."""
+    res = st.result
+    y = st.samples.y
+    lam = st.joint.predict(res.values, st.samples)
+    st.mad_sd = max(mad_sd(res.residuals[np.abs(res.residuals) < 10 * SOFT_L1_SCALE_COUNTS]), 0.1)
+    st.log(f"fit: pass 1 (soft_l1): noise sd ~ {st.mad_sd:.2f} counts (MAD)")
+    pole = cuts.near_pole(st.samples.r, st.samples.power, st.joint.models(res.values)[2])
+    _clean_rows(st, lam, (y - lam) / st.mad_sd, st.mad_sd, pole)
+    sat = cuts.saturated(y, lam, st.top, st.mad_sd) | pole
+    st.candidates = st.clean & ~sat & ~cuts.tiny(lam, st.mad_sd)
+
+
+def after_huber(st: FitState) -> None:
+    """After the Huber pass: outlier rows again, outlier entries, the noise model of the inliers,
+    and the entries of the weighted pass (cuts at that noise)."""
+    res, s, sd1 = st.result, st.samples, st.mad_sd
+    y = s.y
+    lam = st.joint.predict(res.values, s)
+    z = (y - lam) / sd1
+    st.log(f"fit: pass 2 (huber, {res.n} entries): rms {res.rms_counts:.2f} counts, "
+           f"{res.nfev} evaluations")
+    pole = cuts.near_pole(s.r, s.power, st.joint.models(res.values)[2])
+    _clean_rows(st, lam, z, sd1, pole)
+    clean = st.clean
+    keep = clean & ~cuts.saturated(y, lam, st.top, sd1) & ~cuts.tiny(lam, sd1)
+    sat = cuts.saturated(y, lam, st.top, sd1) & ~pole
+    outliers = clean & ~sat & ~pole & (np.abs(z) > OUTLIER_SD)
+    inl = keep & ~outliers & ~pole
+    noise = st.noise_fitter((y - lam)[inl], lam[inl])
+    sd = noise.sd_at(lam)
+    del z
+    st.sat = cuts.saturated(y, lam, st.top, sd) & ~pole
+    st.small = cuts.tiny(lam, sd) & ~st.sat & ~pole
+    st.pole = pole
+    st.outlier_entries = outliers
+    st.used = clean & ~st.sat & ~st.small & ~pole & ~outliers
+    st.sd = sd
+
+
+def after_weighted(st: FitState) -> None:
+    """After the weighted pass: the noise model refitted on its residuals."""
+    res, s = st.result, st.samples
+    lam = st.joint.predict(res.values, s)
+    st.noise = st.noise_fitter((s.y - lam)[st.used], lam[st.used])
+    st.log(f"fit: pass 3 (weighted, {int(st.used.sum())} entries): chi2/dof {res.reduced_chi2:.3f}, "
+           f"noise {st.noise.model} sigma {st.noise.sigma:.3f} counts, {res.nfev} evaluations")
+
+
+def _log_start(st: FitState) -> None:
+    st.log(f"fit: pass 0 (soft_l1, 1/{row_stride(st.samples)} of rows): rms "
+           f"{st.result.rms_counts:.2f} counts, {st.result.nfev} evaluations")
+
+
+#: The fit: robust from generic starts on a row subsample, robust on all clean rows, weighted.
+PASSES = (
+    Pass("start", entries="subsample", weights="unit", loss="soft_l1", f_scale=START_SCALE_COUNTS,
+         then=_log_start),
+    Pass("robust", entries="subsample", weights="unit", loss="soft_l1",
+         f_scale=SOFT_L1_SCALE_COUNTS, then=after_robust),
+    Pass("huber", entries="candidates", weights="mad_sd", loss="huber", f_scale=HUBER_SCALE_SD,
+         then=after_huber),
+    Pass("weighted", entries="used", weights="sd", loss="linear", f_scale=1.0, then=after_weighted),
+)
+
+
+def row_stride(samples: Samples) -> int:
+    """Every k-th row keeps the subsample near SUBSAMPLE_ENTRIES entries."""
+    n_rows = len(samples.rows)
+    per_row = max(samples.n_entries / max(n_rows, 1), 1.0)
+    return max(1, int(np.ceil(n_rows * per_row / SUBSAMPLE_ENTRIES)))
+
+
+def first_entries(samples: Samples, top: float | None) -> np.ndarray:
+    """Before any fit: entries measured at least INITIAL_MIN_COUNTS and below the saturation cut."""
+    y = samples.y
+    return (y >= INITIAL_MIN_COUNTS) & ~cuts.saturated(y, None, top, START_SD_COUNTS)

@@ -4,21 +4,27 @@
 lambda_ij = g_i h_j S(alpha_ij - o_i) E(beta_ij) A_p(r_ij) to every usable entry of every
 matrix of every run (sensor, emitter, amplitude, amplitude-low sweeps alike).
 
-The passes are declared in ``calibration.passes.PASSES`` and run by one loop:
+The passes are declared in ``calibration.passes`` and run by one loop:
 0. soft_l1 loss (scale 20 counts), unweighted, on a row subsample; generic starts; entries
    selected by their measured value (>= 6 counts, below the saturation cut);
 1. soft_l1 loss (scale 5 counts) from there; then the noise sd is the MAD of its
    residuals and rows whose entries mostly disagree with it are outlier rows;
 2. Huber loss (scale 3 sd) on all clean rows, entries selected by the fitted
    intensity (cuts.py); entries beyond 5 sd are outlier entries;
-3. linear loss, weighted by the noise model fitted to pass 2's residuals, on
-   the clean entries: its Jacobian gives the covariance, chi2, AIC, BIC.
-Then the noise model is refitted on pass 3's residuals, and each stand-in is fitted in place
-of its factor (``calibration.stand_ins``).
+3. per member of the observation model (``analysis.observation``), weighted least squares of
+   the mean of a reported entry at lambda: the Gaussian member (entry = lambda + noise) on the
+   clean entries above 3 sd, weighted by the noise model fitted to pass 2's residuals, then that
+   noise model refitted; the firmware statistic (max - min of the readings) on those and the
+   entries near zero, its conversion sigma started from the background entries, refitted by
+   maximum likelihood, and a second pass at it (``calibration.observe``).
+The member is chosen by AIC on the entries both fit (or forced: ``observation``); its last
+pass's Jacobian gives the covariance, chi2, AIC, BIC. Then each stand-in is fitted in place of
+its factor (``calibration.stand_ins``) under the chosen member.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -27,15 +33,15 @@ import numpy as np
 import pandas as pd
 
 from analysis.errors import InputError
-from analysis.models import ModelSet, NoiseModel
+from analysis.models import ModelSet
 from analysis.platform import Platform
-from calibration import cuts
+from calibration import cuts, observe
 from calibration.families import amplitude_component, emitter_component, sensor_component
 from calibration.fitting import FitResult
 from calibration.joint import JointModel, Units
 from calibration.noise import NoiseFit, fit_noise
-from calibration.passes import (OUTLIER_ROW_FRACTION, OUTLIER_SD, PASSES, FitState, first_entries,
-                                row_stride, run_passes)
+from calibration.passes import (COMMON_PASSES, MEMBER_PASSES, OUTLIER_ROW_FRACTION, OUTLIER_SD,
+                                FitState, first_entries, row_stride, run_passes)
 from calibration.samples import Samples, build_samples
 from calibration.stand_ins import StandIn, fit_stand_ins
 
@@ -64,10 +70,31 @@ class FitReport:
     derived: dict = field(default_factory=dict)
     provenance: dict = field(default_factory=dict)
     seconds: float = 0.0
+    observation_choice: dict = field(default_factory=dict)
 
     @property
     def units(self) -> Units:
         return self.joint.units(self.fit.values)
+
+    @property
+    def observation(self):
+        """The fitted observation model (``analysis.observation``), ``models.noise``."""
+        return self.models.noise
+
+    @property
+    def observation_label(self) -> str:
+        return {"gaussian": "Gaussian entry", "firmware-statistic": "firmware statistic"}.get(
+            self.observation.name, self.observation.name)
+
+    @property
+    def lam(self) -> np.ndarray:
+        """The fitted noise-free intensity lambda (counts) of every entry of ``samples``."""
+        return self.joint.predict(self.fit.values, self.samples)
+
+    def entry_moments(self, lam) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, sd) of a reported entry at noise-free intensity lam (counts) under the fit."""
+        m = self.observation.moments(np.asarray(lam, dtype=float))
+        return m.mean, m.sd
 
     def stand_in(self, factor: str, family: str) -> StandIn:
         for s in self.stand_ins:
@@ -198,7 +225,7 @@ def _provenance(*, samples: Samples, frames, used, cut, outlier_rows, ceiling, s
 
 def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
              adc_ceiling: float | None = None, fit_units: bool = True,
-             offset_gauge: str = "free", stand_ins: bool = True,
+             offset_gauge: str = "free", stand_ins: bool = True, observation: str = "auto",
              progress: Callable[[str], None] | None = None) -> FitReport:
     """Fit the paper's families (and the stand-ins) to sweep runs; see the module docstring.
 
@@ -206,7 +233,10 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
     counts at which readings saturate (None: estimated from the pile-up in the data).
     fit_units: fit per-sensor/per-emitter gains and per-sensor offsets. offset_gauge:
     "mean-zero" (offsets sum to 0) or "free" (all n offsets; S is even so a common one is seen).
+    observation: "auto" (the member with the lower AIC), "gaussian" or "firmware" (forced).
     """
+    if observation not in observe.CHOICES:
+        raise InputError(f"observation must be one of {', '.join(observe.CHOICES)}, got {observation!r}")
     def log(msg):
         if progress is not None:
             progress(msg)
@@ -224,14 +254,21 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
     state = FitState(samples=samples, comps=_initial_components(samples, first), top=top,
                      fit_units=fit_units, offset_gauge=offset_gauge, noise_fitter=fit_noise,
                      progress=progress, subsample=first & (samples.row % row_stride(samples) == 0))
-    run_passes(state, PASSES)
+    run_passes(state, COMMON_PASSES)
+    members = observe.MEMBERS if observation == "auto" else (observation,)
+    fitted = {m: run_passes(dataclasses.replace(state), MEMBER_PASSES[m]) for m in members}
+    choice = _choose(fitted, forced=observation != "auto")
+    state = fitted[choice["chosen"]]
+    log(f"fit: observation model {choice['chosen']} ({choice['reason']})")
     joint, res, noise, used = state.joint, state.result, state.noise, state.used
 
     final_units = joint.units(res.values)
     S_model, E_model, A_models = joint.models(res.values, tolerant=False)
     derived = _derived(joint, res)
     stand = fit_stand_ins(joint=joint, res=res, samples=samples, used=used, sd=state.sd,
-                          offset_gauge=offset_gauge, progress=progress) if stand_ins else []
+                          offset_gauge=offset_gauge, progress=progress,
+                          observation=state.observation if choice["chosen"] == "firmware" else None) \
+        if stand_ins else []
 
     clean, sat, small = state.clean, state.sat, state.small
     cut = {"saturated": clean & sat, "near_pole": clean & state.pole, "tiny": clean & small,
@@ -241,8 +278,9 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
     seconds = time.perf_counter() - t_start
 
     fit_info = {
-        "method": "joint weighted least squares of lambda_ij = g_i h_j S(alpha_ij - o_i) E(beta_ij) "
-                  "A_p(r_ij) over every entry of every matrix (calibration.fitting: bounded "
+        "method": "joint weighted least squares of the mean of a reported entry at "
+                  "lambda_ij = g_i h_j S(alpha_ij - o_i) E(beta_ij) A_p(r_ij) under the observation "
+                  "model, over every entry of every matrix (calibration.fitting: bounded "
                   "Levenberg-Marquardt on the normal equations, or scipy trf for small passes); "
                   "covariance = (J^T J)^-1 chi2/dof at the solution",
         "normalisation": NORMALISATION,
@@ -255,12 +293,13 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
         "goodness": res.summary(),
         "seconds": round(seconds, 3),
     }
-    extra = {"fit": fit_info, "noise_detail": noise.to_dict(), "provenance": prov}
+    extra = {"fit": fit_info, "noise_detail": noise.to_dict(), "observation_choice": choice,
+             "provenance": prov}
     if stand:
         extra["stand_ins"] = [s.to_dict() for s in stand]
     models = ModelSet(
         platform=platform, sensor_model=S_model, emitter_model=E_model, amplitude_models=A_models,
-        noise=NoiseModel(noise.sigma, noise.shot), adc_ceiling=top,
+        noise=state.observation, adc_ceiling=top,
         sensor_gain=final_units.sensor_gain if fit_units else None,
         emitter_gain=final_units.emitter_gain if fit_units else None,
         sensor_offset_rad=final_units.sensor_offset_rad if fit_units else None,
@@ -268,4 +307,29 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
     log(f"fit: done in {seconds:.1f} s")
     return FitReport(models=models, fit=res, joint=joint, noise=noise, samples=samples, used=used,
                      cut=cut, outlier_rows=state.bad_rows, ceiling=ceiling, stand_ins=stand,
-                     derived=derived, provenance=prov, seconds=seconds)
+                     derived=derived, provenance=prov, seconds=seconds, observation_choice=choice)
+
+
+def _choose(fitted: dict, *, forced: bool) -> dict:
+    """Which member of the observation model the data prefer: AIC (normal likelihood with each
+    member's mean and sd at its own fitted intensities) on the entries every member fitted."""
+    common = None
+    for st in fitted.values():
+        common = st.used if common is None else common & st.used
+    out = {}
+    for name, st in fitted.items():
+        lam = st.joint.predict(st.result.values, st.samples)[common]
+        out[name] = {**observe.aic(y=st.samples.y[common], lam=lam, observation=st.observation,
+                                   n_params=len(st.result.values)),
+                     "observation": st.observation.to_dict()}
+    if forced:
+        chosen = next(iter(fitted))
+        reason = "forced"
+    else:
+        chosen = min(out, key=lambda k: out[k]["aic"])
+        other = [k for k in out if k != chosen]
+        reason = "lower AIC" + (f" by {out[other[0]]['aic'] - out[chosen]['aic']:.1f}" if other else "")
+    return {"chosen": chosen, "forced": forced, "reason": reason,
+            "criterion": "AIC = 2 nll + 2 k, normal likelihood with the member's mean and sd of a "
+                         "reported entry at its fitted intensity, on the entries every member fitted",
+            "candidates": out}

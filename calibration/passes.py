@@ -1,11 +1,17 @@
 """The fit's passes: each a declared record, all run by one loop over a shared state.
 
 A ``Pass`` says which entries it fits (``entries``: a mask of the state), how they are
-weighted (``weights``: unit weights, the robust noise scale, or the noise model), the
-robust loss and its scale (in whitened residuals: counts under unit weights, noise sd
-otherwise), and what it leaves for the next pass (``then``: noise scale, outlier rows,
-cuts). ``run_passes(state, passes)`` runs them in order, each pass starting where the
-previous one stopped (parameters shared by name).
+weighted (``weights``: unit weights, the robust noise scale, or the noise model), what it
+fits to them (``mean``: lambda itself, or the observation model's mean of a reported entry at
+lambda), the robust loss and its scale (in whitened residuals: counts under unit weights,
+noise sd otherwise), what it needs set up first (``before``) and what it leaves for the next
+pass (``then``: noise scale, outlier rows, cuts, the observation model's parameters).
+``run_passes(state, passes)`` runs them in order, each pass starting where the previous one
+stopped (parameters shared by name).
+
+``COMMON_PASSES`` find the shapes robustly and the cuts; then each member of the observation
+model has its own passes (``MEMBER_PASSES``): the Gaussian member today's weighted pass, the
+firmware statistic two passes fitting its mean, its conversion sigma refitted between them.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ from typing import Callable
 
 import numpy as np
 
-from calibration import cuts
+from calibration import cuts, observe
 from calibration.fitting import FitResult, fit_least_squares
 from calibration.joint import JointModel, Units
 from calibration.samples import Samples
@@ -27,6 +33,7 @@ HUBER_SCALE_SD = 3.0         # pass 2: robust loss scale in noise sd
 OUTLIER_SD = 5.0             # an entry this many sd off the fit is an outlier
 OUTLIER_ROW_FRACTION = 0.25  # a row with this fraction of outlier entries is an outlier row
 SUBSAMPLE_ENTRIES = 60000    # passes 0 and 1 use every k-th row to stay near this many entries
+NEAR_ZERO_ENTRIES = 30000    # the firmware passes use every k-th row's tiny entries, about this many
 START_SD_COUNTS = 2.0        # the noise sd assumed for the saturation cut before any fit
 
 
@@ -57,6 +64,9 @@ class FitState:
     mad_sd: float = 1.0
     sd: np.ndarray | float = 1.0
     noise: object = None
+    observed: np.ndarray | None = None      # the firmware passes' entries (tiny ones included)
+    observation: object = None              # the member's observation model (analysis.observation)
+    obs_sd: np.ndarray | None = None        # its sd at the fitted intensities (counts)
     values: dict | None = None
     joint: JointModel | None = None
     result: FitResult | None = None
@@ -72,24 +82,28 @@ class Pass:
     and ``then``, what it derives from its solution for the passes after it."""
 
     name: str
-    entries: str                    # "subsample" | "candidates" | "used"
-    weights: str                    # "unit" | "mad_sd" | "sd"
+    entries: str                    # "subsample" | "candidates" | "used" | "observed"
+    weights: str                    # "unit" | "mad_sd" | "sd" | "obs_sd"
     loss: str                       # "linear" | "huber" | "soft_l1"
     f_scale: float                  # robust scale, in whitened residuals
+    mean: str = "lambda"            # "lambda" | "observation" (the state's observation model)
+    before: Callable[[FitState], None] | None = None
     then: Callable[[FitState], None] | None = None
 
 
 def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | None, loss: str,
              f_scale: float, fit_units: bool, fixed_units: Units | None, offset_gauge: str,
-             extra_params: int = 0) -> tuple[JointModel, FitResult]:
-    """One least-squares fit of the joint model to the entries ``keep`` (sd in counts)."""
+             extra_params: int = 0, observation=None) -> tuple[JointModel, FitResult]:
+    """One least-squares fit of the joint model to the entries ``keep`` (sd in counts): of
+    lambda itself, or of the mean of a reported entry at lambda under ``observation``."""
     S, E, amps = comps
     sub = samples.subset(keep)
     joint = JointModel(sub, S, E, amps, fit_units=fit_units, fixed_units=fixed_units,
                        offset_gauge=offset_gauge)
+    model = joint if observation is None else observe.ObservedModel(joint, observation)
     x0 = joint.x0 if start is None else start_for(joint, start)
     sd_sub = np.broadcast_to(np.asarray(sd, dtype=float), samples.y.shape)[keep]
-    res = fit_least_squares(joint, sub.y, sd_sub, x0, loss=loss, f_scale=f_scale,
+    res = fit_least_squares(model, sub.y, sd_sub, x0, loss=loss, f_scale=f_scale,
                             extra_params=extra_params)
     return joint, res
 
@@ -110,12 +124,15 @@ def by_name(joint: JointModel, res: FitResult) -> dict:
 def run_passes(state: FitState, passes) -> FitState:
     """Run ``passes`` in order on ``state`` (the loop of the fit)."""
     for p in passes:
+        if p.before is not None:
+            p.before(state)
         keep = getattr(state, p.entries)
         sd = 1.0 if p.weights == "unit" else getattr(state, p.weights)
         state.joint, state.result = fit_pass(
             samples=state.samples, keep=keep, comps=state.comps, sd=sd, start=state.values,
             loss=p.loss, f_scale=p.f_scale, fit_units=state.fit_units, fixed_units=None,
-            offset_gauge=state.offset_gauge)
+            offset_gauge=state.offset_gauge,
+            observation=state.observation if p.mean == "observation" else None)
         state.values = by_name(state.joint, state.result)
         if p.then is not None:
             p.then(state)
@@ -188,12 +205,70 @@ def after_huber(st: FitState) -> None:
 
 
 def after_weighted(st: FitState) -> None:
-    """After the weighted pass: the noise model refitted on its residuals."""
+    """After the weighted pass: the noise model refitted on its residuals (the Gaussian member)."""
     res, s = st.result, st.samples
     lam = st.joint.predict(res.values, s)
     st.noise = st.noise_fitter((s.y - lam)[st.used], lam[st.used])
+    st.observation = observe.gaussian_of(st.noise)
     st.log(f"fit: pass 3 (weighted, {int(st.used.sum())} entries): chi2/dof {res.reduced_chi2:.3f}, "
            f"noise {st.noise.model} sigma {st.noise.sigma:.3f} counts, {res.nfev} evaluations")
+
+
+def _lam(st: FitState) -> np.ndarray:
+    """lambda (counts) of every entry at the last pass's solution."""
+    return st.joint.predict(st.result.values, st.samples)
+
+
+def _firmware_levels(st: FitState, lam: np.ndarray, sigma: float):
+    """(ambient, background entries) of the firmware statistic from the entries near zero and
+    the saturated ones."""
+    s = st.samples
+    base = st.clean & ~st.pole & ~st.outlier_entries
+    y0 = s.y[base & (lam < observe.NEAR_ZERO_COUNTS)]
+    if st.top is None:
+        return observe.DEFAULT_AMBIENT, y0
+    sat = st.clean & ~st.pole & (lam > st.top + observe.SATURATED_BEYOND_SD * np.asarray(st.sd))
+    return observe.ambient_from_saturation(s.y[sat], sigma=sigma), y0
+
+
+def start_firmware(st: FitState) -> None:
+    """Before the firmware passes: its sigma from the background entries, its ambient from the
+    saturated ones, its entries (tiny ones included, every k-th row's) and weights."""
+    s = st.samples
+    lam = _lam(st)
+    ambient, y0 = _firmware_levels(st, lam, 1.0)
+    sigma = observe.sigma_from_background(y0, ambient=ambient, fallback_sd=st.mad_sd)
+    ambient, _ = _firmware_levels(st, lam, sigma)
+    st.observation = observe.firmware(sigma, ambient)
+    tiny = st.clean & ~st.sat & ~st.pole & ~st.outlier_entries & ~st.used
+    k = max(1, int(np.ceil(int(tiny.sum()) / NEAR_ZERO_ENTRIES)))
+    st.observed = st.used | (tiny & (s.row % k == 0))
+    st.obs_sd = st.observation.sd(lam)
+    st.log(f"fit: firmware statistic: sigma {sigma:.3f} counts from {y0.size} background entries, "
+           f"ambient {ambient:.2f} counts; {int(st.observed.sum())} entries")
+
+
+def refit_firmware(st: FitState) -> None:
+    """Between the firmware passes: the conversion sigma by maximum likelihood at the fitted
+    intensities, the ambient again at that sigma, the weights at the new model."""
+    lam = _lam(st)
+    obs = observe.fit_firmware_sigma(st.observation, st.samples.y[st.observed], lam[st.observed])
+    ambient, _ = _firmware_levels(st, lam, obs.sigma)
+    st.observation = observe.firmware(obs.sigma, ambient)
+    st.obs_sd = st.observation.sd(lam)
+    st.log(f"fit: pass 3 (firmware mean, {st.result.n} entries): chi2/dof "
+           f"{st.result.reduced_chi2:.3f}; sigma {obs.sigma:.3f}, ambient {ambient:.2f} counts")
+
+
+def finish_firmware(st: FitState) -> None:
+    """After the last firmware pass: its entries are the fit's, the residual summary."""
+    lam = _lam(st)
+    m = st.observation.moments(lam)
+    st.used, st.sd = st.observed, m.sd
+    st.noise = st.noise_fitter((st.samples.y - m.mean)[st.used], lam[st.used])
+    st.log(f"fit: pass 4 (firmware mean, {st.result.n} entries): chi2/dof "
+           f"{st.result.reduced_chi2:.3f}, residual mean {st.noise.mean:+.3f} counts, "
+           f"{st.result.nfev} evaluations")
 
 
 def _log_start(st: FitState) -> None:
@@ -201,16 +276,29 @@ def _log_start(st: FitState) -> None:
            f"{st.result.rms_counts:.2f} counts, {st.result.nfev} evaluations")
 
 
-#: The fit: robust from generic starts on a row subsample, robust on all clean rows, weighted.
-PASSES = (
+#: The shapes robustly: from generic starts on a row subsample, then on all clean rows.
+COMMON_PASSES = (
     Pass("start", entries="subsample", weights="unit", loss="soft_l1", f_scale=START_SCALE_COUNTS,
          then=_log_start),
     Pass("robust", entries="subsample", weights="unit", loss="soft_l1",
          f_scale=SOFT_L1_SCALE_COUNTS, then=after_robust),
     Pass("huber", entries="candidates", weights="mad_sd", loss="huber", f_scale=HUBER_SCALE_SD,
          then=after_huber),
-    Pass("weighted", entries="used", weights="sd", loss="linear", f_scale=1.0, then=after_weighted),
 )
+
+#: Each member's passes after the common ones: weighted least squares of its mean.
+MEMBER_PASSES = {
+    "gaussian": (
+        Pass("weighted", entries="used", weights="sd", loss="linear", f_scale=1.0,
+             then=after_weighted),
+    ),
+    "firmware": (
+        Pass("firmware", entries="observed", weights="obs_sd", loss="linear", f_scale=1.0,
+             mean="observation", before=start_firmware, then=refit_firmware),
+        Pass("firmware-final", entries="observed", weights="obs_sd", loss="linear", f_scale=1.0,
+             mean="observation", then=finish_firmware),
+    ),
+}
 
 
 def row_stride(samples: Samples) -> int:

@@ -73,9 +73,10 @@ def fit_report_text(report) -> str:
         for s in report.stand_ins:
             lines.append(f"  {s.factor:10s} {s.family:16s} {s.delta_aic:12.1f} {s.delta_bic:12.1f} "
                          f"{s.fit.rms_counts:13.3f} {s.delta_rms_counts:10.3f}  {_fmt_params(s.params)}")
+    lines += _observation_lines(report)
     nz = report.noise
-    lines += ["", "Noise model",
-              f"  chosen: {nz.model}; sd = sqrt({nz.sigma:.4g}^2 + {nz.shot:.4g} * lambda) counts",
+    lines += ["", "Noise model of the residuals (entry - the model mean at the fitted intensity)",
+              f"  Gaussian summary: {nz.model}; sd = sqrt({nz.sigma:.4g}^2 + {nz.shot:.4g} * lambda) counts",
               f"  residual mean {nz.mean:.4f} counts (t = {nz.t_statistic:.2f}, p = {nz.p_value:.3g} for zero mean); "
               f"sd {nz.sd:.4f} counts; n = {nz.n}",
               f"  AIC constant {nz.aic_constant:.1f}, shot-noise-like {nz.aic_shot:.1f} "
@@ -91,6 +92,25 @@ def fit_report_text(report) -> str:
             lines.append("  " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
                                           for k, v in r.items()))
     return "\n".join(lines) + "\n"
+
+
+def _observation_lines(report) -> list[str]:
+    """The observation model: the chosen member, its parameters, the AIC of every candidate."""
+    ch = getattr(report, "observation_choice", None) or {}
+    obs = report.models.noise
+    lines = ["", "Observation model (a reported entry at noise-free intensity lambda)"]
+    if not ch:
+        return lines + [f"  {obs.to_dict()}"]
+    how = "forced (--observation)" if ch["forced"] else f"chosen by AIC ({ch['reason']})"
+    params = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                       for k, v in obs.to_dict().items() if k != "model")
+    lines.append(f"  {ch['chosen']}: {how}; {params}")
+    m50, sd50 = report.entry_moments([50.0])
+    lines.append(f"  at lambda = 50 counts: mean {float(m50[0]):.3f}, sd {float(sd50[0]):.3f} counts")
+    for name, c in ch["candidates"].items():
+        lines.append(f"  {name:9s} AIC {c['aic']:.1f} (-ln L {c['nll']:.1f}, {c['params']} parameters, "
+                     f"{c['n']} entries)")
+    return lines
 
 
 def _params(model) -> str:

@@ -74,8 +74,9 @@ def stand_in_specs(*, joint: JointModel, res: FitResult, samples: Samples, used:
 
 
 def fit_stand_ins(*, joint: JointModel, res: FitResult, samples: Samples, used: np.ndarray, sd,
-                  offset_gauge: str, progress=None) -> list[StandIn]:
-    """Every stand-in fitted and scored against the paper fit ``res`` (weights ``sd``, counts)."""
+                  offset_gauge: str, progress=None, observation=None) -> list[StandIn]:
+    """Every stand-in fitted and scored against the paper fit ``res`` (weights ``sd``, counts;
+    the mean of a reported entry under ``observation`` when given, else lambda)."""
     y = samples.y
     units = joint.units(res.values)
     n_used = int(used.sum())
@@ -89,9 +90,11 @@ def fit_stand_ins(*, joint: JointModel, res: FitResult, samples: Samples, used: 
         held = res.p - (n_amp if factor == "amplitude" else n_scale)
         j2, r2 = fit_pass(samples=samples, keep=fit_sub, comps=comps, sd=sd, start=None, loss="linear",
                           f_scale=1.0, fit_units=False, fixed_units=units, offset_gauge=offset_gauge,
-                          extra_params=held)
+                          extra_params=held, observation=observation)
         if k_sub > 1:   # the stand-in's goodness of fit on every used entry, as the paper fit's
             lam_all = j2.predict(r2.values, all_used)
+            if observation is not None:
+                lam_all = observation.mean(lam_all)
             w_all = (y[used] - lam_all) / sd[used]
             r2 = FitResult(names=r2.names, values=r2.values, stderr=r2.stderr, cov=r2.cov, n=n_used,
                            chi2=float(w_all @ w_all),

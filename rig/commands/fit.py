@@ -35,6 +35,10 @@ def add_arguments(p) -> None:
                    help="per-sensor offsets: all free (default; S is even, so a common offset is "
                         "observable) or constrained to mean zero")
     p.add_argument("--no-stand-ins", action="store_true", help="skip the stand-in comparison")
+    p.add_argument("--observation", choices=("auto", "gaussian", "firmware"), default="auto",
+                   help="model of a reported entry: auto (default: the one with the lower AIC), "
+                        "gaussian (entry = lambda + noise) or firmware (the 2013 firmware's "
+                        "max - min of median-of-3 readings)")
 
 
 def _reader():
@@ -66,7 +70,8 @@ def run(args) -> int:
     frames = load_runs(args.runs, reader=_reader())
     progress(f"fit: read {sum(len(f) for f in frames)} rows from {len(frames)} run(s)")
     report = fit_runs(frames, adc_ceiling=args.adc_ceiling, fit_units=not args.no_units,
-                      offset_gauge=args.offset_gauge, stand_ins=not args.no_stand_ins, progress=progress)
+                      offset_gauge=args.offset_gauge, stand_ins=not args.no_stand_ins,
+                      observation=args.observation, progress=progress)
     text = fit_report_text(report)
     save_models(report, out, force=args.force)
     progress(f"fit: wrote {out}")

@@ -439,4 +439,5 @@ SECTIONS = {
     "fit": fit,
     "reproduce": reproduce,
     "observation": __import__("benchmarks.observation", fromlist=["x"]).observation_targets,
+    "calibration-truth": __import__("benchmarks.calibration_truth", fromlist=["x"]).calibration_truth,
 }

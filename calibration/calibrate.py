@@ -321,6 +321,7 @@ def _choose(fitted: dict, *, forced: bool) -> dict:
         lam = st.joint.predict(st.result.values, st.samples)[common]
         out[name] = {**observe.aic(y=st.samples.y[common], lam=lam, observation=st.observation,
                                    n_params=len(st.result.values)),
+                     "converged": bool(st.result.success), "evaluations": int(st.result.nfev),
                      "observation": st.observation.to_dict()}
     if forced:
         chosen = next(iter(fitted))

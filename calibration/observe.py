@@ -37,7 +37,8 @@ SATURATED_BEYOND_SD = 5.0    # fitted intensity this many sd above the ceiling: 
 DEFAULT_AMBIENT = FirmwareStatistic().ambient
 SIGMA_BOUNDS = (0.05, 30.0)
 SIGMA_SEARCH = 0.35          # ML sigma searched within this fraction of its start
-SIGMA_TOL = 2e-3             # relative
+SIGMA_STEP = 0.06            # first round's spacing of the trial sigmas (fraction of the start)
+SIGMA_ROUNDS = 1             # parabolic rounds (each next at a quarter of the spacing)
 
 
 class ObservedModel:
@@ -112,18 +113,34 @@ def ambient_from_saturation(y_sat: np.ndarray, *, sigma: float) -> float:
 
 
 def fit_firmware_sigma(start: FirmwareStatistic, y: np.ndarray, lam: np.ndarray) -> FirmwareStatistic:
-    """The conversion sigma maximising the likelihood of entries y at fitted intensities lam."""
+    """The conversion sigma maximising the likelihood of entries y at fitted intensities lam.
+
+    -ln L is smooth in sigma: it is evaluated at the start and SIGMA_STEP either side, the
+    parabola through the three points gives the next trial (kept within SIGMA_SEARCH of the
+    start), and the best point tried is taken (each trial tabulates the statistic once; the
+    sigma from the background entries starts within a few % of it, and the passes alternate)."""
     s0 = start.sigma
-
-    def nll(s):
-        m = firmware(s, start.ambient).moments(lam)
-        return normal_nll(y, m.mean, m.sd)
-
     lo = max(SIGMA_BOUNDS[0], s0 * (1 - SIGMA_SEARCH))
     hi = min(SIGMA_BOUNDS[1], s0 * (1 + SIGMA_SEARCH))
-    best = optimize.minimize_scalar(nll, bounds=(lo, hi), method="bounded",
-                                    options={"xatol": SIGMA_TOL * s0})
-    return firmware(best.x, start.ambient)
+    tried: dict[float, float] = {}
+
+    def nll(s):
+        s = float(np.clip(s, lo, hi))
+        if s not in tried:
+            m = firmware(s, start.ambient).moments(lam)
+            tried[s] = normal_nll(y, m.mean, m.sd)
+        return tried[s]
+
+    centre, step = s0, SIGMA_STEP * s0
+    for _ in range(SIGMA_ROUNDS):
+        xs = np.array([centre - step, centre, centre + step])
+        fs = np.array([nll(x) for x in xs])
+        curv = fs[0] - 2 * fs[1] + fs[2]
+        trial = centre + 0.5 * step * (fs[0] - fs[2]) / curv if curv > 0 else xs[int(np.argmin(fs))]
+        nll(trial)
+        centre = min(tried, key=tried.get)
+        step /= 4
+    return firmware(min(tried, key=tried.get), start.ambient)
 
 
 def gaussian_of(noise_fit) -> Gaussian:

@@ -33,7 +33,11 @@ HUBER_SCALE_SD = 3.0         # pass 2: robust loss scale in noise sd
 OUTLIER_SD = 5.0             # an entry this many sd off the fit is an outlier
 OUTLIER_ROW_FRACTION = 0.25  # a row with this fraction of outlier entries is an outlier row
 SUBSAMPLE_ENTRIES = 60000    # passes 0 and 1 use every k-th row to stay near this many entries
-NEAR_ZERO_ENTRIES = 30000    # the firmware passes use every k-th row's tiny entries, about this many
+NEAR_ZERO_ENTRIES = 10000    # the firmware passes use every k-th row's tiny entries, about this many
+#: The firmware passes stop after this many evaluations: on its own data the statistic converges
+#: in 4-10; where it is the wrong model (Gaussian readings) it would wander for hundreds, and its
+#: AIC at the stop can only be higher than at its optimum (it loses the choice either way).
+FIRMWARE_MAX_NFEV = 20
 START_SD_COUNTS = 2.0        # the noise sd assumed for the saturation cut before any fit
 
 
@@ -87,13 +91,14 @@ class Pass:
     loss: str                       # "linear" | "huber" | "soft_l1"
     f_scale: float                  # robust scale, in whitened residuals
     mean: str = "lambda"            # "lambda" | "observation" (the state's observation model)
+    max_nfev: int = 200             # residual evaluations at most
     before: Callable[[FitState], None] | None = None
     then: Callable[[FitState], None] | None = None
 
 
 def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | None, loss: str,
              f_scale: float, fit_units: bool, fixed_units: Units | None, offset_gauge: str,
-             extra_params: int = 0, observation=None) -> tuple[JointModel, FitResult]:
+             extra_params: int = 0, observation=None, max_nfev: int = 200) -> tuple[JointModel, FitResult]:
     """One least-squares fit of the joint model to the entries ``keep`` (sd in counts): of
     lambda itself, or of the mean of a reported entry at lambda under ``observation``."""
     S, E, amps = comps
@@ -104,7 +109,7 @@ def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | Non
     x0 = joint.x0 if start is None else start_for(joint, start)
     sd_sub = np.broadcast_to(np.asarray(sd, dtype=float), samples.y.shape)[keep]
     res = fit_least_squares(model, sub.y, sd_sub, x0, loss=loss, f_scale=f_scale,
-                            extra_params=extra_params)
+                            max_nfev=max_nfev, extra_params=extra_params)
     return joint, res
 
 
@@ -131,7 +136,7 @@ def run_passes(state: FitState, passes) -> FitState:
         state.joint, state.result = fit_pass(
             samples=state.samples, keep=keep, comps=state.comps, sd=sd, start=state.values,
             loss=p.loss, f_scale=p.f_scale, fit_units=state.fit_units, fixed_units=None,
-            offset_gauge=state.offset_gauge,
+            offset_gauge=state.offset_gauge, max_nfev=p.max_nfev,
             observation=state.observation if p.mean == "observation" else None)
         state.values = by_name(state.joint, state.result)
         if p.then is not None:
@@ -294,9 +299,10 @@ MEMBER_PASSES = {
     ),
     "firmware": (
         Pass("firmware", entries="observed", weights="obs_sd", loss="linear", f_scale=1.0,
-             mean="observation", before=start_firmware, then=refit_firmware),
+             mean="observation", max_nfev=FIRMWARE_MAX_NFEV, before=start_firmware,
+             then=refit_firmware),
         Pass("firmware-final", entries="observed", weights="obs_sd", loss="linear", f_scale=1.0,
-             mean="observation", then=finish_firmware),
+             mean="observation", max_nfev=FIRMWARE_MAX_NFEV, then=finish_firmware),
     ),
 }
 

@@ -5,7 +5,8 @@ sweep (one TX emitter points at RX, theta over a full turn at a few ranges),
 emitter sweep (one RX sensor faces TX, TX turned a full turn), amplitude sweep
 (a sensor and an emitter aligned, R stepped, for each chosen pair). Matrices are
 ``analysis.forward.brightness`` of the truth plus Gaussian noise, rounded and
-clipped to [0, ceiling], in the run-directory columns of docs/architecture.md.
+clipped to [0, ceiling] (or passed through any other ``measure(L, rng)`` pipeline), in the
+run-directory columns of docs/architecture.md.
 Angles in the frames are degrees, distances cm.
 """
 
@@ -66,8 +67,10 @@ def _wrap_deg(a):
 
 
 def simulate(truth: ModelSet, poses: pd.DataFrame, rng: np.random.Generator, sigma: float = 2.0,
-             ceiling: float = 179.0, repeats: int = 1) -> pd.DataFrame:
-    """A run frame: every pose ``repeats`` times, entries round(lambda + N(0, sigma)) in [0, ceiling]."""
+             ceiling: float = 179.0, repeats: int = 1, measure=None) -> pd.DataFrame:
+    """A run frame: every pose ``repeats`` times, entries round(lambda + N(0, sigma)) in [0, ceiling],
+    or ``measure(L, rng)`` of the noise-free matrices L (M, n, n) when given (sigma and ceiling
+    are then unused)."""
     n = truth.platform.n
     rows = poses.loc[poses.index.repeat(repeats)].reset_index(drop=True)
     rows.insert(0, "point", np.repeat(np.arange(len(poses)), repeats))
@@ -77,7 +80,10 @@ def simulate(truth: ModelSet, poses: pd.DataFrame, rng: np.random.Generator, sig
         sel = (rows["power"] == p).to_numpy()
         L[sel] = brightness(truth, rows["range_cm"].to_numpy()[sel], np.deg2rad(rows["theta_deg"].to_numpy()[sel]),
                             np.deg2rad(rows["phi_deg"].to_numpy()[sel]), int(p))
-    L = np.clip(np.rint(L + rng.normal(0.0, sigma, L.shape)), 0, ceiling)
+    if measure is None:
+        L = np.clip(np.rint(L + rng.normal(0.0, sigma, L.shape)), 0, ceiling)
+    else:
+        L = np.asarray(measure(L, rng), dtype=float)
     mat = pd.DataFrame(L.reshape(len(rows), n * n).astype(np.int64), columns=intensity_columns(n))
     out = pd.concat([rows, mat], axis=1)
     out["status"] = "ok"
@@ -89,17 +95,19 @@ def simulate(truth: ModelSet, poses: pd.DataFrame, rng: np.random.Generator, sig
 def paper_runs(truth: ModelSet, rng: np.random.Generator, sigma: float = 2.0, ceiling: float = 179.0,
                angle_step_deg: float = 0.9, r_step_cm: float = 0.2, pairs=None,
                low_power: int | None = 250, low_from_cm: float = 8.4, low_to_cm: float = 14.0,
-               low_pairs=None) -> list[pd.DataFrame]:
-    """The four sweeps (sensor, emitter, amplitude, amplitude-low) as separate run frames."""
+               low_pairs=None, measure=None) -> list[pd.DataFrame]:
+    """The four sweeps (sensor, emitter, amplitude, amplitude-low) as separate run frames
+    (``measure``: see ``simulate``)."""
     psi = np.rad2deg(truth.platform.angles)
+    noise = {"sigma": sigma, "ceiling": ceiling, "measure": measure}
     frames = [
-        simulate(truth, sensor_poses(psi, step_deg=angle_step_deg), rng, sigma, ceiling),
-        simulate(truth, emitter_poses(psi, step_deg=angle_step_deg), rng, sigma, ceiling),
-        simulate(truth, amplitude_poses(psi, step_cm=r_step_cm, pairs=pairs), rng, sigma, ceiling),
+        simulate(truth, sensor_poses(psi, step_deg=angle_step_deg), rng, **noise),
+        simulate(truth, emitter_poses(psi, step_deg=angle_step_deg), rng, **noise),
+        simulate(truth, amplitude_poses(psi, step_cm=r_step_cm, pairs=pairs), rng, **noise),
     ]
     if low_power is not None:
         frames.append(simulate(truth, amplitude_poses(psi, low_from_cm, low_to_cm, r_step_cm, low_pairs,
-                                                      low_power, "amplitude-low"), rng, sigma, ceiling))
+                                                      low_power, "amplitude-low"), rng, **noise))
     for f, name in zip(frames, ("sensor", "emitter", "amplitude", "amplitude-low")):
         f["run"] = name
     return frames

@@ -2,7 +2,9 @@
 
 Sweeps are the paper's (sensor, emitter, amplitude, amplitude-low) at half the
 angular and distance resolution: 1.8 deg and 4 mm steps. Noise N(0, 2) counts,
-rounded, clipped to [0, 179].
+rounded, clipped to [0, 179]. The fixture's fit chooses the observation model from the data
+(the Gaussian entry wins); the other fits force it (``observation="gaussian"``), the same fit
+without the firmware member's passes (tests/test_calibration_observation.py covers the choice).
 """
 
 import numpy as np
@@ -83,12 +85,12 @@ def test_standard_errors_cover_the_truth(published_fit):
 @pytest.mark.parametrize("world", sorted(WORLDS))
 def test_other_worlds_recovered_from_generic_starts(world):
     truth = WORLDS[world]
-    report = fit_runs(runs_for(truth, 3), stand_ins=False)
+    report = fit_runs(runs_for(truth, 3), stand_ins=False, observation="gaussian")
     assert_close_to_truth(report, truth)
 
 
 def test_per_unit_gains_and_offsets_recovered():
-    report = fit_runs(runs_for(UNITS_TRUTH, 5), stand_ins=False)
+    report = fit_runs(runs_for(UNITS_TRUTH, 5), stand_ins=False, observation="gaussian")
     assert_close_to_truth(report, UNITS_TRUTH)
     errs = unit_errors(report, UNITS_TRUTH)
     assert errs["sensor_gain"] < 0.01
@@ -105,7 +107,8 @@ def test_mean_zero_offset_gauge_sums_to_zero():
     truth = ModelSet(P, UNITS_TRUTH.sensor_model, UNITS_TRUTH.emitter_model, UNITS_TRUTH.amplitude_models,
                      sensor_gain=UNITS_TRUTH.sensor_gain, emitter_gain=UNITS_TRUTH.emitter_gain,
                      sensor_offset_rad=offsets)
-    report = fit_runs(runs_for(truth, 6), stand_ins=False, offset_gauge="mean-zero")
+    report = fit_runs(runs_for(truth, 6), stand_ins=False, offset_gauge="mean-zero",
+                      observation="gaussian")
     assert abs(report.models.sensor_offset_rad.sum()) < 1e-12
     assert unit_errors(report, truth)["sensor_offset_deg"] < 0.25
     assert_close_to_truth(report, truth)
@@ -159,7 +162,7 @@ def test_outliers_reported_and_not_biasing():
     rng = np.random.default_rng(21)
     frames = runs_for(truth, 21)
     injected = _inject(frames, rng)
-    report = fit_runs(frames, stand_ins=False)
+    report = fit_runs(frames, stand_ins=False, observation="gaussian")
     assert_close_to_truth(report, truth)
     found = {(r["run"], int(r["point"])) for r in report.provenance["outlier_rows"]["listed"]}
     assert found <= injected                                  # no clean row called an outlier
@@ -182,7 +185,7 @@ def test_rig_flagged_spurious_rows_are_dropped():
     truth = ModelSet.published()
     frames = runs_for(truth, 4)
     frames[0].loc[:9, "spurious"] = True
-    report = fit_runs(frames, stand_ins=False)
+    report = fit_runs(frames, stand_ins=False, observation="gaussian")
     assert report.provenance["rows_dropped"]["spurious"] == 10
 
 
@@ -197,7 +200,7 @@ def test_nothing_usable_is_an_input_error():
 def test_explicit_ceiling_overrides_the_estimate():
     truth = ModelSet.published()
     frames = runs_for(truth, 8)
-    report = fit_runs(frames, stand_ins=False, adc_ceiling=150.0)
+    report = fit_runs(frames, stand_ins=False, adc_ceiling=150.0, observation="gaussian")
     assert report.models.adc_ceiling == 150.0
     assert report.samples.y[report.used].max() < 150.0 - 0.05 * 150.0
 
@@ -210,7 +213,7 @@ def test_the_lean_solver_gives_the_same_fit(published_fit, monkeypatch):
 
     truth, frames, by_trf = published_fit
     monkeypatch.setattr(fitting, "LEAN_ELEMENTS", 0)
-    lean = fit_runs(frames)
+    lean = fit_runs(frames, observation="gaussian")
     assert_close_to_truth(lean, truth)
     assert lean.fit.success
     assert lean.fit.names == by_trf.fit.names

@@ -236,6 +236,13 @@ def _firmware_levels(st: FitState, lam: np.ndarray, sigma: float):
     return observe.ambient_from_saturation(s.y[sat], sigma=sigma), y0
 
 
+def _observed_sd(st: FitState, lam: np.ndarray) -> np.ndarray:
+    """The observation model's sd (counts) at the observed entries (1 elsewhere: unused)."""
+    sd = np.ones_like(lam)
+    sd[st.observed] = st.observation.sd(lam[st.observed])
+    return sd
+
+
 def start_firmware(st: FitState) -> None:
     """Before the firmware passes: its sigma from the background entries, its ambient from the
     saturated ones, its entries (tiny ones included, every k-th row's) and weights."""
@@ -248,7 +255,7 @@ def start_firmware(st: FitState) -> None:
     tiny = st.clean & ~st.sat & ~st.pole & ~st.outlier_entries & ~st.used
     k = max(1, int(np.ceil(int(tiny.sum()) / NEAR_ZERO_ENTRIES)))
     st.observed = st.used | (tiny & (s.row % k == 0))
-    st.obs_sd = st.observation.sd(lam)
+    st.obs_sd = _observed_sd(st, lam)
     st.log(f"fit: firmware statistic: sigma {sigma:.3f} counts from {y0.size} background entries, "
            f"ambient {ambient:.2f} counts; {int(st.observed.sum())} entries")
 
@@ -260,7 +267,7 @@ def refit_firmware(st: FitState) -> None:
     obs = observe.fit_firmware_sigma(st.observation, st.samples.y[st.observed], lam[st.observed])
     ambient, _ = _firmware_levels(st, lam, obs.sigma)
     st.observation = observe.firmware(obs.sigma, ambient)
-    st.obs_sd = st.observation.sd(lam)
+    st.obs_sd = _observed_sd(st, lam)
     st.log(f"fit: pass 3 (firmware mean, {st.result.n} entries): chi2/dof "
            f"{st.result.reduced_chi2:.3f}; sigma {obs.sigma:.3f}, ambient {ambient:.2f} counts")
 

@@ -253,7 +253,8 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
     first = first_entries(samples, top)
     state = FitState(samples=samples, comps=_initial_components(samples, first), top=top,
                      fit_units=fit_units, offset_gauge=offset_gauge, noise_fitter=fit_noise,
-                     progress=progress, subsample=first & (samples.row % row_stride(samples) == 0))
+                     progress=progress, subsample=first & (samples.row % row_stride(samples) == 0),
+                     forced=observation != "auto")
     run_passes(state, COMMON_PASSES)
     members = observe.MEMBERS if observation == "auto" else (observation,)
     fitted = {m: run_passes(dataclasses.replace(state), MEMBER_PASSES[m]) for m in members}

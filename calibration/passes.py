@@ -34,10 +34,13 @@ OUTLIER_SD = 5.0             # an entry this many sd off the fit is an outlier
 OUTLIER_ROW_FRACTION = 0.25  # a row with this fraction of outlier entries is an outlier row
 SUBSAMPLE_ENTRIES = 60000    # passes 0 and 1 use every k-th row to stay near this many entries
 NEAR_ZERO_ENTRIES = 10000    # the firmware passes use every k-th row's tiny entries, about this many
+                             # (its first pass every k-th row's entries, SUBSAMPLE_ENTRIES or fewer)
 #: The firmware passes stop after this many evaluations: on its own data the statistic converges
-#: in 4-10; where it is the wrong model (Gaussian readings) it would wander for hundreds, and its
-#: AIC at the stop can only be higher than at its optimum (it loses the choice either way).
+#: in 4-10; where it is the wrong model (Gaussian readings) it would wander for hundreds. A first
+#: pass that stops unconverged ends the member there (no sigma refit, no second pass): its AIC
+#: at the stop is what the choice compares.
 FIRMWARE_MAX_NFEV = 20
+FIRMWARE_FIRST_NFEV = 15     # the first pass (6-7 evaluations on the worlds measured)
 START_SD_COUNTS = 2.0        # the noise sd assumed for the saturation cut before any fit
 
 
@@ -56,6 +59,7 @@ class FitState:
     offset_gauge: str
     noise_fitter: Callable          # (residual counts, lambda) -> a noise fit with .sd_at
     progress: Callable[[str], None] | None = None
+    forced: bool = False            # the member is forced: it runs all its passes
     subsample: np.ndarray | None = None
     candidates: np.ndarray | None = None
     clean: np.ndarray | None = None
@@ -69,6 +73,7 @@ class FitState:
     sd: np.ndarray | float = 1.0
     noise: object = None
     observed: np.ndarray | None = None      # the firmware passes' entries (tiny ones included)
+    observed_start: np.ndarray | None = None   # every k-th row's of them (the first pass)
     observation: object = None              # the member's observation model (analysis.observation)
     obs_sd: np.ndarray | None = None        # its sd at the fitted intensities (counts)
     values: dict | None = None
@@ -94,6 +99,7 @@ class Pass:
     max_nfev: int = 200             # residual evaluations at most
     before: Callable[[FitState], None] | None = None
     then: Callable[[FitState], None] | None = None
+    when: Callable[[FitState], bool] | None = None   # fit only if true (``then`` runs either way)
 
 
 def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | None, loss: str,
@@ -129,6 +135,11 @@ def by_name(joint: JointModel, res: FitResult) -> dict:
 def run_passes(state: FitState, passes) -> FitState:
     """Run ``passes`` in order on ``state`` (the loop of the fit)."""
     for p in passes:
+        if p.when is not None and not p.when(state):
+            state.log(f"fit: pass {p.name} skipped")
+            if p.then is not None:
+                p.then(state)
+            continue
         if p.before is not None:
             p.before(state)
         keep = getattr(state, p.entries)
@@ -255,21 +266,33 @@ def start_firmware(st: FitState) -> None:
     tiny = st.clean & ~st.sat & ~st.pole & ~st.outlier_entries & ~st.used
     k = max(1, int(np.ceil(int(tiny.sum()) / NEAR_ZERO_ENTRIES)))
     st.observed = st.used | (tiny & (s.row % k == 0))
+    n_obs = int(st.observed.sum())
+    st.observed_start = st.observed & (s.row % max(1, int(np.ceil(n_obs / SUBSAMPLE_ENTRIES))) == 0)
     st.obs_sd = _observed_sd(st, lam)
     st.log(f"fit: firmware statistic: sigma {sigma:.3f} counts from {y0.size} background entries, "
            f"ambient {ambient:.2f} counts; {int(st.observed.sum())} entries")
 
 
+def _going_on(st: FitState) -> bool:
+    """A member goes on after its first pass if it converged there or is forced."""
+    return bool(st.result.success) or st.forced
+
+
 def refit_firmware(st: FitState) -> None:
     """Between the firmware passes: the conversion sigma by maximum likelihood at the fitted
     intensities, the ambient again at that sigma, the weights at the new model."""
+    if not _going_on(st):           # the wrong model for these data: its AIC at the stop
+        st.log(f"fit: pass 3 (firmware mean, {st.result.n} entries): not converged in "
+               f"{st.result.nfev} evaluations, chi2/dof {st.result.reduced_chi2:.3f}")
+        return
     lam = _lam(st)
     obs = observe.fit_firmware_sigma(st.observation, st.samples.y[st.observed], lam[st.observed])
     ambient, _ = _firmware_levels(st, lam, obs.sigma)
     st.observation = observe.firmware(obs.sigma, ambient)
     st.obs_sd = _observed_sd(st, lam)
     st.log(f"fit: pass 3 (firmware mean, {st.result.n} entries): chi2/dof "
-           f"{st.result.reduced_chi2:.3f}; sigma {obs.sigma:.3f}, ambient {ambient:.2f} counts")
+           f"{st.result.reduced_chi2:.3f}, {st.result.nfev} evaluations; sigma {obs.sigma:.3f}, "
+           f"ambient {ambient:.2f} counts")
 
 
 def finish_firmware(st: FitState) -> None:
@@ -305,11 +328,12 @@ MEMBER_PASSES = {
              then=after_weighted),
     ),
     "firmware": (
-        Pass("firmware", entries="observed", weights="obs_sd", loss="linear", f_scale=1.0,
-             mean="observation", max_nfev=FIRMWARE_MAX_NFEV, before=start_firmware,
+        Pass("firmware", entries="observed_start", weights="obs_sd", loss="linear", f_scale=1.0,
+             mean="observation", max_nfev=FIRMWARE_FIRST_NFEV, before=start_firmware,
              then=refit_firmware),
         Pass("firmware-final", entries="observed", weights="obs_sd", loss="linear", f_scale=1.0,
-             mean="observation", max_nfev=FIRMWARE_MAX_NFEV, then=finish_firmware),
+             mean="observation", max_nfev=FIRMWARE_MAX_NFEV, then=finish_firmware,
+             when=_going_on),
     ),
 }
 

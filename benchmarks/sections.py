@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from benchmarks.calibration_truth import calibration_truth
 from benchmarks.common import Results, best_time
+from benchmarks.observation import observation_targets
 
 
 def _poses(rng, N, rmin=6.0, rmax=30.0):
@@ -438,6 +440,6 @@ SECTIONS = {
     "sweep-scaling": sweep_scaling,
     "fit": fit,
     "reproduce": reproduce,
-    "observation": __import__("benchmarks.observation", fromlist=["x"]).observation_targets,
-    "calibration-truth": __import__("benchmarks.calibration_truth", fromlist=["x"]).calibration_truth,
+    "observation": observation_targets,
+    "calibration-truth": calibration_truth,
 }

@@ -1,9 +1,11 @@
-"""Calibration: fit the sensor, emitter, amplitude and noise models (and per-unit gains) to sweep runs.
+"""Calibration: fit the sensor, emitter, amplitude and observation models (and per-unit gains) to sweep runs.
 
-- ``fit_runs(frames, ...) -> FitReport``: the joint fit (calibration.calibrate).
+- ``fit_runs(frames, ..., observation="auto") -> FitReport``: the joint fit (calibration.calibrate),
+  the model of a reported entry chosen by AIC or forced ("gaussian", "firmware").
 - ``load_runs(paths, reader=None)``: run directories to DataFrames.
 - ``load_models(path=None)`` / ``save_models(models, path, force=False)``: models.json.
-- ``fit_report_text(report)``, ``calibration.figures.save_figures(report, dir)``: Fig. 4 and the text report.
+- ``fit_report_text(report)``, ``calibration.figures.save_figures(report, dir)``: Fig. 4 and the text report;
+  ``calibration.noise_figures.noise_figures(report)``: entry against intensity and QQ, per power.
 """
 
 from calibration.calibrate import FitReport, fit_runs

@@ -266,9 +266,10 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
     final_units = joint.units(res.values)
     S_model, E_model, A_models = joint.models(res.values, tolerant=False)
     derived = _derived(joint, res)
-    stand = fit_stand_ins(joint=joint, res=res, samples=samples, used=used, sd=state.sd,
-                          offset_gauge=offset_gauge, progress=progress,
-                          observation=state.observation if choice["chosen"] == "firmware" else None) \
+    firmware = choice["chosen"] == "firmware"
+    stand = fit_stand_ins(joint=joint, res=res, samples=samples, used=used,
+                          sd=state.obs_sd if firmware else state.sd, offset_gauge=offset_gauge,
+                          progress=progress, observation=state.observation if firmware else None) \
         if stand_ins else []
 
     clean, sat, small = state.clean, state.sat, state.small

@@ -296,11 +296,12 @@ def refit_firmware(st: FitState) -> None:
 
 
 def finish_firmware(st: FitState) -> None:
-    """After the last firmware pass: its entries are the fit's, the residual summary."""
-    lam = _lam(st)
-    m = st.observation.moments(lam)
-    st.used, st.sd = st.observed, m.sd
-    st.noise = st.noise_fitter((st.samples.y - m.mean)[st.used], lam[st.used])
+    """After the last firmware pass: its entries are the fit's, the residual summary (the
+    statistic's moments at the used entries only: at every entry they would cost ~25 arrays of
+    a million)."""
+    lam = _lam(st)[st.observed]
+    st.used = st.observed
+    st.noise = st.noise_fitter(st.samples.y[st.used] - st.observation.mean(lam), lam)
     st.log(f"fit: pass 4 (firmware mean, {st.result.n} entries): chi2/dof "
            f"{st.result.reduced_chi2:.3f}, residual mean {st.noise.mean:+.3f} counts, "
            f"{st.result.nfev} evaluations")

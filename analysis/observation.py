@@ -162,8 +162,9 @@ class FirmwareStatistic(ObservationModel):
 
     sigma: conversion noise sd (counts); ambient: the background level (counts, before
     rounding); ceiling, floor: the highest and lowest reading (counts, integers; 127 + the
-    differential offset and max(0, offset - 128) on the Droplet). A truncating rather than
-    rounding ADC is the same model with ambient lowered by 1/2.
+    differential offset and max(0, offset - 128) on the Droplet); rounding: "nearest" (the
+    emulator's, and an ADC whose code is centred on its step) or "truncate" (floor(level +
+    noise): the same distribution as "nearest" with ambient lowered by 1/2).
     """
 
     sigma: float = 1.5
@@ -175,6 +176,7 @@ class FirmwareStatistic(ObservationModel):
     pre: int = 2
     on: int = 3
     post: int = 2
+    rounding: str = "nearest"
     name: ClassVar[str] = "firmware-statistic"
     censors_itself: ClassVar[bool] = True
 
@@ -197,10 +199,15 @@ class FirmwareStatistic(ObservationModel):
         return np.arange(self.n_values, dtype=float)
 
     @property
+    def level_offset(self) -> float:
+        """What the ADC's rounding adds to the ambient level (0 nearest, -1/2 truncate)."""
+        return ROUNDING[self.rounding]
+
+    @property
     def saturation(self) -> float:
         """lam (counts) beyond which every on-conversion is at the ceiling (to 1e-23): the
         distribution no longer changes."""
-        return float(self.ceiling - self.ambient + 0.5 + 10.0 * self.sigma)
+        return float(self.ceiling - self.ambient - self.level_offset + 0.5 + 10.0 * self.sigma)
 
     def pmf(self, lam) -> np.ndarray:
         """P(entry = d) for d = 0 .. ceiling - floor, shape lam.shape + (n_values,); exact."""
@@ -232,27 +239,15 @@ class FirmwareStatistic(ObservationModel):
 
     def moments(self, lam) -> EntryMoments:
         """mean, d mean/d lam, sd, d sd/d lam at lam (any shape): the tabulated exact values,
-        cubic Hermite between the grid's nodes (exact at them), constant beyond saturation."""
-        t = _table(self._key)
-        raw = np.asarray(lam, dtype=float)
-        x = np.clip(raw, 0.0, t.top) / t.step
-        i = np.minimum(x.astype(np.intp), t.grid.size - 2)
-        u = x - i
-        u2 = u * u
-        u3 = u2 * u
-        h00, h10, h01, h11 = 2 * u3 - 3 * u2 + 1, u3 - 2 * u2 + u, 3 * u2 - 2 * u3, u3 - u2
-        d00, d10, d11 = 6 * (u2 - u), 3 * u2 - 4 * u + 1, 3 * u2 - 2 * u
-        h = t.step
-        inside = (raw > 0) & (raw < t.top)
-        out = []
-        for y, s in ((t.mean, t.mean_slope), (t.sd, t.sd_slope)):
-            y0, y1, s0, s1 = y[i], y[i + 1], s[i], s[i + 1]
-            out.append(h00 * y0 + h * (h10 * s0 + h11 * s1) + h01 * y1)
-            out.append(np.where(inside, d00 * (y0 - y1) / h + d10 * s0 + d11 * s1, 0.0))
-        return EntryMoments(*out)
+        cubic Hermite between the grid's nodes (exact at them), constant below 0 and beyond
+        saturation; NaN where lam is NaN."""
+        return EntryMoments(*_interpolate(_table(self._key), lam, (0, 1), slopes=True))
+
+    def mean(self, lam) -> np.ndarray:
+        return _interpolate(_table(self._key), lam, (0,), slopes=False)[0]
 
     def sd(self, lam) -> np.ndarray:
-        return self.moments(lam).sd
+        return _interpolate(_table(self._key), lam, (1,), slopes=False)[0]
 
     def information(self, lam) -> np.ndarray:
         """Fisher information of one entry about lam, sum_d (dP_d/d lam)^2 / P_d (1/counts^2):
@@ -266,7 +261,8 @@ class FirmwareStatistic(ObservationModel):
         return {"model": self.name, "sigma": float(self.sigma), "ambient": float(self.ambient),
                 "ceiling": int(self.ceiling), "floor": int(self.floor),
                 "conversions": int(self.conversions), "baseline": int(self.baseline),
-                "pre": int(self.pre), "on": int(self.on), "post": int(self.post)}
+                "pre": int(self.pre), "on": int(self.on), "post": int(self.post),
+                "rounding": self.rounding}
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "observation") -> "FirmwareStatistic":
@@ -282,14 +278,21 @@ class FirmwareStatistic(ObservationModel):
             baseline=p.integer("baseline", dflt.baseline, lo=0, hi=64),
             pre=p.integer("pre", dflt.pre, lo=0, hi=64),
             on=p.integer("on", dflt.on, lo=1, hi=64),
-            post=p.integer("post", dflt.post, lo=0, hi=64))
-        return cls(**values)
+            post=p.integer("post", dflt.post, lo=0, hi=64),
+            rounding=p.choice("rounding", dflt.rounding, tuple(ROUNDING)))
+        try:
+            return cls(**values)
+        except InputError as exc:              # the checks across keys, named from ``where``
+            raise InputError(where + str(exc)[len("observation"):]) from None
 
     @property
     def _key(self) -> tuple:
-        return (float(self.sigma), float(self.ambient), int(self.ceiling), int(self.floor),
-                int(self.conversions), int(self.n_off), int(self.on))
+        return (float(self.sigma), float(self.ambient) + self.level_offset, int(self.ceiling),
+                int(self.floor), int(self.conversions), int(self.n_off), int(self.on))
 
+
+#: The ADC's rounding of a conversion: what it adds to the level before rounding to nearest.
+ROUNDING = {"nearest": 0.0, "truncate": -0.5}
 
 #: Smallest conversion sigma (counts) the statistic accepts: below it the entry is a staircase in
 #: lam whose tabulation would need an ever finer grid.
@@ -303,13 +306,16 @@ def _check_firmware(m: FirmwareStatistic, where: str) -> None:
 
     for key in ("ceiling", "floor", "conversions", "baseline", "pre", "on", "post"):
         v = getattr(m, key)
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(v) or v != int(v):
             bad(key, f"must be an integer, got {v!r}")
+        object.__setattr__(m, key, int(v))          # 199.0 is 199
     for key in ("sigma", "ambient"):
         v = getattr(m, key)
         if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
                 or not math.isfinite(v):
             bad(key, f"must be a finite number, got {v!r}")
+        object.__setattr__(m, key, float(v))
     if not 1 <= m.ceiling <= 255:
         bad("ceiling", f"must be in 1-255, got {m.ceiling}")
     if not 0 <= m.floor < m.ceiling:
@@ -325,6 +331,8 @@ def _check_firmware(m: FirmwareStatistic, where: str) -> None:
             bad(key, f"must be in 0-64, got {getattr(m, key)}")
     if not 1 <= m.on <= 64:
         bad("on", f"must be in 1-64, got {m.on}")
+    if not isinstance(m.rounding, str) or m.rounding not in ROUNDING:
+        bad("rounding", f"must be one of {', '.join(ROUNDING)}, got {m.rounding!r}")
     if m.n_off < 1:
         bad("baseline", "+ pre + post must be at least 1 (an entry needs an emitter-off reading)")
 
@@ -358,26 +366,41 @@ def _distribution(key, lam, chunk: int = 64):
     # where the minimum can be: the off-readings' support (the on-readings sit above it)
     mass = np.nonzero((Fa[1:] > _NEGLIGIBLE) & (Fa[:-1] < 1.0 - _NEGLIGIBLE))[0]
     lo, hi = (int(mass[0]), int(mass[-1])) if mass.size else (0, K - 1)
-    l = np.arange(lo, hi + 1)                            # index of the minimum (0 = floor)
-    d = np.arange(K)
-    u = np.minimum(l[:, None] + d[None, :], K - 1)       # (W, K): the maximum's bound
-    Wa = [Fa[u + 1] - Fa[l[:, None] + s] for s in (0, 1)]   # P(an off reading in [l+s, u])
-    Wa = [np.clip(w, 0.0, 1.0) ** n_off for w in Wa]
-    P, dP = np.empty((lam.size, K)), np.empty((lam.size, K))
+    l = np.arange(lo, hi + 1)[None, :, None]             # index of the minimum (0 = floor)
+    W = hi - lo + 1
+    # the entry lies within min(lam, ceiling - ambient) +- (W + 4): the off- and on-readings'
+    # supports are W wide
+    j = np.arange(min(K, 2 * W + 10))
+    P, dP = np.zeros((lam.size, K)), np.zeros((lam.size, K))
     for a in range(0, lam.size, chunk):
-        Fb, dFb = _reading_cdf(key, ambient + lam[a:a + chunk])     # (n, K + 1)
-        cdf = np.zeros((Fb.shape[0], K))
+        x = lam[a:a + chunk]
+        n = x.size
+        centre = np.floor(np.minimum(x, ceiling - ambient)).astype(np.intp)   # on-readings clip
+        d0 = np.clip(centre - W - 4, 0, K - j.size)                           # window start
+        d = d0[:, None] + j[None, :]                                          # (n, J)
+        u = np.minimum(l + d[:, None, :], K - 1)                              # (n, W, J)
+        rows = np.arange(n)[:, None, None]
+        Fb, dFb = _reading_cdf(key, ambient + x)                              # (n, K + 1)
+        cdf = np.zeros((n, j.size))
         dcdf = np.zeros_like(cdf)
         for s, sign in ((0, 1.0), (1, -1.0)):
-            wb = np.clip(Fb[:, u + 1] - Fb[:, l[:, None] + s], 0.0, 1.0)     # (n, W, K)
-            dwb = dFb[:, u + 1] - dFb[:, l[:, None] + s]
-            cdf += sign * np.einsum("nwk,wk->nk", wb ** n_on, Wa[s])
-            dcdf += sign * np.einsum("nwk,wk->nk", n_on * wb ** (n_on - 1) * dwb, Wa[s])
+            wa = np.clip(Fa[u + 1] - Fa[l + s], 0.0, 1.0) ** n_off            # off readings in [l+s, u]
+            wb = np.clip(Fb[rows, u + 1] - Fb[rows, l + s], 0.0, 1.0)         # on readings
+            dwb = dFb[rows, u + 1] - dFb[rows, l + s]
+            wbn = wb ** (n_on - 1)
+            cdf += sign * np.sum(wbn * wb * wa, axis=1)
+            dcdf += sign * np.sum(n_on * wbn * dwb * wa, axis=1)
         cdf = np.clip(np.maximum.accumulate(cdf, axis=-1), 0.0, 1.0)
-        cdf[:, -1] = 1.0
-        dcdf[:, -1] = 0.0
-        P[a:a + chunk] = np.diff(cdf, axis=-1, prepend=0.0)
-        dP[a:a + chunk] = np.diff(dcdf, axis=-1, prepend=0.0)
+        full = np.ones((n, K))
+        dfull = np.zeros((n, K))
+        below = np.arange(K)[None, :] < d0[:, None]
+        full[below] = 0.0
+        np.put_along_axis(full, d, cdf, axis=1)
+        np.put_along_axis(dfull, d, dcdf, axis=1)
+        full[:, -1] = 1.0
+        dfull[:, -1] = 0.0
+        P[a:a + chunk] = np.diff(full, axis=-1, prepend=0.0)
+        dP[a:a + chunk] = np.diff(dfull, axis=-1, prepend=0.0)
     return P, dP
 
 
@@ -406,6 +429,36 @@ class _Table(NamedTuple):
     sd: np.ndarray
     sd_slope: np.ndarray
     information: np.ndarray
+    coef: np.ndarray          # (2, 4, intervals + 2): mean's and sd's cubics in u, flat at the ends
+
+
+def _hermite(y, s, h):
+    """Cubic coefficients (c0..c3 in u = (lam - node) / h) of each interval, (4, n - 1)."""
+    dy = y[1:] - y[:-1]
+    return np.stack([y[:-1], h * s[:-1], 3.0 * dy - h * (2.0 * s[:-1] + s[1:]),
+                     -2.0 * dy + h * (s[:-1] + s[1:])])
+
+
+def _interpolate(t: _Table, lam, quantities, *, slopes: bool) -> list:
+    """The tabulated cubics at lam: per quantity (0 mean, 1 sd) its value and, with ``slopes``,
+    its d/d lam; flat below 0 and beyond the table; NaN where lam is NaN."""
+    raw = np.asarray(lam, dtype=float)
+    x = np.clip(raw, -t.step, t.top) / t.step          # -1 .. number of intervals
+    bad = np.isnan(x)
+    if bad.any():
+        x = np.where(bad, 0.0, x)
+    k = np.floor(x)
+    u = x - k
+    row = k.astype(np.intp) + 1
+    out = []
+    for q in quantities:
+        c0, c1, c2, c3 = (t.coef[q, j].take(row) for j in range(4))
+        out.append(((c3 * u + c2) * u + c1) * u + c0)
+        if slopes:
+            out.append((c1 + u * (2.0 * c2 + 3.0 * u * c3)) / t.step)
+    if bad.any():
+        out = [np.where(bad, np.nan, o) for o in out]
+    return out
 
 
 @lru_cache(maxsize=32)
@@ -421,7 +474,11 @@ def _table(key) -> _Table:
     top = float(grid[-1])
     for arr in (mean_slope, sd_slope):
         arr[-1] = 0.0
-    return _Table(grid, step, top, mean, mean_slope, sd, sd_slope, info)
+    coef = np.zeros((2, 4, grid.size + 1))                # rows contiguous: take() per row
+    for q, (y, sl) in enumerate(((mean, mean_slope), (sd, sd_slope))):
+        coef[q, 0, 0], coef[q, 0, -1] = y[0], y[-1]      # below 0 and beyond saturation: flat
+        coef[q, :, 1:-1] = _hermite(y, sl, step)
+    return _Table(grid, step, top, mean, mean_slope, sd, sd_slope, info, coef)
 
 
 # --- the models file's "observation" table ---------------------------------------------------
@@ -465,6 +522,12 @@ class _Params:
             raise self._err(key, f"must be {'>' if lo_open else '>='} {lo:g}, got {v:g}")
         if hi is not None and (v > hi or (hi_open and v == hi)):
             raise self._err(key, f"must be {'<' if hi_open else '<='} {hi:g}, got {v:g}")
+        return v
+
+    def choice(self, key, default, choices) -> str:
+        v = self.d.get(key, default)
+        if v not in choices:
+            raise self._err(key, f"must be one of {', '.join(choices)}, got {v!r}")
         return v
 
     def integer(self, key, default, *, lo, hi) -> int:

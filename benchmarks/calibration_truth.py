@@ -61,6 +61,10 @@ def score(report, truth) -> dict:
 
 
 def _report(res: Results, label: str, s: dict, before: dict | None, seconds: float, firmware: bool):
+    if before is not None and "invalid" in before:
+        note = f"Gaussian entry forced: unusable ({before['invalid']})"
+        res.add(f"{label}: Gaussian entry forced", float("nan"), "", note=note)
+        before = None
     worst = max(s["errors_pct"], key=s["errors_pct"].get)
     note = ", ".join(f"{k} {v:.2f}" for k, v in s["errors_pct"].items())
     if before is not None:
@@ -86,6 +90,7 @@ def calibration_truth(res: Results, quick: bool = False) -> None:
     Gaussian worlds, where the Gaussian member must be chosen and today's figures kept."""
     from importlib import resources
 
+    from analysis.errors import InputError
     from calibration import fit_runs
     from firmware_sim.world import load_world
 
@@ -99,7 +104,10 @@ def calibration_truth(res: Results, quick: bool = False) -> None:
             t0 = time.perf_counter()
             rep = fit_runs(frames, stand_ins=False)
             seconds = time.perf_counter() - t0
-            before = score(fit_runs(frames, stand_ins=False, observation="gaussian"), truth)
+            try:
+                before = score(fit_runs(frames, stand_ins=False, observation="gaussian"), truth)
+            except InputError as exc:       # the biased fit can leave S or E without a breakpoint
+                before = {"invalid": str(exc)}
             _report(res, f"calibration, {label}, seed {seed}", score(rep, truth), before, seconds, True)
     for label, (name, over) in GAUSSIAN_WORLDS.items():
         path = resources.files("droplet_data") / "worlds" / name

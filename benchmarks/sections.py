@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from benchmarks.calibration_truth import calibration_truth
 from benchmarks.common import Results, best_time
 from benchmarks.observation import observation_targets
 
@@ -581,4 +582,5 @@ SECTIONS = {
     "fit": fit,
     "reproduce": reproduce,
     "observation": observation_targets,
+    "calibration-truth": calibration_truth,
 }

@@ -1,0 +1,352 @@
+"""The fit's passes: each a declared record, all run by one loop over a shared state.
+
+A ``Pass`` says which entries it fits (``entries``: a mask of the state), how they are
+weighted (``weights``: unit weights, the robust noise scale, or the noise model), what it
+fits to them (``mean``: lambda itself, or the observation model's mean of a reported entry at
+lambda), the robust loss and its scale (in whitened residuals: counts under unit weights,
+noise sd otherwise), what it needs set up first (``before``) and what it leaves for the next
+pass (``then``: noise scale, outlier rows, cuts, the observation model's parameters).
+``run_passes(state, passes)`` runs them in order, each pass starting where the previous one
+stopped (parameters shared by name).
+
+``COMMON_PASSES`` find the shapes robustly and the cuts; then each member of the observation
+model has its own passes (``MEMBER_PASSES``): the Gaussian member today's weighted pass, the
+firmware statistic two passes fitting its mean, its conversion sigma refitted between them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from calibration import cuts, observe
+from calibration.fitting import FitResult, fit_least_squares
+from calibration.joint import JointModel, Units
+from calibration.samples import Samples
+
+INITIAL_MIN_COUNTS = 6.0     # pass 0/1: entries measured below this are left out
+START_SCALE_COUNTS = 20.0    # pass 0: robust loss scale from the generic start
+SOFT_L1_SCALE_COUNTS = 5.0   # pass 1: robust loss scale before the noise is known
+HUBER_SCALE_SD = 3.0         # pass 2: robust loss scale in noise sd
+OUTLIER_SD = 5.0             # an entry this many sd off the fit is an outlier
+OUTLIER_ROW_FRACTION = 0.25  # a row with this fraction of outlier entries is an outlier row
+SUBSAMPLE_ENTRIES = 60000    # passes 0 and 1 use every k-th row to stay near this many entries
+NEAR_ZERO_ENTRIES = 10000    # the firmware passes use every k-th row's tiny entries, about this many
+                             # (its first pass every k-th row's entries, SUBSAMPLE_ENTRIES or fewer)
+#: The firmware passes stop after this many evaluations: on its own data the statistic converges
+#: in 4-10; where it is the wrong model (Gaussian readings) it would wander for hundreds. A first
+#: pass that stops unconverged ends the member there (no sigma refit, no second pass): its AIC
+#: at the stop is what the choice compares.
+FIRMWARE_MAX_NFEV = 20
+FIRMWARE_FIRST_NFEV = 15     # the first pass (6-7 evaluations on the worlds measured)
+START_SD_COUNTS = 2.0        # the noise sd assumed for the saturation cut before any fit
+
+
+@dataclass
+class FitState:
+    """What the passes share: the data, the factors, the masks and noise scales found so far.
+
+    Masks are (N,) bool over ``samples`` (``clean``: entries not in an outlier row;
+    ``candidates``: clean, not saturated, not tiny by the robust fit); ``sd`` is the per-entry weight (counts) of the
+    current pass; ``values`` the last pass's parameters by name."""
+
+    samples: Samples
+    comps: tuple                    # (S, E, {power: A_p}) components
+    top: float | None               # the ADC ceiling (counts)
+    fit_units: bool
+    offset_gauge: str
+    noise_fitter: Callable          # (residual counts, lambda) -> a noise fit with .sd_at
+    progress: Callable[[str], None] | None = None
+    forced: bool = False            # the member is forced: it runs all its passes
+    subsample: np.ndarray | None = None
+    candidates: np.ndarray | None = None
+    clean: np.ndarray | None = None
+    used: np.ndarray | None = None
+    sat: np.ndarray | None = None
+    small: np.ndarray | None = None
+    pole: np.ndarray | None = None
+    outlier_entries: np.ndarray | None = None
+    bad_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    mad_sd: float = 1.0
+    sd: np.ndarray | float = 1.0
+    noise: object = None
+    observed: np.ndarray | None = None      # the firmware passes' entries (tiny ones included)
+    observed_start: np.ndarray | None = None   # every k-th row's of them (the first pass)
+    observation: object = None              # the member's observation model (analysis.observation)
+    obs_sd: np.ndarray | None = None        # its sd at the fitted intensities (counts)
+    values: dict | None = None
+    joint: JointModel | None = None
+    result: FitResult | None = None
+
+    def log(self, msg: str) -> None:
+        if self.progress is not None:
+            self.progress(msg)
+
+
+@dataclass(frozen=True)
+class Pass:
+    """One least-squares pass: entries and weights (state attribute names), loss and scale,
+    and ``then``, what it derives from its solution for the passes after it."""
+
+    name: str
+    entries: str                    # "subsample" | "candidates" | "used" | "observed"
+    weights: str                    # "unit" | "mad_sd" | "sd" | "obs_sd"
+    loss: str                       # "linear" | "huber" | "soft_l1"
+    f_scale: float                  # robust scale, in whitened residuals
+    mean: str = "lambda"            # "lambda" | "observation" (the state's observation model)
+    max_nfev: int = 200             # residual evaluations at most
+    before: Callable[[FitState], None] | None = None
+    then: Callable[[FitState], None] | None = None
+    when: Callable[[FitState], bool] | None = None   # fit only if true (``then`` runs either way)
+
+
+def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | None, loss: str,
+             f_scale: float, fit_units: bool, fixed_units: Units | None, offset_gauge: str,
+             extra_params: int = 0, observation=None, max_nfev: int = 200) -> tuple[JointModel, FitResult]:
+    """One least-squares fit of the joint model to the entries ``keep`` (sd in counts): of
+    lambda itself, or of the mean of a reported entry at lambda under ``observation``."""
+    S, E, amps = comps
+    sub = samples.subset(keep)
+    joint = JointModel(sub, S, E, amps, fit_units=fit_units, fixed_units=fixed_units,
+                       offset_gauge=offset_gauge)
+    model = joint if observation is None else observe.ObservedModel(joint, observation)
+    x0 = joint.x0 if start is None else start_for(joint, start)
+    sd_sub = np.broadcast_to(np.asarray(sd, dtype=float), samples.y.shape)[keep]
+    res = fit_least_squares(model, sub.y, sd_sub, x0, loss=loss, f_scale=f_scale,
+                            max_nfev=max_nfev, extra_params=extra_params)
+    return joint, res
+
+
+def start_for(joint: JointModel, values_by_name: dict) -> np.ndarray:
+    """A start vector for ``joint`` taking every parameter it shares by name from a previous fit."""
+    x = joint.x0.copy()
+    for k, name in enumerate(joint.names):
+        if name in values_by_name:
+            x[k] = values_by_name[name]
+    return np.clip(x, joint.lower, joint.upper)
+
+
+def by_name(joint: JointModel, res: FitResult) -> dict:
+    return dict(zip(joint.names, res.values))
+
+
+def run_passes(state: FitState, passes) -> FitState:
+    """Run ``passes`` in order on ``state`` (the loop of the fit)."""
+    for p in passes:
+        if p.when is not None and not p.when(state):
+            state.log(f"fit: pass {p.name} skipped")
+            if p.then is not None:
+                p.then(state)
+            continue
+        if p.before is not None:
+            p.before(state)
+        keep = getattr(state, p.entries)
+        sd = 1.0 if p.weights == "unit" else getattr(state, p.weights)
+        state.joint, state.result = fit_pass(
+            samples=state.samples, keep=keep, comps=state.comps, sd=sd, start=state.values,
+            loss=p.loss, f_scale=p.f_scale, fit_units=state.fit_units, fixed_units=None,
+            offset_gauge=state.offset_gauge, max_nfev=p.max_nfev,
+            observation=state.observation if p.mean == "observation" else None)
+        state.values = by_name(state.joint, state.result)
+        if p.then is not None:
+            p.then(state)
+    return state
+
+
+# -- what each pass leaves for the next ------------------------------------------------------
+
+def mad_sd(e: np.ndarray) -> float:
+    return float(1.4826 * np.median(np.abs(e - np.median(e))))
+
+
+def outlier_rows(samples: Samples, z: np.ndarray, considered: np.ndarray) -> np.ndarray:
+    """Rows where at least OUTLIER_ROW_FRACTION of the considered entries are beyond OUTLIER_SD."""
+    n_rows = len(samples.rows)
+    total = np.bincount(samples.row[considered], minlength=n_rows)
+    bad = np.bincount(samples.row[considered & (np.abs(z) > OUTLIER_SD)], minlength=n_rows)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(total > 0, bad / np.maximum(total, 1), 0.0)
+    return np.flatnonzero((bad >= 1) & (frac >= OUTLIER_ROW_FRACTION))
+
+
+def _clean_rows(st: FitState, lam: np.ndarray, z: np.ndarray, sd: float, pole: np.ndarray) -> None:
+    """Outlier rows (their entries disagree with the fit wherever signal is expected) and the
+    clean mask of the other rows."""
+    expected_sat = cuts.saturated(np.zeros_like(lam), lam, st.top, sd) | pole
+    considered = ~expected_sat & (~cuts.tiny(lam, sd) | (np.abs(z) > OUTLIER_SD))
+    st.bad_rows = outlier_rows(st.samples, z, considered)
+    st.clean = ~np.isin(st.samples.row, st.bad_rows)
+
+
+def after_robust(st: FitState) -> None:
+    """After the soft_l1 passes: the noise scale (MAD), outlier rows, entries by fitted intensity."""
+    res = st.result
+    y = st.samples.y
+    lam = st.joint.predict(res.values, st.samples)
+    st.mad_sd = max(mad_sd(res.residuals[np.abs(res.residuals) < 10 * SOFT_L1_SCALE_COUNTS]), 0.1)
+    st.log(f"fit: pass 1 (soft_l1): noise sd ~ {st.mad_sd:.2f} counts (MAD)")
+    pole = cuts.near_pole(st.samples.r, st.samples.power, st.joint.models(res.values)[2])
+    _clean_rows(st, lam, (y - lam) / st.mad_sd, st.mad_sd, pole)
+    sat = cuts.saturated(y, lam, st.top, st.mad_sd) | pole
+    st.candidates = st.clean & ~sat & ~cuts.tiny(lam, st.mad_sd)
+
+
+def after_huber(st: FitState) -> None:
+    """After the Huber pass: outlier rows again, outlier entries, the noise model of the inliers,
+    and the entries of the weighted pass (cuts at that noise)."""
+    res, s, sd1 = st.result, st.samples, st.mad_sd
+    y = s.y
+    lam = st.joint.predict(res.values, s)
+    z = (y - lam) / sd1
+    st.log(f"fit: pass 2 (huber, {res.n} entries): rms {res.rms_counts:.2f} counts, "
+           f"{res.nfev} evaluations")
+    pole = cuts.near_pole(s.r, s.power, st.joint.models(res.values)[2])
+    _clean_rows(st, lam, z, sd1, pole)
+    clean = st.clean
+    keep = clean & ~cuts.saturated(y, lam, st.top, sd1) & ~cuts.tiny(lam, sd1)
+    sat = cuts.saturated(y, lam, st.top, sd1) & ~pole
+    outliers = clean & ~sat & ~pole & (np.abs(z) > OUTLIER_SD)
+    inl = keep & ~outliers & ~pole
+    noise = st.noise_fitter((y - lam)[inl], lam[inl])
+    sd = noise.sd_at(lam)
+    del z
+    st.sat = cuts.saturated(y, lam, st.top, sd) & ~pole
+    st.small = cuts.tiny(lam, sd) & ~st.sat & ~pole
+    st.pole = pole
+    st.outlier_entries = outliers
+    st.used = clean & ~st.sat & ~st.small & ~pole & ~outliers
+    st.sd = sd
+
+
+def after_weighted(st: FitState) -> None:
+    """After the weighted pass: the noise model refitted on its residuals (the Gaussian member)."""
+    res, s = st.result, st.samples
+    lam = st.joint.predict(res.values, s)
+    st.noise = st.noise_fitter((s.y - lam)[st.used], lam[st.used])
+    st.observation = observe.gaussian_of(st.noise)
+    st.log(f"fit: pass 3 (weighted, {int(st.used.sum())} entries): chi2/dof {res.reduced_chi2:.3f}, "
+           f"noise {st.noise.model} sigma {st.noise.sigma:.3f} counts, {res.nfev} evaluations")
+
+
+def _lam(st: FitState) -> np.ndarray:
+    """lambda (counts) of every entry at the last pass's solution."""
+    return st.joint.predict(st.result.values, st.samples)
+
+
+def _firmware_levels(st: FitState, lam: np.ndarray, sigma: float):
+    """(ambient, background entries) of the firmware statistic from the entries near zero and
+    the saturated ones."""
+    s = st.samples
+    base = st.clean & ~st.pole & ~st.outlier_entries
+    y0 = s.y[base & (lam < observe.NEAR_ZERO_COUNTS)]
+    if st.top is None:
+        return observe.DEFAULT_AMBIENT, y0
+    sat = st.clean & ~st.pole & (lam > st.top + observe.SATURATED_BEYOND_SD * np.asarray(st.sd))
+    return observe.ambient_from_saturation(s.y[sat], sigma=sigma), y0
+
+
+def _observed_sd(st: FitState, lam: np.ndarray) -> np.ndarray:
+    """The observation model's sd (counts) at the observed entries (1 elsewhere: unused)."""
+    sd = np.ones_like(lam)
+    sd[st.observed] = st.observation.sd(lam[st.observed])
+    return sd
+
+
+def start_firmware(st: FitState) -> None:
+    """Before the firmware passes: its sigma from the background entries, its ambient from the
+    saturated ones, its entries (tiny ones included, every k-th row's) and weights."""
+    s = st.samples
+    lam = _lam(st)
+    ambient, y0 = _firmware_levels(st, lam, 1.0)
+    sigma = observe.sigma_from_background(y0, ambient=ambient, fallback_sd=st.mad_sd)
+    ambient, _ = _firmware_levels(st, lam, sigma)
+    st.observation = observe.firmware(sigma, ambient)
+    tiny = st.clean & ~st.sat & ~st.pole & ~st.outlier_entries & ~st.used
+    k = max(1, int(np.ceil(int(tiny.sum()) / NEAR_ZERO_ENTRIES)))
+    st.observed = st.used | (tiny & (s.row % k == 0))
+    n_obs = int(st.observed.sum())
+    st.observed_start = st.observed & (s.row % max(1, int(np.ceil(n_obs / SUBSAMPLE_ENTRIES))) == 0)
+    st.obs_sd = _observed_sd(st, lam)
+    st.log(f"fit: firmware statistic: sigma {sigma:.3f} counts from {y0.size} background entries, "
+           f"ambient {ambient:.2f} counts; {int(st.observed.sum())} entries")
+
+
+def _going_on(st: FitState) -> bool:
+    """A member goes on after its first pass if it converged there or is forced."""
+    return bool(st.result.success) or st.forced
+
+
+def refit_firmware(st: FitState) -> None:
+    """Between the firmware passes: the conversion sigma by maximum likelihood at the fitted
+    intensities, the ambient again at that sigma, the weights at the new model."""
+    if not _going_on(st):           # the wrong model for these data: its AIC at the stop
+        st.log(f"fit: pass 3 (firmware mean, {st.result.n} entries): not converged in "
+               f"{st.result.nfev} evaluations, chi2/dof {st.result.reduced_chi2:.3f}")
+        return
+    lam = _lam(st)
+    obs = observe.fit_firmware_sigma(st.observation, st.samples.y[st.observed], lam[st.observed])
+    ambient, _ = _firmware_levels(st, lam, obs.sigma)
+    st.observation = observe.firmware(obs.sigma, ambient)
+    st.obs_sd = _observed_sd(st, lam)
+    st.log(f"fit: pass 3 (firmware mean, {st.result.n} entries): chi2/dof "
+           f"{st.result.reduced_chi2:.3f}, {st.result.nfev} evaluations; sigma {obs.sigma:.3f}, "
+           f"ambient {ambient:.2f} counts")
+
+
+def finish_firmware(st: FitState) -> None:
+    """After the last firmware pass: its entries are the fit's, the residual summary (the
+    statistic's moments at the used entries only: at every entry they would cost ~25 arrays of
+    a million)."""
+    lam = _lam(st)[st.observed]
+    st.used = st.observed
+    st.noise = st.noise_fitter(st.samples.y[st.used] - st.observation.mean(lam), lam)
+    st.log(f"fit: pass 4 (firmware mean, {st.result.n} entries): chi2/dof "
+           f"{st.result.reduced_chi2:.3f}, residual mean {st.noise.mean:+.3f} counts, "
+           f"{st.result.nfev} evaluations")
+
+
+def _log_start(st: FitState) -> None:
+    st.log(f"fit: pass 0 (soft_l1, 1/{row_stride(st.samples)} of rows): rms "
+           f"{st.result.rms_counts:.2f} counts, {st.result.nfev} evaluations")
+
+
+#: The shapes robustly: from generic starts on a row subsample, then on all clean rows.
+COMMON_PASSES = (
+    Pass("start", entries="subsample", weights="unit", loss="soft_l1", f_scale=START_SCALE_COUNTS,
+         then=_log_start),
+    Pass("robust", entries="subsample", weights="unit", loss="soft_l1",
+         f_scale=SOFT_L1_SCALE_COUNTS, then=after_robust),
+    Pass("huber", entries="candidates", weights="mad_sd", loss="huber", f_scale=HUBER_SCALE_SD,
+         then=after_huber),
+)
+
+#: Each member's passes after the common ones: weighted least squares of its mean.
+MEMBER_PASSES = {
+    "gaussian": (
+        Pass("weighted", entries="used", weights="sd", loss="linear", f_scale=1.0,
+             then=after_weighted),
+    ),
+    "firmware": (
+        Pass("firmware", entries="observed_start", weights="obs_sd", loss="linear", f_scale=1.0,
+             mean="observation", max_nfev=FIRMWARE_FIRST_NFEV, before=start_firmware,
+             then=refit_firmware),
+        Pass("firmware-final", entries="observed", weights="obs_sd", loss="linear", f_scale=1.0,
+             mean="observation", max_nfev=FIRMWARE_MAX_NFEV, then=finish_firmware,
+             when=_going_on),
+    ),
+}
+
+
+def row_stride(samples: Samples) -> int:
+    """Every k-th row keeps the subsample near SUBSAMPLE_ENTRIES entries."""
+    n_rows = len(samples.rows)
+    per_row = max(samples.n_entries / max(n_rows, 1), 1.0)
+    return max(1, int(np.ceil(n_rows * per_row / SUBSAMPLE_ENTRIES)))
+
+
+def first_entries(samples: Samples, top: float | None) -> np.ndarray:
+    """Before any fit: entries measured at least INITIAL_MIN_COUNTS and below the saturation cut."""
+    y = samples.y
+    return (y >= INITIAL_MIN_COUNTS) & ~cuts.saturated(y, None, top, START_SD_COUNTS)

@@ -156,7 +156,9 @@ def test_a_port_that_never_returns_stops_cleanly_with_a_resume_command(tmp_path,
     grid = tmp_path / "grid.toml"
     grid.write_text("range_cm = [10.0, 15.0]\ntheta_deg = [0.0, 30.0, 60.0]\nrepeats = 20\n")
     out = tmp_path / "run"
-    rc = cli_main(["sweep", "--plan", "grid", "--grid", str(grid), "--emulate", "--seed", "5",
+    # seed 3: the first vanish falls after rows are on disk (one during the handshake would
+    # leave no run to resume; which command draws it depends on the seed)
+    rc = cli_main(["sweep", "--plan", "grid", "--grid", str(grid), "--emulate", "--seed", "3",
                    "--world", str(world), "--config", str(cfg), "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 1

@@ -43,9 +43,9 @@ def test_reproduce_quick_end_to_end(tmp_path):
     assert sweeps["heading"]["positions"] == 36
     assert sweeps["range"]["measurements"] + sweeps["range"]["failed"] == \
         sum(p.repeats for p in quick_range)
-    # the default world runs the paper's 264557f console: no sim_clock, so the host cannot read
-    # the emulated rig's time and reports the wall time its engine measured (as on hardware)
-    assert all(0 < r["rig_time_s"] <= r["wall_time_s"] for r in s["sweeps"])
+    # the default world runs the paper's 264557f console, which has no sim_clock: the rig's
+    # time is the emulator's virtual clock (EmulatorHandle.clock), far above the wall time
+    assert all(r["rig_time_s"] > 5 * r["wall_time_s"] > 0 for r in s["sweeps"])
 
     # the manifest records every output with its digest (what --force may remove)
     outputs = json.loads((out / "reproduce.json").read_text())["outputs"]

@@ -231,7 +231,9 @@ def test_run_emulated_on_the_default_world_uses_the_exact_console(tmp_path):
     assert res.status == "complete"
     df = load_run(tmp_path / "run")
     assert (df.status == "ok").all() and (df.power == 255).all()
-    assert df.t_virtual_s.isna().all()                       # 264557f has no sim_clock
+    # 264557f has no sim_clock: the time is the emulated rig's clock, >= 0.75 s a matrix
+    t = df.sort_values("t_wall_s").t_virtual_s.to_numpy()
+    assert (t[3:] - t[:3] >= 3 * 0.75).all()
     dev = read_start(tmp_path / "run")["devices"]["droplet"]
     assert (dev["id"], dev["checksum"], dev["clock"]) == (None, False, False)
     # the probes (get_id, rnb_ck, sim_clock, rnb_n) and the rnb_c after them were paced: the

@@ -36,8 +36,10 @@ def test_small_emulated_sweep_cli(tmp_path, capsys):
     df = load_run(out)
     assert sorted(zip(df.point, df["repeat"])) == planned_pairs(out)
     assert (df.status == "ok").mean() > 0.9
-    # the default world runs the paper's 264557f console: no sim_clock, no checksums
-    assert df.t_virtual_s.isna().all() and (df.power == 255).all()
+    # the default world runs the paper's 264557f console: no sim_clock, no checksums; the
+    # virtual time comes from the emulated rig's clock and grows with every matrix
+    assert df.t_virtual_s.notna().all() and (df.power == 255).all()
+    assert df.sort_values("t_wall_s").t_virtual_s.is_monotonic_increasing
     # the rig really turned: the brightest sensor follows theta
     ok = df[df.status == "ok"]
     assert ok.theta_deg.nunique() == 8

@@ -199,14 +199,15 @@ def figures(report) -> dict:
 
 
 def save_figures(report, directory: str | Path, formats=("png", "svg")) -> list[Path]:
-    """Write fig4a/4b/4c as PNG and SVG into ``directory`` (created, each file atomically);
-    the paths written."""
+    """Write fig4a/4b/4c and the noise figures (fignoise-<power>) as PNG and SVG into
+    ``directory`` (created, each file atomically); the paths written."""
+    from calibration.noise_figures import noise_figures
     d = Path(directory)
     if d.exists() and not d.is_dir():
         raise InputError(f"{d}: not a directory")
     d.mkdir(parents=True, exist_ok=True)
     out = []
-    for name, fig in figures(report).items():
+    for name, fig in {**figures(report), **noise_figures(report)}.items():
         for fmt in formats:
             p = d / f"fig{name}.{fmt}"
             write_atomic_with(p, lambda tmp, fig=fig, fmt=fmt: fig.savefig(tmp, format=fmt, dpi=150))

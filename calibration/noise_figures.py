@@ -77,6 +77,17 @@ def noise_figure(report, power: int, *, seed: int = 0) -> Figure:
     return fig
 
 
+CAPTION = ("Noise model at power {power}: the reported entry against the fitted noise-free "
+           "intensity (data: mean \u00b1 1 sd in bins; the fitted observation model's mean and "
+           "\u00b11 sd band), and a QQ plot of the standardised residuals.")
+
+
 def noise_figures(report) -> dict:
-    """{"noise-<power>": Figure} for every emitter power of the fit."""
-    return {f"noise-{p}": noise_figure(report, p) for p in report.samples.powers}
+    """{"noise-<power>": Figure} for every emitter power of the fit (each labelled with its
+    caption, which the report shows)."""
+    out = {}
+    for p in report.samples.powers:
+        fig = noise_figure(report, p)
+        fig.set_label(CAPTION.format(power=p))
+        out[f"noise-{p}"] = fig
+    return out

@@ -170,13 +170,23 @@ def fit_tables(report) -> dict[str, pd.DataFrame]:
 def calibration_parts(report) -> dict:
     """The ReportData fields of a FitReport: fits (the fit tables with standard errors),
     fit_stats (goodness of fit and each stand-in's deltas), fit_text (the text report), noise
-    (the noise model) and calibration_figures (Figs. 4a-4c, calibration.figures)."""
+    (the observation model and how it was chosen), calibration_figures (Figs. 4a-4c,
+    calibration.figures) and noise_figures (entry against intensity and QQ, per power)."""
     from calibration.figures import figures as figure_4
+    from calibration.noise_figures import noise_figures
 
     stats = {"joint fit": report.fit.summary()}
     for s in report.stand_ins:
         stats[f"stand-in for {s.factor}: {s.family}"] = {
             "delta AIC": s.delta_aic, "delta BIC": s.delta_bic,
             "delta rms (counts)": s.delta_rms_counts}
-    return {"fits": fit_tables(report), "fit_stats": stats, "noise": report.noise.to_dict(),
-            "fit_text": fit_report_text(report), "calibration_figures": figure_4(report)}
+    noise = {**report.noise.to_dict(), "observation": report.models.noise.to_dict()}
+    choice = getattr(report, "observation_choice", None) or {}
+    if choice:
+        noise["chosen"] = choice.get("chosen")
+        noise["how"] = "forced" if choice.get("forced") else "AIC"
+        for name, c in (choice.get("candidates") or {}).items():
+            noise[f"AIC ({name})"] = c.get("aic")
+    return {"fits": fit_tables(report), "fit_stats": stats, "noise": noise,
+            "fit_text": fit_report_text(report), "calibration_figures": figure_4(report),
+            "noise_figures": noise_figures(report)}

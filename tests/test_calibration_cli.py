@@ -144,7 +144,8 @@ def test_figures_draw_model_data_and_stand_ins(tmp_path, small_report):
     thin = [ln.get_linewidth() for ln in figs["4c"].axes[0].get_lines() if ln.get_linestyle() == "-"]
     assert min(thin) < max(thin)                    # the low-power model is the thin line
     paths = save_figures(small_report, tmp_path / "figs")
-    assert sorted(p.name for p in paths) == sorted(f"fig4{x}.{e}" for x in "abc" for e in ("png", "svg"))
+    names = [f"4{x}" for x in "abc"] + [f"noise-{p}" for p in small_report.samples.powers]
+    assert sorted(p.name for p in paths) == sorted(f"fig{n}.{e}" for n in names for e in ("png", "svg"))
     assert all(p.stat().st_size > 1000 for p in paths)
 
 

@@ -32,7 +32,9 @@ def test_reproduce_quick_end_to_end(tmp_path):
     models = ModelSet.load(out / "models.json")
     assert models.powers == [250, 255]
     page = (out / "report" / "index.html").read_text()
-    assert "Quick run" in page and page.count("<img ") == 6
+    # Figs. 4a-c and 5-7, and the noise model's figure for each of the two powers
+    assert "Quick run" in page and page.count("<img ") == 6 + 2
+    assert "Noise model at power 250" in page and "Noise model at power 255" in page
     assert "http://" not in page and "https://" not in page
     s = json.loads((out / "summary.json").read_text())
     assert [c["id"] for c in s["claims"]] == ["C1", "C2", "C3", "C4", "C5"]

@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["write_atomic", "write_atomic_with", "fsync_dir"]
+__all__ = ["write_atomic", "write_atomic_with", "fsync_dir", "check_output_file"]
 
 FILE_MODE = 0o644
 
@@ -75,3 +75,20 @@ def write_atomic(path: str | os.PathLike, data: str | bytes, *, mode: int = FILE
     payload = data.encode("utf-8") if isinstance(data, str) else bytes(data)
     return write_atomic_with(path, lambda tmp: tmp.write_bytes(payload), mode=mode,
                              exclusive=exclusive)
+
+
+def check_output_file(path: str | os.PathLike, *, force: bool) -> Path:
+    """Before a command writes the file ``path``: an InputError naming it when it exists (unless
+    ``force``), is a directory, or its directory is missing, a file, or not writable."""
+    from analysis.errors import InputError
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise InputError(f"{p}: is a directory")
+    if (p.exists() or p.is_symlink()) and not force:
+        raise InputError(f"{p}: already exists (use --force to overwrite)")
+    if not parent.is_dir():
+        raise InputError(f"{parent}: {'not a directory' if parent.exists() else 'no such directory'}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{parent}: not writable")
+    return p

@@ -72,6 +72,7 @@ class Model:
 
     family: ClassVar[str]
     kind: ClassVar[str]  # "angular" or "amplitude"
+    positive: ClassVar[tuple[str, ...]] = ()  # parameters a models file must give > 0
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -232,6 +233,7 @@ class OffsetInverseSquare(Model):
     r0: float = 3.0
     c: float = -1.0
     family: ClassVar[str] = "offset-inverse-square"
+    positive: ClassVar[tuple[str, ...]] = ("a",)
     kind: ClassVar[str] = "amplitude"
 
     def __call__(self, r):
@@ -263,6 +265,7 @@ class InverseSquare(Model):
 
     a: float = 14000.0
     family: ClassVar[str] = "inverse-square"
+    positive: ClassVar[tuple[str, ...]] = ("a",)
     kind: ClassVar[str] = "amplitude"
 
     def __call__(self, r):
@@ -283,6 +286,7 @@ class Exponential(Model):
     a: float = 1000.0
     s: float = 5.0
     family: ClassVar[str] = "exp"
+    positive: ClassVar[tuple[str, ...]] = ("a", "s")
     kind: ClassVar[str] = "amplitude"
 
     def __call__(self, r):
@@ -310,6 +314,8 @@ def model_from_dict(d: dict, where: str = "model") -> Model:
         raise InputError(f"{where}: unknown family {fam!r} (known: {', '.join(sorted(FAMILIES))})")
     cls = FAMILIES[fam]
     params = d.get("params", {})
+    if not isinstance(params, dict):
+        raise InputError(f"{where}: params must be a table of numbers, got {params!r}")
     names = [f.name for f in fields(cls)]
     unknown = set(params) - set(names)
     if unknown:
@@ -319,6 +325,8 @@ def model_from_dict(d: dict, where: str = "model") -> Model:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
             raise InputError(f"{where}: parameter {k} must be a finite number, got {v!r}")
         vals[k] = float(v)
+        if k in cls.positive and not v > 0:
+            raise InputError(f"{where}: parameter {k} must be > 0, got {v!r}")
     model = cls(**vals)
     if hasattr(model, "breakpoint"):
         model.breakpoint  # noqa: B018  (raises when the branches never meet)
@@ -336,6 +344,9 @@ NoiseModel = Gaussian
 def _per_unit(values, n: int, what: str, default: float):
     if values is None:
         return None
+    items = values if isinstance(values, (list, tuple, np.ndarray)) else [values]
+    if not all(isinstance(v, (int, float, np.number)) and not isinstance(v, bool) for v in items):
+        raise InputError(f"units: {what} must be {n} finite numbers, got {values!r}")
     arr = np.asarray(values, dtype=float)
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
@@ -448,7 +459,10 @@ class ModelSet:
         for key in ("sensor", "emitter", "amplitude"):
             if key not in d:
                 raise InputError(f"{where}: missing '{key}'")
-        platform = Platform.from_dict(d["platform"]) if "platform" in d else Platform.droplet()
+        try:
+            platform = Platform.from_dict(d["platform"]) if "platform" in d else Platform.droplet()
+        except InputError as exc:
+            raise InputError(f"{where}: {exc}") from None
         amp = d["amplitude"]
         if not isinstance(amp, dict) or not amp:
             raise InputError(f"{where}: 'amplitude' must map power bytes to models")
@@ -465,7 +479,9 @@ class ModelSet:
         if ceiling is not None and (isinstance(ceiling, bool) or not isinstance(ceiling, (int, float))
                                     or not np.isfinite(ceiling) or ceiling <= 0):
             raise InputError(f"{where}: adc_ceiling must be a positive number or null, got {ceiling!r}")
-        units = d.get("units", {}) or {}
+        units = {} if d.get("units") is None else d["units"]
+        if not isinstance(units, dict):
+            raise InputError(f"{where}: units must be a table, got {units!r}")
         offs = units.get("sensor_offset_deg")
         known = {"format", "version", "platform", "sensor", "emitter", "amplitude", "noise",
                  "observation", "adc_ceiling", "units"}
@@ -480,10 +496,11 @@ class ModelSet:
             amplitude_models=amps,
             noise=observation,
             adc_ceiling=None if ceiling is None else float(ceiling),
-            sensor_gain=_per_unit(units.get("sensor_gain"), platform.n, "sensor_gain", 1.0),
-            emitter_gain=_per_unit(units.get("emitter_gain"), platform.n, "emitter_gain", 1.0),
+            sensor_gain=_per_unit(units.get("sensor_gain"), platform.n, f"sensor_gain ({where})", 1.0),
+            emitter_gain=_per_unit(units.get("emitter_gain"), platform.n, f"emitter_gain ({where})", 1.0),
             sensor_offset_rad=None if offs is None else _per_unit(
-                np.deg2rad(np.asarray(offs, dtype=float)), platform.n, "sensor_offset_deg", 0.0),
+                np.deg2rad(_per_unit(offs, platform.n, f"sensor_offset_deg ({where})", np.nan)),
+                platform.n, "sensor_offset_deg", 0.0),
             extra={k: v for k, v in d.items() if k not in known},
         )
 
@@ -500,7 +517,9 @@ class ModelSet:
             return cls.published()
         p = Path(path)
         try:
-            text = p.read_text()
+            text = p.read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise InputError(f"models file {p}: not UTF-8 text (byte {exc.start})") from None
         except OSError as exc:
             raise InputError(f"cannot read models file {p}: {exc.strerror or exc}") from None
         try:

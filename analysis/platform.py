@@ -38,6 +38,8 @@ class Platform:
             raise InputError(f"platform: n must be >= 3, got {self.n}")
         if len(self.angles_rad) != self.n:
             raise InputError(f"platform: {len(self.angles_rad)} angles for n = {self.n}")
+        if len(set(np.round(np.mod(self.angles_rad, 2 * np.pi), 9))) != self.n:
+            raise InputError("platform: angles_deg must be n different directions")
         if not self.rho_cm > 0:
             raise InputError(f"platform: rho_cm must be > 0, got {self.rho_cm}")
         if not self.body_diameter_cm >= 2 * self.rho_cm:
@@ -78,5 +80,7 @@ class Platform:
             return cls(int(d["n"]), float(d["rho_cm"]),
                        tuple(float(np.deg2rad(a)) for a in d["angles_deg"]),
                        float(d.get("body_diameter_cm", 4.4)))
+        except InputError:
+            raise
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"platform: {exc}") from None

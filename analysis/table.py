@@ -28,18 +28,42 @@ def table_format(path: str | Path) -> str:
 
 def _check_last_csv_line(p: Path, columns: int, rows: int) -> None:
     """A CSV cut short (a crash, a partial copy) ends in a row with too few fields, which
-    pandas fills with NaN silently: refuse it, naming the line."""
+    pandas fills with NaN silently: refuse it, naming the line. A cut inside the last field
+    leaves every field there; what shows it is the missing line end (every CSV writer ends
+    its rows with one): refuse a last row without it, unless it ends in a closed quote."""
     if rows == 0:
         return
     with open(p, "rb") as fh:
         fh.seek(0, os.SEEK_END)
         fh.seek(max(0, fh.tell() - 65536))
-        tail = fh.read().decode("utf-8", "replace").rstrip("\r\n").rsplit("\n", 1)[-1]
+        raw = fh.read()
+        tail = raw.decode("utf-8", "replace").rstrip("\r\n").rsplit("\n", 1)[-1]
+    if not raw.endswith((b"\n", b"\r")) and not raw.endswith(b'"'):
+        raise InputError(f"{p}: the last line has no line end, so its last field may be cut "
+                         "(a truncated file? if it is complete, end it with a newline)")
     import csv
     fields = next(csv.reader([tail]), [])
     if len(fields) < columns:
         raise InputError(f"{p}: the last line has {len(fields)} of {columns} fields "
                          "(a truncated file?)")
+
+
+def _check_csv_header(p: Path) -> None:
+    """pandas renames a repeated column name (``a``, ``a.1``): refuse it, naming the column."""
+    import csv
+    with open(p, newline="", encoding="utf-8", errors="replace") as fh:
+        names = next(csv.reader(fh), [])
+    seen = set()
+    for name in names:
+        if name in seen:
+            raise InputError(f"{p}: column {name!r} appears more than once in the header")
+        seen.add(name)
+
+
+def _check_duplicate_columns(p: Path, df: pd.DataFrame) -> None:
+    dup = df.columns[df.columns.duplicated()]
+    if len(dup):
+        raise InputError(f"{p}: column {dup[0]!r} appears more than once")
 
 
 def read_table(path: str | Path) -> pd.DataFrame:
@@ -50,10 +74,15 @@ def read_table(path: str | Path) -> pd.DataFrame:
         raise InputError(f"{p}: no such file")
     try:
         if fmt == "parquet":
-            return pd.read_parquet(p)
+            df = pd.read_parquet(p, page_checksum_verification=True)
+            _check_duplicate_columns(p, df)
+            return df
         df = pd.read_csv(p)
+        _check_csv_header(p)
         _check_last_csv_line(p, len(df.columns), len(df))
         return df
+    except InputError:
+        raise
     except (OSError, ValueError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise InputError(f"{p}: cannot read as {fmt}: {first}") from None
@@ -71,11 +100,13 @@ def matrices_from_frame(df: pd.DataFrame, n: int = 6) -> np.ndarray:
         more = f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""
         raise InputError(f"missing intensity column(s) {', '.join(missing[:3])}{more}")
     block = df[cols]
-    bad = [c for c in cols if not pd.api.types.is_numeric_dtype(block[c])]
+    # a table of no rows (a header alone) has untyped columns: nothing in them is text
+    bad = [c for c in cols if len(block) and not pd.api.types.is_numeric_dtype(block[c])]
     if bad:
         col = bad[0]
         values = pd.to_numeric(block[col], errors="coerce")
-        row = int(np.flatnonzero(values.isna() & block[col].notna())[0]) if len(values) else 0
+        text = np.flatnonzero(values.isna() & block[col].notna())
+        row = int(text[0]) if len(text) else 0      # else numbers stored as text: row 0 shows it
         raise InputError(f"column {col} is not numeric (row {row}: {block[col].iloc[row]!r})")
     return block.to_numpy(dtype=float).reshape(len(df), n, n)
 

@@ -31,7 +31,7 @@ def read_run_dir(path: str | Path) -> pd.DataFrame:
     frames = []
     for part in parts:
         try:
-            frames.append(pd.read_parquet(part))
+            frames.append(pd.read_parquet(part, page_checksum_verification=True))
         except Exception as exc:  # pyarrow raises its own types for truncated or foreign files
             first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise InputError(f"{part}: cannot read as parquet: {first}") from None

@@ -53,6 +53,10 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 0
+    except OSError as exc:       # the system refused (disk full, permissions): not a bug
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"droplet-rig: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

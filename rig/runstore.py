@@ -161,7 +161,7 @@ def _read_part(p: Path, columns: list[str] | None = None) -> pa.Table:
         if not kind(schema.field(i).type):
             raise InputError(f"{p}: not a run part (column {name!r} is {schema.field(i).type})")
     try:
-        return pq.read_table(p, columns=columns)
+        return pq.read_table(p, columns=columns, page_checksum_verification=True)
     except (pa.ArrowException, OSError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"{p}: unreadable part: {first}") from None
@@ -296,10 +296,39 @@ class RunStore:
         _write_json_atomic(self.path / "stop.json", {"status": status, **counts})
 
 
+def _start_fault(start: dict[str, Any]) -> str | None:
+    """What is wrong with start.json's shape, naming the key (None: nothing)."""
+    plan = start.get("plan")
+    if not isinstance(plan, dict):
+        return "plan: missing or not an object"
+    if not isinstance(plan.get("name"), str):
+        return "plan.name: missing or not a string"
+    if not isinstance(plan.get("params"), dict):
+        return "plan.params: missing or not an object"
+    config = start.get("config", {})
+    if not isinstance(config, dict) or not all(isinstance(v, dict) for v in config.values()):
+        return "config: not an object of tables"
+    emu = start.get("emulator")
+    if emu is not None:
+        if not isinstance(emu, dict):
+            return "emulator: not an object"
+        for key, kinds in (("world", (str,)), ("seed", (int,)), ("speedup", (int, float)),
+                           ("faults", (dict,))):
+            v = emu.get(key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, kinds)):
+                return f"emulator.{key}: not a {kinds[0].__name__} or null"
+    return None
+
+
 def read_start(path: str | Path) -> dict[str, Any]:
+    """A run's start.json, its shape checked (InputError naming the key)."""
     path = Path(path)
     _check_run_dir(path)
-    return _read_json(path / "start.json")
+    start = _read_json(path / "start.json")
+    bad = _start_fault(start)
+    if bad:
+        raise InputError(f"{path / 'start.json'}: {bad}")
+    return start
 
 
 def read_stop(path: str | Path) -> dict[str, Any] | None:
@@ -312,11 +341,15 @@ def read_events(path: str | Path) -> list[dict[str, Any]]:
     if not p.exists():
         return []
     out = []
-    for line in p.read_text(encoding="utf-8").splitlines():
+    for n, line in enumerate(p.read_bytes().splitlines(), 1):
         try:
-            out.append(json.loads(line))
+            rec = json.loads(line.decode("utf-8"))
+        except UnicodeDecodeError:      # lines are written as ASCII: a cut never makes this
+            raise InputError(f"{p}: line {n} is not UTF-8 text") from None
         except json.JSONDecodeError:
             continue  # a line cut by a crash
+        if isinstance(rec, dict):
+            out.append(rec)
     return out
 
 

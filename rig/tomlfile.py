@@ -20,6 +20,8 @@ def load_toml(path: str | Path, what: str, parse: Callable[[dict[str, Any]], T])
             data = tomllib.load(fh)
     except FileNotFoundError:
         raise InputError(f"{p}: no such {what}") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{p}: not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{p}: not valid TOML: {exc}") from None
     except OSError as exc:

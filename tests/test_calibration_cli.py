@@ -184,10 +184,13 @@ def test_cli_refuses_to_overwrite(tmp_path, run_dirs, capsys):
 
 
 def test_cli_all_rows_failed(tmp_path, small_runs, capsys):
-    f = small_runs[0].copy()
-    f["status"] = "failed"
-    write_run_dir(tmp_path / "failed", f)
-    rc = main(["fit", str(tmp_path / "failed"), "-o", str(tmp_path / "m.json")])
+    dirs = []
+    for k, run in enumerate(small_runs):        # every calibration sweep, every row failed
+        f = run.copy()
+        f["status"] = "failed"
+        write_run_dir(tmp_path / f"failed{k}", f)
+        dirs.append(str(tmp_path / f"failed{k}"))
+    rc = main(["fit", *dirs, "-o", str(tmp_path / "m.json")])
     assert "no usable rows" in _one_line_error(capsys, rc)
     assert not (tmp_path / "m.json").exists()
 

@@ -27,7 +27,7 @@ def table():
 def test_csv_to_stdout(tmp_path, table, capsys):
     src = tmp_path / "in.csv"
     table.to_csv(src, index=False)
-    assert main(["estimate", str(src)]) == 0
+    assert main(["estimate", str(src), "--adc-ceiling", "1e6"]) == 0   # unclipped intensities
     out = pd.read_csv(pd.io.common.StringIO(capsys.readouterr().out))
     assert list(out.columns[: len(table.columns)]) == list(table.columns)
     assert list(out["tag"]) == list(table["tag"])
@@ -54,10 +54,11 @@ def test_power_column_is_used(tmp_path, table):
     out = tmp_path / "out.csv"
     assert main(["estimate", str(src), "-o", str(out)]) == 0
     r250 = pd.read_csv(out)["est_range_cm"]
-    assert main(["estimate", str(tmp_path / "in.csv"), "-o", str(out), "--power", "255"]) == 0
+    assert main(["estimate", str(tmp_path / "in.csv"), "-o", str(out), "--power", "255",
+                 "--force"]) == 0
     assert np.allclose(pd.read_csv(out)["est_range_cm"], r250, equal_nan=True)  # column wins
     df.drop(columns="power").to_csv(src, index=False)
-    assert main(["estimate", str(src), "-o", str(out)]) == 0
+    assert main(["estimate", str(src), "-o", str(out), "--force"]) == 0
     assert not np.allclose(pd.read_csv(out)["est_range_cm"], r250, equal_nan=True)
 
 

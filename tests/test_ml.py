@@ -474,7 +474,8 @@ def test_cli_ml_with_crlb(tmp_path, published, capsys):
     src = tmp_path / "in.csv"
     write_table(df, src)
     dst = tmp_path / "out.csv"
-    assert main(["estimate", str(src), "--method", "ml", "--crlb", "-o", str(dst)]) == 0
+    assert main(["estimate", str(src), "--method", "ml", "--crlb", "-o", str(dst),
+                 "--adc-ceiling", "1e6"]) == 0          # the forward model's unclipped intensities
     out = pd.read_csv(dst)
     assert out["label"].tolist() == ["a", "b", "c", "d"]
     assert out["est_flag"].tolist() == ["ok", "ok", "ok", "no_signal"]

@@ -89,13 +89,16 @@ def test_degenerate_input_gives_nan_and_a_reason(published, method):
         np.where(np.eye(6) > 0, np.nan, good),              # NaN
         np.where(np.eye(6) > 0, np.inf, good),              # infinite
         np.full((6, 6), 180.0),                             # every entry at the ceiling
-        good,
+        np.where(np.eye(6) > 0, 1e308, good),               # above what the ADC can report
+        np.minimum(good, 180.0),                            # as the ADC reports it
     ])
     est = ESTIMATORS[method](batch, ceiling_models)
-    assert list(est.flag) == [Flag.NO_SIGNAL, Flag.NEGATIVE, Flag.NAN, Flag.NAN, Flag.SATURATED, Flag.OK]
-    assert np.all(np.isnan(est.range_cm[:5])) and np.all(np.isnan(est.bearing[:5]))
-    assert np.isfinite(est.range_cm[5])
-    assert list(est.flag_names[:2]) == ["no_signal", "negative"]
+    assert list(est.flag) == [Flag.NO_SIGNAL, Flag.NEGATIVE, Flag.NOT_FINITE, Flag.NOT_FINITE,
+                              Flag.SATURATED, Flag.OUT_OF_RANGE, Flag.OK]
+    assert np.all(np.isnan(est.range_cm[:6])) and np.all(np.isnan(est.bearing[:6]))
+    assert np.isfinite(est.range_cm[6])
+    assert list(est.flag_names[:3]) == ["no_signal", "negative", "not_finite"]
+    assert est.flag_names[5] == "out_of_range"
 
 
 def test_intensity_no_distance_explains_is_flagged(published):

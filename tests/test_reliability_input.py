@@ -179,7 +179,7 @@ def test_estimate_rejects_bad_tables(good_run, tmp_path, capsys, make, word):
     src = make(good_run, tmp_path)
     existing = tmp_path / "out.csv"
     existing.write_text("keep me\n")
-    one_line_error(capsys, ["estimate", src, "-o", existing], must=(word,))
+    one_line_error(capsys, ["estimate", src, "-o", existing, "--force"], must=(word,))
     assert existing.read_text() == "keep me\n"
 
 

@@ -14,15 +14,28 @@ class Flag(IntEnum):
     """Why an estimate is NaN (OK: it is not)."""
 
     OK = 0
-    NAN = 1            # a NaN or infinite entry
+    NOT_FINITE = 1     # a NaN or infinite entry (named so that pandas does not read it as NaN)
     NEGATIVE = 2       # a negative entry
     NO_SIGNAL = 3      # every entry zero
     SATURATED = 4      # every entry at the ADC ceiling
     OUT_OF_MODEL = 5   # no distance of the amplitude model explains the intensity
     NO_CONVERGENCE = 6  # an iterative estimator did not converge
+    OUT_OF_RANGE = 7   # an entry above what the ADC can report (the models' ceiling)
+    NAN = 1            # the old name of NOT_FINITE (an alias: code 1 is still "not_finite")
 
 
 FLAG_NAMES = {f.value: f.name.lower() for f in Flag}
+
+#: The largest entry a result line can carry (one byte, counts): the ceiling of a table of
+#: reported matrices when the models give none (their unclipped intensities may exceed it).
+REPORTABLE_MAX = 255.0
+
+
+def above_ceiling(flat: np.ndarray, ceiling: float) -> np.ndarray:
+    """Per row of ``flat`` (..., k): whether an entry exceeds ``ceiling`` (counts), which no
+    ADC reading can give. Non-finite entries are not counted here (they are NOT_FINITE)."""
+    with np.errstate(invalid="ignore"):
+        return (np.where(np.isfinite(flat), flat, 0.0) > ceiling).any(axis=-1)
 
 
 @dataclass
@@ -51,7 +64,8 @@ def as_matrices(L, n: int) -> np.ndarray:
 
 
 def screen(L: np.ndarray, adc_ceiling=None) -> np.ndarray:
-    """Flag codes (batch shape) for degenerate matrices; Flag.OK where usable.
+    """Flag codes (batch shape) for degenerate matrices; Flag.OK where usable. With a ceiling
+    (counts), a matrix with an entry above it is OUT_OF_RANGE.
 
     Whole-batch checks first, so a clean batch costs one pass and a row-sum.
     """
@@ -61,7 +75,7 @@ def screen(L: np.ndarray, adc_ceiling=None) -> np.ndarray:
         total = np.einsum("...k->...", flat)
         if not np.isfinite(total).all():
             finite = np.isfinite(flat).all(axis=-1)
-            flag[~finite] = Flag.NAN
+            flag[~finite] = Flag.NOT_FINITE
             flat = np.where(np.isfinite(flat), flat, 0.0)
         if flat.size and flat.min() < 0:
             flag[(flag == Flag.OK) & (flat < 0).any(axis=-1)] = Flag.NEGATIVE
@@ -69,12 +83,13 @@ def screen(L: np.ndarray, adc_ceiling=None) -> np.ndarray:
         flag[(flag == Flag.OK) & (np.einsum("...k->...", flat) <= 0)] = Flag.NO_SIGNAL
         if adc_ceiling is not None and flat.size and flat.max() >= adc_ceiling:
             flag[(flag == Flag.OK) & (flat.min(axis=-1) >= adc_ceiling)] = Flag.SATURATED
+            flag[(flag == Flag.OK) & above_ceiling(flat, adc_ceiling)] = Flag.OUT_OF_RANGE
     return flag
 
 
 def finite_or_zero(L: np.ndarray, flag: np.ndarray) -> np.ndarray:
     """L with non-finite entries replaced by 0 (a copy only when there are any)."""
-    if np.any(flag == Flag.NAN):
+    if np.any(flag == Flag.NOT_FINITE):
         return np.where(np.isfinite(L), L, 0.0)
     return L
 

@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 from analysis.errors import InputError
+from analysis.files import check_output_file
 from rig.runstore import load_run
 
 NAME = "export"
@@ -20,16 +21,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    dest = Path(args.csv)
-    if dest.exists() and not args.force:
-        raise InputError(f"{dest}: already exists (use --force to overwrite)")
-    if not dest.parent.is_dir():
-        raise InputError(f"{dest.parent}: no such directory")
+    dest = check_output_file(args.csv, force=args.force)
     df = load_run(args.rundir)
     tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
     try:
         df.to_csv(tmp, index=False)
         os.replace(tmp, dest)
+    except OSError as exc:
+        raise InputError(f"{dest}: cannot write: {exc.strerror or exc}") from None
     finally:
         if tmp.exists():
             tmp.unlink()

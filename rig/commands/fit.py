@@ -8,6 +8,7 @@ import tempfile
 from pathlib import Path
 
 from analysis.errors import InputError
+from analysis.files import check_output_file
 
 NAME = "fit"
 HELP = "fit the sensor, emitter, amplitude and noise models (and per-unit gains) to sweep runs"
@@ -49,12 +50,7 @@ def run(args) -> int:
     out = Path(args.output)
     targets = [out] + ([Path(args.report)] if args.report else [])
     for t in targets:
-        if t.exists() and not args.force:
-            raise InputError(f"{t} exists (use --force to overwrite)")
-        if t.exists() and t.is_dir():
-            raise InputError(f"{t} is a directory")
-        if not t.parent.is_dir():
-            raise InputError(f"{t.parent}: no such directory")
+        check_output_file(t, force=args.force)
     if args.figures and Path(args.figures).exists() and not Path(args.figures).is_dir():
         raise InputError(f"{args.figures}: not a directory")
     if args.adc_ceiling is not None and not args.adc_ceiling > 0:
@@ -64,20 +60,42 @@ def run(args) -> int:
         print(msg, file=sys.stderr, flush=True)
 
     frames = load_runs(args.runs, reader=_reader())
+    _check_sweeps(frames)
     progress(f"fit: read {sum(len(f) for f in frames)} rows from {len(frames)} run(s)")
     report = fit_runs(frames, adc_ceiling=args.adc_ceiling, fit_units=not args.no_units,
                       offset_gauge=args.offset_gauge, stand_ins=not args.no_stand_ins, progress=progress)
     text = fit_report_text(report)
-    save_models(report, out, force=args.force)
-    progress(f"fit: wrote {out}")
-    if args.report:
-        _write_text(Path(args.report), text)
-        progress(f"fit: wrote {args.report}")
-    if args.figures:
-        from calibration.figures import save_figures
-        paths = save_figures(report, args.figures)
-        progress(f"fit: wrote {len(paths)} figure files to {args.figures}")
+    try:
+        save_models(report, out, force=args.force)
+        progress(f"fit: wrote {out}")
+        if args.report:
+            _write_text(Path(args.report), text)
+            progress(f"fit: wrote {args.report}")
+        if args.figures:
+            from calibration.figures import save_figures
+            paths = save_figures(report, args.figures)
+            progress(f"fit: wrote {len(paths)} figure files to {args.figures}")
+    except OSError as exc:
+        raise InputError(f"{exc.filename or out}: cannot write: {exc.strerror or exc}") from None
     return 0
+
+
+#: The calibration sweeps the fit needs (any one of each group): S, E and A are fitted jointly,
+#: and each is seen only through the sweep that moves its argument.
+NEEDED_SWEEPS = (("sensor",), ("emitter",), ("amplitude", "amplitude-low"))
+
+
+def _check_sweeps(frames) -> None:
+    """An InputError saying which calibration sweeps are missing from the runs given."""
+    have = set()
+    for f in frames:
+        if "sweep" in f.columns:
+            have.update(str(s) for s in f["sweep"].unique())
+    missing = [" or ".join(g) for g in NEEDED_SWEEPS if not have & set(g)]
+    if missing:
+        raise InputError("fit needs the calibration sweeps sensor, emitter and amplitude "
+                         "(amplitude-low for power 250); missing: " + ", ".join(missing)
+                         + f" (the runs given hold: {', '.join(sorted(have)) or 'no sweep column'})")
 
 
 def _write_text(path: Path, text: str) -> None:

@@ -101,12 +101,16 @@ def _repeats(p: dict[str, Any]) -> int:
 def _steps(start: float, stop: float, step: float) -> list[float]:
     """start, start+step, ..., stop (inclusive within 1e-9), computed without drift."""
     n = int(math.floor((stop - start) / step + 1e-9))
+    if n > MAX_GRID_POINTS:
+        raise InputError(f"a step of {step!r} from {start!r} to {stop!r} makes {n} values")
     return [round(start + k * step, 10) for k in range(n + 1)]
 
 
 def _circle(step_deg: float) -> list[float]:
     """Angles over (-180, 180] in `step_deg` steps, ending at 180."""
     n = int(round(360.0 / step_deg))
+    if n > MAX_GRID_POINTS:
+        raise InputError(f"step_deg {step_deg!r} makes {n} angles")
     return [round(180.0 - step_deg * (n - 1 - k), 10) for k in range(n)]
 
 
@@ -274,7 +278,15 @@ def plan_from_params(name: str, params: dict[str, Any]) -> Plan:
     p = dict(spec.defaults)
     p.update(params)
     _check_common(p)
-    return Plan(name=name, params=p, build=spec.build)
+    plan = Plan(name=name, params=p, build=spec.build)
+    try:                                  # start.json is a file: its parameters may be anything
+        for _ in plan.points():
+            pass
+    except InputError as exc:
+        raise InputError(f"plan {name!r}: {exc}") from None
+    except (TypeError, ValueError, KeyError, IndexError, ArithmeticError) as exc:
+        raise InputError(f"plan {name!r}: the recorded parameters make no plan ({exc})") from None
+    return plan
 
 
 def _check_common(p: dict[str, Any]) -> None:

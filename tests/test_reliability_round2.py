@@ -89,6 +89,18 @@ def test_estimate_does_not_overwrite_without_force(runs, tmp_path, capsys):
     assert len(pd.read_csv(out)) == 12
 
 
+def test_an_os_error_while_working_is_one_line(runs, tmp_path, capsys, monkeypatch):
+    """What the system refuses mid-command (here: a disk full while reading) is one line,
+    exit 1, not a traceback."""
+    import rig.commands.export as export
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device", str(tmp_path / "x"))
+    monkeypatch.setattr(export, "load_run", full)
+    one_line_error(capsys, ["export", runs / "grid", "--csv", tmp_path / "o.csv"], rc_expected=1,
+                   must=("No space left on device",))
+
+
 # -- item 6: files that are not UTF-8 -----------------------------------------------------------
 @pytest.mark.parametrize("kind", ["grid", "config", "world"])
 def test_toml_files_with_invalid_utf8(tmp_path, capsys, kind):

@@ -310,7 +310,7 @@ def model_from_dict(d: dict, where: str = "model") -> Model:
     if not isinstance(d, dict) or "family" not in d:
         raise InputError(f"{where}: expected a table with 'family' and 'params'")
     fam = d["family"]
-    if fam not in FAMILIES:
+    if not isinstance(fam, str) or fam not in FAMILIES:
         raise InputError(f"{where}: unknown family {fam!r} (known: {', '.join(sorted(FAMILIES))})")
     cls = FAMILIES[fam]
     params = d.get("params", {})

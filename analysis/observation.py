@@ -493,7 +493,7 @@ def observation_from_dict(d, where: str = "observation") -> ObservationModel:
     if not isinstance(d, dict):
         raise InputError(f"{where}: expected a table with 'model' and its parameters, got {d!r}")
     name = d.get("model")
-    if name not in OBSERVATION_MODELS:
+    if not isinstance(name, str) or name not in OBSERVATION_MODELS:
         raise InputError(f"{where}: model must be one of {', '.join(sorted(OBSERVATION_MODELS))}, "
                          f"got {name!r}")
     return OBSERVATION_MODELS[name].from_dict(d, where)

@@ -212,7 +212,7 @@ def test_fuzz_estimators_long(rows, power):
 # Each case runs the real CLI in-process (``rig.cli.main``) on a mutated input: it must return
 # 0, 1, 2, 3 or 130 with no exception escaping, and a failure is one line on stderr. A few dozen
 # cases each in the suite; CLI_LONG each in the ``long`` variants (5 fuzzers: 10,000 in all).
-CLI_SUITE, CLI_LONG = 40, int(__import__("os").environ.get("CLI_LONG", 2_000))
+CLI_SUITE, CLI_LONG = 40, 2_000
 CLI_EXAMPLE_S = 10.0
 EXIT_CODES = {0, 1, 2, 3, 130}
 
@@ -494,7 +494,8 @@ def check_options(inputs, command: str, words: list[str]) -> None:
         argv.insert(1, str(d / "table.csv" if command == "estimate" else d / "run"))
     if command == "sweep" and "--dry-run" not in argv:
         argv.append("--dry-run")               # nothing moves, no emulator starts
-    run_cli_case(argv)
+    with contextlib.chdir(d):                  # a relative output lands in the scratch directory
+        run_cli_case(argv)
 
 
 OPTION_CASES = (st.sampled_from(["estimate", "runs", "export", "fit", "sweep"]),

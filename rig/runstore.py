@@ -313,10 +313,13 @@ def _start_fault(start: dict[str, Any]) -> str | None:
         if not isinstance(emu, dict):
             return "emulator: not an object"
         for key, kinds in (("world", (str,)), ("seed", (int,)), ("speedup", (int, float)),
-                           ("faults", (dict,))):
+                           ("faults", (list, dict))):
             v = emu.get(key)
             if v is not None and (isinstance(v, bool) or not isinstance(v, kinds)):
                 return f"emulator.{key}: not a {kinds[0].__name__} or null"
+        faults = emu.get("faults")
+        if isinstance(faults, list) and not all(isinstance(f, str) for f in faults):
+            return "emulator.faults: not a list of DEVICE.KEY=VALUE strings"
     return None
 
 

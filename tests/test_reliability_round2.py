@@ -137,6 +137,7 @@ def test_a_models_file_with_invalid_utf8(runs, tmp_path, capsys):
     (("plan", "name"), [], "plan.name"),
     (("emulator",), "x", "emulator"),
     (("emulator", "seed"), "3", "emulator.seed"),
+    (("emulator", "faults"), [5], "emulator.faults"),
     (("config",), {"run": 5}, "config"),
 ])
 @pytest.mark.parametrize("command", ["runs", "resume"])

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from analysis.errors import InputError
-from analysis.files import write_atomic_with
+from analysis.files import check_output_file, write_atomic_with
 from rig.runstore import INTENSITY_COLUMNS, load_run
 
 NAME = "export"
@@ -53,13 +53,7 @@ def run(args: argparse.Namespace) -> int:
     if to_stdout and kind == "netcdf":
         raise InputError("--netcdf needs a file name (netCDF cannot be streamed to stdout)")
     if not to_stdout:
-        dest = Path(dest)
-        if dest.is_dir():
-            raise InputError(f"{dest}: is a directory")
-        if dest.exists() and not args.force:
-            raise InputError(f"{dest}: already exists (use --force to overwrite)")
-        if not dest.parent.is_dir():
-            raise InputError(f"{dest.parent}: no such directory")
+        dest = check_output_file(dest, force=args.force)
     df = load_run(args.rundir)
     # whole counts in the file, an empty cell for a failed row's null entry (not "12.0")
     df = df.astype({c: "Int64" for c in INTENSITY_COLUMNS if c in df.columns})

@@ -36,7 +36,8 @@ import numpy as np
 
 from . import rnb2013, sensing
 from . import timing2013 as T
-from .droplet import DropletPair, Measurement, _Job
+from .droplet import DropletPair, Measurement
+from .jobs import Job
 
 __all__ = ["Droplet2013", "avr_f", "BUFFER_SIZE", "OVERFLOW_MESSAGE", "COMMANDS", "BOOT_S", "NOT_OK"]
 
@@ -98,20 +99,19 @@ class Droplet2013(DropletPair):
         self._escaped = False
         self._escaped_arrow = False
         self._last_cmd_tick = 0                  # last_serial_command_time, set in init
-        self._tasks: deque[_Job] = deque()
+        self._tasks: deque[Job] = deque()
         self._booted = False
         self.motor = [[0] * 8 for _ in range(3)]
         self.ignored = 0                          # commands dropped by the 5-tick rule
         self._txq: list[list] = []    # [time the last byte is sent, bytes, time printed]
-        self._job = self._boot()
-        self._step()
+        self.runner.start(self._boot(), self._now)
 
-    def _boot(self) -> _Job:
+    def _boot(self) -> Job:
         yield BOOT_S
         self._booted = True
         self._out += b"Initialized.\r\n"
 
-    def _next_job(self) -> _Job | None:
+    def _next_job(self) -> Job | None:
         return self._tasks.popleft() if self._tasks else None
 
     # -- the console UART: output takes its time ----------------------------------
@@ -149,16 +149,17 @@ class Droplet2013(DropletPair):
         if dt < 0:
             raise ValueError(f"dt must be >= 0, got {dt}")
         target = self._now + dt
+        runner = self.runner
         out = bytearray()
         while True:
-            job = self._due if self._job is not None else math.inf
+            job = runner.due if runner.job is not None else math.inf
             tx = self._txq[0][0] if self._txq else math.inf
             t = min(job, tx)
             if t > target + 1e-12:
                 break
             self._now = max(self._now, t)
             if job <= tx:
-                self._step()
+                runner.poll(self._now)
                 self._queue_out()
             out += self._sent()
         self._now = max(self._now, target)
@@ -166,7 +167,7 @@ class Droplet2013(DropletPair):
 
     def next_event(self) -> float | None:
         """Virtual seconds until the next step or the next chunk is sent; None when idle."""
-        ts = [t for t in ((self._due if self._job is not None else None),
+        ts = [t for t in ((self.runner.due if self.runner.job is not None else None),
                           (self._txq[0][0] if self._txq else None)) if t is not None]
         return max(0.0, min(ts) - self._now) if ts else None
 
@@ -236,11 +237,10 @@ class Droplet2013(DropletPair):
             return
         handler(self, args)
 
-    def _run(self, job: _Job) -> None:
+    def _run(self, job: Job) -> None:
         """Start `job` now, or after the running one (see docs/protocol.md: the firmware nests)."""
-        if self._job is None:
-            self._job = job
-            self._step()
+        if self.runner.job is None:
+            self.runner.start(job, self._now)
         else:
             self._tasks.append(job)
 
@@ -248,17 +248,17 @@ class Droplet2013(DropletPair):
         self._run(self._collect2013(_atoi(args) & 0xFF))
 
     def _cmd_rnb_b(self, args: str) -> None:
-        def broadcast() -> _Job:     # 5 ticks, then broadcast_rnb_data: "rnb_r", a blast at 257
+        def broadcast() -> Job:     # 5 ticks, then broadcast_rnb_data: "rnb_r", a blast at 257
             yield T.ticks(T.SCHEDULE_TICKS) + T.packet_s(5) + T.readings_s(self.world.platform.n)
         self._run(broadcast())
 
     def _cmd_rnb_t(self, args: str) -> None:
-        def blast() -> _Job:          # IR_range_blast(args[0] + 2), at once
+        def blast() -> Job:          # IR_range_blast(args[0] + 2), at once
             yield T.readings_s(self.world.platform.n)
         self._run(blast())
 
     def _cmd_rnb_r(self, args: str) -> None:
-        def receive() -> _Job:        # receive_rnb_data: readings, baseline, use_rnb_data(0) in 10
+        def receive() -> Job:        # receive_rnb_data: readings, baseline, use_rnb_data(0) in 10
             m, _ = sensing.measure_matrix(self.world, self.rng, None, None)
             yield T.readings_s(self.world.platform.n) + T.baseline_s(self.world.platform.n) \
                 + T.ticks(10)
@@ -272,7 +272,7 @@ class Droplet2013(DropletPair):
         """data, toggle, cmd, write_motor_settings: nothing printed."""
 
     def _cmd_tasks(self, args: str) -> None:
-        running = int(self._job is not None)
+        running = int(self.runner.busy)
         self._emit(f"\r\n{running + len(self._tasks)} tasks, {running} executing:\r\n")
 
     def _cmd_print_motor_settings(self, args: str) -> None:

@@ -11,8 +11,9 @@ The world's ``[droplet] firmware`` picks the console: ``"264557f"`` is
 cu-droplet commit 264557f exactly (firmware_sim.console2013); ``"extended"``
 is that build's measurement plus this project's documented extensions (here).
 `DropletPair(world, rng, pose)` returns the right one. A command's work is a
-generator job yielding virtual-second delays; `_step` runs the current job to
-its next delay and takes the next job from `_next_job` when it ends.
+generator job yielding virtual-second delays, run by the runner the gantry uses too
+(`firmware_sim.jobs.JobRunner`), which takes the next job from `_next_job`
+when one ends.
 
 docs/protocol.md ("Droplet console") is the byte-for-byte reference.
 """
@@ -22,11 +23,12 @@ from __future__ import annotations
 import zlib
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable, Generator, Iterator
+from typing import Callable, Generator
 
 import numpy as np
 
 from . import physics, rnb2013, sensing
+from .jobs import EPS_S, Job, JobRunner, done
 from .world import UntabulatedPowerError, World
 
 __all__ = [
@@ -51,7 +53,6 @@ MAX_TRIES = 5
 BUFFER_SIZE = 32          # console input buffer; 31 characters plus the terminating NUL
 MAX_PENDING_LINES = 16    # complete lines kept while a command runs; more are dropped
 RNB_N_MAX = 1000          # rnb_n count is capped here
-_EPS = 1e-9               # virtual-time tolerance (s)
 
 
 def baseline_time_s() -> float:
@@ -97,9 +98,6 @@ class Measurement:
     clock: float
 
 
-_Job = Generator[float, None, None]
-
-
 class DropletPair:
     """RX (console) + TX (over emulated IR): the job machinery both consoles share.
 
@@ -132,8 +130,7 @@ class DropletPair:
         self._now = 0.0
         self._line = bytearray()
         self._pending: deque[bytes] = deque()
-        self._job: _Job | None = None
-        self._due = 0.0
+        self.runner = JobRunner(next_job=self._next_job)
         self._out = bytearray()
         self.power = 255 if 255 in self.world.powers else self.world.powers[-1]
         self.target_id = self.world.ir.tx_id
@@ -148,7 +145,7 @@ class DropletPair:
     @property
     def busy(self) -> bool:
         """A command is running (its reply is not complete yet)."""
-        return self._job is not None
+        return self.runner.busy
 
     # -- the Emulator interface ----------------------------------------------
 
@@ -160,8 +157,8 @@ class DropletPair:
                 if self._line:
                     line = bytes(self._line)
                     self._line.clear()
-                    if self._job is None:
-                        self._start(line)
+                    if self.runner.job is None:
+                        self.runner.start(self._command(line), self._now)
                     elif len(self._pending) < MAX_PENDING_LINES:
                         self._pending.append(line)
             elif len(self._line) < BUFFER_SIZE - 1:
@@ -173,17 +170,16 @@ class DropletPair:
         if dt < 0:
             raise ValueError(f"dt must be >= 0, got {dt}")
         target = self._now + dt
-        while self._job is not None and self._due <= target + _EPS:
-            self._now = max(self._now, self._due)
-            self._step()
+        runner = self.runner
+        while runner.job is not None and runner.due <= target + EPS_S:
+            self._now = max(self._now, runner.due)
+            runner.poll(self._now)
         self._now = max(self._now, target)
         return self._take()
 
     def next_event(self) -> float | None:
         """Virtual seconds until the running command's next step; None when idle."""
-        if self._job is None:
-            return None
-        return max(0.0, self._due - self._now)
+        return self.runner.wait_s(self._now)
 
     # -- job machinery -------------------------------------------------------
 
@@ -192,24 +188,7 @@ class DropletPair:
         self._out.clear()
         return out
 
-    def _start(self, line: bytes) -> None:
-        self._job = self._command(line)
-        self._step()
-
-    def _step(self) -> None:
-        while self._job is not None:
-            try:
-                delay = next(self._job)
-            except StopIteration:
-                self._job = self._next_job()
-                if self._job is not None:
-                    continue
-                return
-            self._due = self._now + delay
-            if delay > _EPS:
-                return
-
-    def _next_job(self) -> _Job | None:
+    def _next_job(self) -> Job | None:
         """The job to run when the current one ends (None: idle)."""
         if self._pending:
             return self._command(self._pending.popleft())
@@ -257,18 +236,18 @@ class ExtendedDroplet(DropletPair):
 
     # -- commands ------------------------------------------------------------
 
-    def _command(self, line: bytes) -> _Job:
+    def _command(self, line: bytes) -> Job:
         text = line.decode("latin-1")
         word, _, args = text.partition(" ")
         handler = self._HANDLERS.get(word)
         if handler is None:
             self._write(f"\tCommand ( {word} ) not recognized.")
-            return _done()
+            return done()
         return handler(self, args)
 
-    def _bad(self, args: str) -> _Job:
+    def _bad(self, args: str) -> Job:
         self._error(f"bad argument ( {args} )")
-        return _done()
+        return done()
 
     def _parse_power(self, token: str) -> int | None:
         """A power byte 0-255 in decimal, or None."""
@@ -285,15 +264,15 @@ class ExtendedDroplet(DropletPair):
             return False
         return True
 
-    def _cmd_get_id(self, args: str) -> _Job:
+    def _cmd_get_id(self, args: str) -> Job:
         self._write(f"My ID is: {self.world.ir.rx_id:04X}")
-        return _done()
+        return done()
 
-    def _cmd_sim_clock(self, args: str) -> _Job:
+    def _cmd_sim_clock(self, args: str) -> Job:
         self._write(f"Clock: {self._now:.3f} s")
-        return _done()
+        return done()
 
-    def _cmd_rnb_tx(self, args: str) -> _Job:
+    def _cmd_rnb_tx(self, args: str) -> Job:
         tok = args.split()
         if len(tok) != 1:
             return self._bad(args)
@@ -302,9 +281,9 @@ class ExtendedDroplet(DropletPair):
             return self._bad(args)
         self.target_id = int(t, 16)
         self._write(f"TX ID: {self.target_id:04X}")
-        return _done()
+        return done()
 
-    def _cmd_rnb_pw(self, args: str) -> _Job:
+    def _cmd_rnb_pw(self, args: str) -> Job:
         tok = args.split()
         p = self._parse_power(tok[0]) if len(tok) == 1 else None
         if p is None:
@@ -312,17 +291,17 @@ class ExtendedDroplet(DropletPair):
         if self._check_power(p):
             self.power = p
             self._write(f"TX power: {p}")
-        return _done()
+        return done()
 
-    def _cmd_rnb_ck(self, args: str) -> _Job:
+    def _cmd_rnb_ck(self, args: str) -> Job:
         tok = args.split()
         if tok not in (["0"], ["1"]):
             return self._bad(args)
         self.checksum = tok == ["1"]
         self._write("Checksum: on" if self.checksum else "Checksum: off")
-        return _done()
+        return done()
 
-    def _cmd_rnb_c(self, args: str) -> _Job:
+    def _cmd_rnb_c(self, args: str) -> Job:
         tok = args.split()
         if len(tok) > 1:
             return self._bad(args)
@@ -330,13 +309,13 @@ class ExtendedDroplet(DropletPair):
         if p is None:
             return self._bad(args)
         if not self._check_power(p):
-            return _done()
+            return done()
         return self._collect_job(p)
 
-    def _collect_job(self, power: int) -> _Job:
+    def _collect_job(self, power: int) -> Job:
         yield from self._collect(power)
 
-    def _cmd_rnb_n(self, args: str) -> _Job:
+    def _cmd_rnb_n(self, args: str) -> Job:
         tok = args.split()
         if not 1 <= len(tok) <= 2 or not tok[0].isdigit() or not tok[0].isascii():
             return self._bad(args)
@@ -345,19 +324,19 @@ class ExtendedDroplet(DropletPair):
         if p is None:
             return self._bad(args)
         if not self._check_power(p):
-            return _done()
+            return done()
         return self._rnb_n_job(count, p)
 
-    def _rnb_n_job(self, count: int, power: int) -> _Job:
+    def _rnb_n_job(self, count: int, power: int) -> Job:
         ok = 0
         for _ in range(count):
             ok += yield from self._collect(power)
         self._write(f"RNB done: {ok}/{count}")
 
-    def _cmd_rnb_b(self, args: str) -> _Job:
+    def _cmd_rnb_b(self, args: str) -> Job:
         yield try_time_s(self.world.platform.n)   # broadcast "rnb_r", then blast: no reply
 
-    def _cmd_ir_read(self, args: str) -> _Job:
+    def _cmd_ir_read(self, args: str) -> Job:
         v = sensing.sensor_sample(self.world, self.rng)
         yield TIME_FOR_GET_IR_VALS_S
         self._write("IR: " + " ".join(str(int(x)) for x in v))
@@ -412,8 +391,3 @@ class ExtendedDroplet(DropletPair):
 def _deg(rad: float) -> float:
     """The firmware's rad_to_deg: pretty_angle, then degrees."""
     return rnb2013.pretty_angle(rad) / np.pi * 180.0 if np.isfinite(rad) else rad
-
-
-def _done() -> Iterator[float]:
-    """A job that has already finished (its reply was written at once)."""
-    return iter(())

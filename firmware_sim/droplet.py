@@ -11,7 +11,7 @@ The world's ``[droplet] firmware`` picks the console: ``"264557f"`` is
 cu-droplet commit 264557f exactly (firmware_sim.console2013); ``"extended"``
 is that build's measurement plus this project's documented extensions (here).
 `DropletPair(world, rng, pose)` returns the right one. A command's work is a
-generator job yielding virtual-second delays, run by the runner the gantry uses too
+generator job yielding virtual-second delays, run by the gantry's runner class
 (`firmware_sim.jobs.JobRunner`), which takes the next job from `_next_job`
 when one ends.
 

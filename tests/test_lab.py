@@ -45,10 +45,17 @@ def test_version(capsys):
 
 
 def test_every_command_help_has_examples_and_exit_codes(capsys):
+    from rig.cli import _command_modules
     with pytest.raises(SystemExit):
         cli_main(["--help"])
     text = capsys.readouterr().out
     assert "exit codes:" in text and "130" in text and "examples:" in text
+    for mod in _command_modules():
+        with pytest.raises(SystemExit):
+            cli_main([mod.NAME, "--help"])
+        text = capsys.readouterr().out
+        assert "examples:" in text and f"droplet-rig {mod.NAME}" in text, mod.NAME
+        assert "--log" in text and "--verbose" in text, mod.NAME
 
 
 def test_log_file_traces_every_serial_line_with_port_and_time(lab, tmp_path, capsys):

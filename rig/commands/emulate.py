@@ -12,6 +12,15 @@ DESCRIPTION = ("Serve the emulated rig: prints 'gantry: <path>' and 'droplet: <p
                "symlinks to the current ptys) and serves until SIGINT/SIGTERM.")
 
 
+EXAMPLES = """\
+examples:
+  droplet-rig emulate                         serve the default world (the 264557f console)
+  droplet-rig emulate --world data/worlds/paper-ideal.toml --seed 3
+  droplet-rig emulate --realtime --fault droplet.serial_corrupt=1e-3
+then point any serial client (a GRBL sender, a terminal) at the printed paths.
+"""
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--world", metavar="FILE", help="world profile (TOML)")
     p.add_argument("--seed", type=int, metavar="S", help="random seed")

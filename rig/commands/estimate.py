@@ -31,6 +31,14 @@ DESCRIPTION = (
 )
 
 
+EXAMPLES = """\
+examples:
+  droplet-rig estimate table.parquet -o est.csv
+  droplet-rig estimate r1 --method ml --models models.json --crlb -o r1-ml.parquet
+defaults: --method paper, the published models, power 255 when there is no power column.
+"""
+
+
 def add_arguments(p) -> None:
     p.add_argument("input", metavar="INPUT",
                    help="CSV or Parquet file with the l_s{i}_e{j} columns, or a run directory")

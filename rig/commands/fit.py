@@ -21,6 +21,14 @@ DESCRIPTION = (
 )
 
 
+EXAMPLES = """\
+examples:
+  droplet-rig fit runs/sensor runs/emitter runs/amplitude runs/amplitude-low -o models.json
+  droplet-rig fit runs/* -o models.json --observation firmware --figures figs --report fit.txt
+defaults: the observation model is chosen by AIC (--observation auto); per-unit gains fitted.
+"""
+
+
 def add_arguments(p) -> None:
     p.add_argument("runs", nargs="+", metavar="RUNDIR", help="run directories (parts/*.parquet)")
     p.add_argument("-o", "--output", required=True, metavar="MODELS",

@@ -21,6 +21,14 @@ DESCRIPTION = (
 )
 
 
+EXAMPLES = """\
+examples:
+  droplet-rig reproduce                       the paper on the embedded emulator (reproduce-out/)
+  droplet-rig reproduce --quick --out q       a smaller run of every sweep, the same report
+  droplet-rig reproduce --gantry /dev/ttyACM0 --droplet /dev/ttyUSB0 --out lab-pair-3
+"""
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--world", metavar="FILE", help="world profile for the emulator (TOML)")
     p.add_argument("--out", metavar="DIR", default="reproduce-out",

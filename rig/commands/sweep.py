@@ -31,6 +31,15 @@ DESCRIPTION = (
 )
 
 
+EXAMPLES = """\
+examples:
+  droplet-rig sweep --plan bearing --emulate --out r1 --meta operator=ana --meta pair=D07-D12
+  droplet-rig sweep --plan range --gantry /dev/ttyACM0 --droplet /dev/ttyUSB0 --out r2 --live
+  droplet-rig sweep --plan sensor --dry-run                    the rig time it would take
+  droplet-rig sweep --resume r2 --gantry /dev/ttyACM0 --droplet /dev/ttyUSB0
+"""
+
+
 def _positive_int(text: str) -> int:
     try:
         v = int(text)

@@ -43,9 +43,14 @@ class SerialGantry:
         return {"banner": banner, "build": build}
 
     def settings(self) -> dict[int, float]:
-        s = self.client.settings()
-        self._set_tolerance(s)
-        return s
+        """One ``$$`` read as {n: value} (a garbled line is missing from it: the caller reads
+        again until two reads agree, then calls `use_settings`)."""
+        return self.client.settings()
+
+    def use_settings(self, settings: dict[int, float]) -> None:
+        """Take the agreed settings: the position tolerance of the steps they give
+        (InputError when one the host needs is missing)."""
+        self._set_tolerance(settings)
 
     def home(self) -> None:
         self.client.home(timeout=self.home_s)

@@ -208,6 +208,7 @@ def _handshake(gantry: SerialGantry, droplet: SerialDroplet, glink: Link, dlink:
                 prev, settings = settings, gantry.settings()
             if settings != prev:
                 raise GrblProtocolError(f"gantry: '$$' gave {SETTINGS_READS} different answers")
+            gantry.use_settings(settings)
             config = config.with_settings(settings)
             did = droplet.start()
             return gid, did, config

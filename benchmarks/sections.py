@@ -439,4 +439,5 @@ SECTIONS = {
     "fit": fit,
     "reproduce": reproduce,
     "observation": __import__("benchmarks.observation", fromlist=["x"]).observation_targets,
+    "design": __import__("benchmarks.design", fromlist=["x"]).design_targets,
 }

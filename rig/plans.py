@@ -19,6 +19,8 @@ Built-in plans (DESIGN.md 7); psi_k are the sensor/emitter angles:
 - ``range`` / ``bearing`` / ``heading``: validation (Figs. 5-7) with the
   paper's counts (250 / 150 / 125 a position).
 - ``grid``: a TOML file of ranges (see ``grid_from_toml``).
+- ``points``: an explicit list of ``[range_cm, theta_deg, phi_deg, power, repeats, sweep]``
+  (the designed calibration's rounds, ``rig.design_plan``); visited in the list's order.
 
 ``scale`` in (0, 1] shrinks a plan for quick runs: every swept (continuous)
 axis keeps about that fraction of its values (the ends included), discrete axes
@@ -200,6 +202,34 @@ def _grid(p: dict[str, Any]) -> Iterator[Point]:
                 for r in rs for t in ts for f in fs)
 
 
+def _points(p: dict[str, Any]) -> Iterator[Point]:
+    """The listed points in order; ``scale`` keeps about that fraction of them."""
+    rows = _thin(list(p["points"]), p["scale"])
+    return _seq((Pose.from_deg(r, t, f), int(pw), max(1, int(round(n * min(1.0, p["scale"])))),
+                 {"sweep": str(kind)}) for r, t, f, pw, n, kind in rows)
+
+
+def check_points(points: Any) -> list[list[Any]]:
+    """An explicit points list as JSON keeps it; an InputError naming the first bad row."""
+    if not isinstance(points, list) or not points:
+        raise InputError("points: must be a non-empty list of [range_cm, theta_deg, phi_deg, "
+                         "power, repeats, sweep]")
+    out = []
+    for k, row in enumerate(points):
+        ok = isinstance(row, (list, tuple)) and len(row) == 6
+        if ok:
+            r, t, f, pw, n, kind = row
+            nums = all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                       for v in (r, t, f))
+            ints = all(isinstance(v, int) and not isinstance(v, bool) for v in (pw, n))
+            ok = nums and ints and 0 <= pw <= 255 and n >= 1 and r > 0 and isinstance(kind, str)
+        if not ok:
+            raise InputError(f"points[{k}]: expected [range_cm > 0, theta_deg, phi_deg, power "
+                             f"0..255, repeats >= 1, sweep name], got {row!r}")
+        out.append([float(r), float(t), float(f), int(pw), int(n), str(kind)])
+    return out
+
+
 _COMMON = {"power": FULL_POWER, "scale": 1.0}
 PLANS: dict[str, PlanSpec] = {s.name: s for s in [
     PlanSpec("sensor", "sensor model: theta over the circle, an emitter pointed at RX", _sensor,
@@ -227,6 +257,8 @@ PLANS: dict[str, PlanSpec] = {s.name: s for s in [
     PlanSpec("grid", "a grid of R, theta, phi from a TOML file (--grid FILE)", _grid,
              {**_COMMON, "repeats": 10, "sweep": "grid", "range_cm": None,
               "theta_deg": [0.0], "phi_deg": [180.0]}),
+    PlanSpec("points", "an explicit list of poses, powers and repeats (the designed calibration)",
+             _points, {**_COMMON, "repeats": 1, "points": None}),
 ]}
 
 
@@ -287,6 +319,8 @@ def _check_common(p: dict[str, Any]) -> None:
     s = p["scale"]
     if isinstance(s, bool) or not isinstance(s, (int, float)) or not 0 < s <= 1:
         raise InputError(f"scale: must be in (0, 1], got {s!r}")
+    if "points" in p:
+        p["points"] = check_points(p["points"])
 
 
 # -- grid files ------------------------------------------------------------------

@@ -23,7 +23,7 @@ def _facing(direction_rad, target_rad):
 
 def test_registry_names():
     assert set(PLANS) == {"sensor", "emitter", "amplitude", "amplitude-low", "range", "bearing",
-                          "heading", "grid"}
+                          "heading", "grid", "points"}
 
 
 @pytest.mark.parametrize("name,positions,repeats", [

@@ -1,0 +1,390 @@
+"""Optimal design of a calibration: the Fisher information of candidate poses and a greedy choice.
+
+Pure mathematics (no rig): ``rig.design_plan`` supplies the candidates (poses, powers, their
+kinds), the costs (gantry moves, the firmware's time a matrix) and measures what is chosen.
+
+- A candidate is one pose (R cm, theta, phi rad) at one emitter power; one matrix there holds
+  n x n entries at their own (alpha_ij, beta_ij, r_ij) (``candidate_samples``).
+- Its information for the joint model's parameters theta (S, E, A_p, log gains, offsets) is
+  F = U^T U with U = J * mean_slope / sd: the joint model's Jacobian at the entries
+  (``JointModel.jacobian``), times the observation model's slope d mean / d lambda, over its sd
+  (``analysis.observation``: ``moments(lam)``); entries the fit would cut (predicted at the
+  ceiling, or, for the Gaussian member, below 3 sd) carry none. This is the weighted
+  least-squares information of the fit (``calibration.calibrate``): its covariance is the
+  inverse of the summed information of the entries it used.
+- The observation model's scale (``sigma``) gets its own information,
+  sum [(d mean / d sigma)^2 + 2 (d sd / d sigma)^2] / sd^2 (a normal entry), kept apart from
+  theta because the fit estimates it from the residuals after theta.
+- The criterion is I-optimal for the models' predictions: the average variance of
+  S(alpha) / S(0), E(beta) / E(0) and S(0) E(0) A_p(r) (each relative to its peak) over the
+  range the estimators use (``Predictions``: the angles and distances where entries carry
+  information). ``greedy`` picks (candidate, repeats) blocks by the drop of that average per
+  second of rig time (the block's matrices plus the move to it from the nearest pose already
+  chosen) until the round's budget is spent or the predicted precision (the largest relative
+  standard error of any predicted point) reaches the target.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from analysis.table import intensity_columns
+from calibration import cuts
+from calibration.joint import JointModel
+from calibration.samples import Samples, build_samples
+
+#: Points of each predicted curve on its grid.
+GRID_POINTS = 60
+#: Relative step of the observation model's sigma for its finite-difference slopes.
+SIGMA_STEP = 1e-3
+#: An entry predicted within this fraction of the ceiling below the fit's saturation cut carries
+#: no information either: the current fit's prediction may be a few per cent low, and an entry
+#: measured at the cut is lost to the next fit.
+CEILING_SAFETY = 0.08
+
+
+def candidate_samples(platform, *, range_cm, theta_rad, phi_rad, power) -> Samples:
+    """The n x n entries (y = 0) of one matrix at each candidate pose (``Samples.row`` = candidate)."""
+    R = np.asarray(range_cm, dtype=float)
+    n = platform.n
+    frame = pd.DataFrame({"status": "ok", "range_cm": R,
+                          "theta_deg": np.rad2deg(np.asarray(theta_rad, dtype=float)),
+                          "phi_deg": np.rad2deg(np.asarray(phi_rad, dtype=float)),
+                          "power": np.asarray(power, dtype=int), "run": "design",
+                          **{c: 0 for c in intensity_columns(n)}})
+    return build_samples([frame], platform)
+
+
+def joint_at(joint: JointModel, samples: Samples) -> JointModel:
+    """The same model (components, units, gauge) over other samples."""
+    return JointModel(samples, joint.sensor, joint.emitter, joint.amplitudes,
+                      fit_units=joint.fit_units, fixed_units=joint.fixed_units,
+                      offset_gauge=joint.offset_gauge)
+
+
+def theta_from_models(joint: JointModel, models) -> np.ndarray:
+    """The parameter vector of ``joint`` holding a ModelSet's constants (units at identity or the
+    set's gains/offsets): the prior when nothing has been measured yet."""
+    th = joint.x0.copy()
+    S, E = models.sensor_model, models.emitter_model
+    for comp, model in [(joint.sensor, S), (joint.emitter, E),
+                        *[(c, models.amplitude_models[p]) for p, c in joint.amplitudes.items()]]:
+        sl = joint.slices[comp.label]
+        th[sl] = [model.params[k] for k in comp.free]
+    if joint.fit_units:
+        n = joint.n
+        g = np.ones(n) if models.sensor_gain is None else np.asarray(models.sensor_gain, float)
+        h = np.ones(n) if models.emitter_gain is None else np.asarray(models.emitter_gain, float)
+        lg, lh = np.log(g) - np.log(g).mean(), np.log(h) - np.log(h).mean()
+        th[joint.slices["log_g"]] = lg[:-1]
+        th[joint.slices["log_h"]] = lh[:-1]
+        off = np.zeros(n) if models.sensor_offset_rad is None else np.asarray(models.sensor_offset_rad, float)
+        sl = joint.slices["offset"]
+        th[sl] = (off - off.mean())[: sl.stop - sl.start] if joint.offset_gauge == "mean-zero" else off
+    return th
+
+
+def entry_weights(lam, observation, top: float | None, *, near_pole=None):
+    """(slope / sd, keep) of every entry: the whitening of the Jacobian and which entries count
+    (the fit's cuts: saturated, near an amplitude pole, and for the Gaussian member tiny)."""
+    m = observation.moments(lam)
+    keep = np.isfinite(m.sd) & (m.sd > 0)
+    if near_pole is not None:
+        keep &= ~near_pole
+    if top is not None:
+        keep &= ~cuts.saturated(lam, lam * (1.0 + CEILING_SAFETY), top, m.sd)
+    if not getattr(observation, "censors_itself", False):
+        keep &= ~cuts.tiny(lam, m.sd)
+    w = np.where(keep, m.mean_slope / np.where(keep, m.sd, 1.0), 0.0)
+    return w, keep
+
+
+@dataclass
+class Information:
+    """Per candidate: U (C, m, P) with F_c = U_c^T U_c, the observation scale's information
+    (C,), and the predicted intensity of every entry (C, m)."""
+
+    U: np.ndarray
+    noise: np.ndarray
+    lam: np.ndarray
+    keep: np.ndarray
+
+    def matrix(self, counts) -> np.ndarray:
+        """sum_c counts_c F_c (P, P)."""
+        k = np.asarray(counts, dtype=float)
+        return np.einsum("c,cmp,cmq->pq", k, self.U, self.U)
+
+
+def _noise_slopes(observation, lam):
+    """d mean / d sigma and d sd / d sigma of the observation model (central differences)."""
+    if "sigma" not in {f.name for f in dataclasses.fields(observation)}:
+        return np.zeros_like(lam), np.zeros_like(lam)
+    s = float(observation.sigma)
+    h = SIGMA_STEP * s
+    up = dataclasses.replace(observation, sigma=s + h).moments(lam)
+    dn = dataclasses.replace(observation, sigma=s - h).moments(lam)
+    return (up.mean - dn.mean) / (2 * h), (up.sd - dn.sd) / (2 * h)
+
+
+def information(joint: JointModel, theta, samples: Samples, observation, top: float | None,
+                chunk: int = 400) -> Information:
+    """The information of one matrix at each candidate of ``samples`` (see the module docstring)."""
+    n_c = int(samples.row.max()) + 1 if samples.n_entries else 0
+    m = samples.platform.n ** 2
+    if samples.n_entries != n_c * m:
+        raise ValueError("candidate samples must hold every entry of every candidate")
+    P = len(joint.names)
+    U = np.empty((n_c, m, P))
+    lam_all = np.empty((n_c, m))
+    keep_all = np.empty((n_c, m), dtype=bool)
+    noise = np.empty(n_c)
+    for a in range(0, n_c, chunk):
+        b = min(n_c, a + chunk)
+        sub = samples.subset((samples.row >= a) & (samples.row < b))
+        jm = joint_at(joint, sub)
+        lam = jm.predict(theta)
+        J = jm.jacobian(theta)
+        _, _, A = jm.models(theta)
+        w, keep = entry_weights(lam, observation, top,
+                                near_pole=cuts.near_pole(sub.r, sub.power, A))
+        U[a:b] = (J * w[:, None]).reshape(b - a, m, P)
+        lam_all[a:b] = lam.reshape(b - a, m)
+        keep_all[a:b] = keep.reshape(b - a, m)
+        dmu, dsd = _noise_slopes(observation, np.maximum(lam, 0.0))
+        sd = observation.moments(lam).sd
+        contrib = np.where(keep, (dmu ** 2 + 2 * dsd ** 2) / np.where(keep, sd, 1.0) ** 2, 0.0)
+        noise[a:b] = contrib.reshape(b - a, m).sum(axis=1)
+    return Information(U, noise, lam_all, keep_all)
+
+
+# -- the predictions the criterion is about ------------------------------------------------
+
+@dataclass
+class Predictions:
+    """Gradients (K, P) of the predicted curves, each row relative to its curve's peak, and the
+    curve (group) each row belongs to."""
+
+    G: np.ndarray
+    group: np.ndarray             # (K,) labels: "sensor", "emitter", "amplitude.<p>"
+    grids: dict = field(default_factory=dict)
+
+    @property
+    def groups(self) -> list[str]:
+        return list(dict.fromkeys(self.group.tolist()))
+
+    def weight(self, group_weights: dict | None = None) -> np.ndarray:
+        """B = G^T diag(w_group / K_group) G: the I-criterion is trace(M^-1 B), the weighted
+        mean over the curves of each curve's mean relative variance (equal weights by default)."""
+        counts = {g: int((self.group == g).sum()) for g in self.groups}
+        gw = group_weights or {g: 1.0 / len(counts) for g in counts}
+        wts = np.array([gw[g] / counts[g] for g in self.group])
+        return (self.G * wts[:, None]).T @ self.G
+
+    def balancing_weights(self, cov) -> dict:
+        """Weights proportional to each curve's current mean relative variance: the criterion
+        then spends where the worst curve is (the targets are on the largest error)."""
+        var = np.einsum("kp,pq,kq->k", self.G, cov, self.G)
+        v = {g: float(np.mean(var[self.group == g])) for g in self.groups}
+        if not all(np.isfinite(x) and x > 0 for x in v.values()):
+            return {g: 1.0 / len(v) for g in v}
+        tot = sum(v.values())
+        return {g: x / tot for g, x in v.items()}
+
+    def standard_errors(self, cov) -> dict:
+        """Largest predicted standard error of each curve, relative to its peak."""
+        var = np.einsum("kp,pq,kq->k", self.G, cov, self.G)
+        se = np.sqrt(np.maximum(var, 0.0))
+        return {g: float(se[self.group == g].max()) for g in self.groups}
+
+
+def _component_gradient(comp, values, x):
+    """d comp(x) / d values (len(x), len(values)) and comp(x), by one-sided differences."""
+    base = np.real(comp.build(values)(x))
+    cols = []
+    for k in range(len(values)):
+        h = 1e-6 * max(1.0, abs(values[k]))
+        v = np.array(values, dtype=float)
+        v[k] += h
+        cols.append((np.real(comp.build(v)(x)) - base) / h)
+    return np.stack(cols, axis=1) if cols else np.zeros((len(x), 0)), base
+
+
+def predictions(joint: JointModel, theta, *, alpha_max: float, beta_max: float,
+                r_ranges: dict, points: int = GRID_POINTS) -> Predictions:
+    """The curves accuracy is judged on: S(a)/S(0) on [0, alpha_max], E(b)/E(0) on [0, beta_max],
+    S(0) E(0) A_p(r) on each power's (r_min, r_max) cm; each row over its curve's peak."""
+    th = np.asarray(theta, dtype=float)
+    P = th.size
+    rows, groups, grids = [], [], {}
+
+    def add(label, comp, x, scale):
+        sl = joint.slices[comp.label]
+        d, base = _component_gradient(comp, th[sl], x)
+        g = np.zeros((x.size, P))
+        g[:, sl] = d * scale
+        peak = float(np.max(np.abs(base * scale)))
+        rows.append(g / max(peak, 1e-300))
+        groups.extend([label] * x.size)
+        grids[label] = x
+
+    S0 = float(np.real(joint.sensor.build(th[joint.slices["sensor"]])(0.0)))
+    E0 = float(np.real(joint.emitter.build(th[joint.slices["emitter"]])(0.0)))
+    add("sensor", joint.sensor, np.linspace(0.0, alpha_max, points), 1.0 / S0)
+    add("emitter", joint.emitter, np.linspace(0.0, beta_max, points), 1.0 / E0)
+    for p, comp in joint.amplitudes.items():
+        if p in r_ranges:
+            lo, hi = r_ranges[p]
+            add(f"amplitude.{p}", comp, np.linspace(lo, hi, points), S0 * E0)
+    return Predictions(np.vstack(rows), np.asarray(groups), grids)
+
+
+def informative_ranges(samples: Samples, info: Information) -> tuple[float, float, dict]:
+    """(alpha_max, beta_max, {power: (r_min, r_max)}) over the entries that carry information."""
+    keep = info.keep.reshape(-1)
+    if not keep.any():
+        raise ValueError("no candidate entry carries information")
+    a = float(np.abs(samples.alpha0[keep]).max())
+    b = float(np.abs(samples.beta[keep]).max())
+    r = {}
+    for p in samples.powers:
+        sel = keep & (samples.power == p)
+        if sel.any():
+            r[int(p)] = (float(samples.r[sel].min()), float(samples.r[sel].max()))
+    return a, b, r
+
+
+# -- covariance, precision ---------------------------------------------------------------
+
+def covariance(M) -> np.ndarray:
+    """M^-1, column-equilibrated; a parameter without information has infinite variance."""
+    M = np.asarray(M, dtype=float)
+    d = np.sqrt(np.maximum(np.diag(M), 0.0))
+    ok = d > 0
+    cov = np.full(M.shape, np.inf)
+    if ok.any():
+        Ms = M[np.ix_(ok, ok)] / np.outer(d[ok], d[ok])
+        try:
+            inv = np.linalg.inv(Ms)
+        except np.linalg.LinAlgError:
+            inv = np.linalg.pinv(Ms, rcond=1e-12, hermitian=True)
+        cov[np.ix_(ok, ok)] = inv / np.outer(d[ok], d[ok])
+    return cov
+
+
+def precision(cov, preds: Predictions) -> float:
+    """The predicted precision: the largest relative standard error of any predicted point."""
+    se = preds.standard_errors(cov)
+    return max(se.values()) if se else float("inf")
+
+
+# -- the greedy choice ----------------------------------------------------------------------
+
+@dataclass
+class Pick:
+    """One greedy step: ``repeats`` more matrices at candidate ``index``; its gain (drop of the
+    I-criterion) and cost (s), and the precision after it."""
+
+    index: int
+    repeats: int
+    gain: float
+    cost_s: float
+    precision: float
+
+
+@dataclass
+class Choice:
+    """What ``greedy`` chose: the picks in order, repeats per candidate, the information added,
+    the predicted rig time of measuring it (matrices plus nearest-pose moves) and precision."""
+
+    picks: list[Pick]
+    repeats: np.ndarray           # (C,) matrices per candidate
+    added: np.ndarray             # (P, P)
+    cost_s: float
+    precision: float
+    stopped: str                  # "budget", "target" or "exhausted"
+
+
+def greedy(*, prior: np.ndarray, info: Information, preds: Predictions, budget_s: float,
+           seconds_per_matrix: float, move_from: Callable[[int | None, np.ndarray], np.ndarray],
+           block: int = 1, target: float | None = None, ridge: float = 1e-9,
+           max_candidates: int = 500, balance: bool = True, reweight_every: int = 5) -> Choice:
+    """Greedy I-optimal choice of (candidate, ``block`` repeats) by gain per second.
+
+    prior: information already held (P, P). move_from(i, idx): move times (s) from candidate i
+    (None: the gantry's start) to the candidates ``idx``. Stops when the next pick does not fit the
+    budget, when the predicted precision reaches ``target``, or when nothing gains. With
+    ``balance`` the curves' weights follow their current mean relative variance (recomputed
+    every ``reweight_every`` picks), so the criterion spends where the worst curve is.
+    """
+    P = prior.shape[0]
+    def weighted(Mcur):
+        if not balance:
+            return preds.weight()
+        return preds.weight(preds.balancing_weights(covariance(Mcur)))
+
+    B = weighted(prior + ridge * np.eye(P))
+    scale = np.sqrt(np.maximum(np.diag(prior), 0.0) + info.matrix(np.ones(len(info.U))).diagonal())
+    scale = np.where(scale > 0, scale, 1.0)
+    Bs = B / np.outer(scale, scale)
+    Us = info.U / scale                                  # equilibrated parameters
+    M = prior / np.outer(scale, scale) + ridge * np.eye(P)
+    F = np.einsum("cmp,cmq->cpq", Us, Us)
+    active = np.flatnonzero(np.einsum("cpp->c", F) > 0)
+    if active.size > max_candidates:                     # the most informative per second
+        Minv = np.linalg.inv(M)
+        gain1 = _gains(M, F[active] * block, Bs, Minv)
+        cost1 = block * seconds_per_matrix + move_from(None, active)
+        active = active[np.argsort(-gain1 / cost1)[:max_candidates]]
+    F = F[active]
+    near = np.asarray(move_from(None, active), dtype=float)
+    repeats = np.zeros(len(info.U), dtype=int)
+    chosen_here = np.zeros(active.size, dtype=bool)
+    picks: list[Pick] = []
+    spent = 0.0
+    added = np.zeros((P, P))
+    stopped = "exhausted"
+    cov = covariance(M * np.outer(scale, scale))
+    prec = precision(cov, preds)
+    while True:
+        if target is not None and prec <= target:
+            stopped = "target"
+            break
+        if balance and picks and len(picks) % reweight_every == 0:
+            Bs = weighted(M * np.outer(scale, scale)) / np.outer(scale, scale)
+        Minv = np.linalg.inv(M)
+        gains = _gains(M, F * block, Bs, Minv)
+        cost = block * seconds_per_matrix + np.where(chosen_here, 0.0, near)
+        fits = spent + cost <= budget_s
+        if not fits.any():
+            stopped = "budget"
+            break
+        ratio = np.where(fits & (gains > 0), gains / cost, -np.inf)
+        k = int(np.argmax(ratio))
+        if not np.isfinite(ratio[k]):
+            break
+        c = int(active[k])
+        M = M + block * F[k]
+        add = block * np.einsum("mp,mq->pq", info.U[c], info.U[c])
+        added += add
+        spent += cost[k]
+        repeats[c] += block
+        if not chosen_here[k]:
+            chosen_here[k] = True
+            near = np.minimum(near, move_from(c, active))
+        if target is not None:
+            prec = precision(covariance(M * np.outer(scale, scale)), preds)
+        picks.append(Pick(c, block, float(gains[k]), float(cost[k]), prec))
+    prec = precision(covariance(M * np.outer(scale, scale)), preds)
+    return Choice(picks, repeats, added, spent, prec, stopped)
+
+
+def _gains(M, F, B, Minv) -> np.ndarray:
+    """trace(M^-1 B) - trace((M + F_c)^-1 B) for each candidate (C,)."""
+    base = float(np.trace(Minv @ B))
+    X = np.linalg.solve(M[None] + F, np.broadcast_to(B, F.shape))
+    return base - np.einsum("cpp->c", X)

@@ -1,0 +1,162 @@
+"""calibration.design: the candidates' Fisher information against the fit, and the greedy choice."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from analysis.models import Gaussian, ModelSet
+from calibration import design, fit_runs
+from calibration.synthetic import simulate
+from rig import design_plan as dp
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    """A Gaussian-noise fit to the first round's poses, 3 matrices each, from the published truth."""
+    truth = ModelSet.published()
+    poses = dp.first_round()[["range_cm", "theta_deg", "phi_deg", "power"]].copy()
+    poses["sweep"] = dp.first_round()["kind"]
+    frame = simulate(truth, poses, np.random.default_rng(18), sigma=2.0, repeats=3)
+    frame["run"] = "design"
+    rep = fit_runs([frame], stand_ins=False, observation="gaussian")
+    return truth, poses, rep
+
+
+def _samples(rep, poses):
+    return design.candidate_samples(rep.samples.platform, range_cm=poses["range_cm"].to_numpy(),
+                                    theta_rad=np.deg2rad(poses["theta_deg"].to_numpy()),
+                                    phi_rad=np.deg2rad(poses["phi_deg"].to_numpy()),
+                                    power=poses["power"].to_numpy())
+
+
+def test_candidate_jacobian_matches_finite_differences_of_the_fit(fitted):
+    _, poses, rep = fitted
+    sub = poses.iloc[::4].reset_index(drop=True)
+    s = _samples(rep, sub)
+    info = design.information(rep.joint, rep.fit.values, s, rep.observation, rep.ceiling.value)
+    jm = design.joint_at(rep.joint, s)
+    th = rep.fit.values
+    w, _ = design.entry_weights(jm.predict(th), rep.observation, rep.ceiling.value)
+    P = th.size
+    U = info.U.reshape(-1, P)
+    rows = np.flatnonzero(info.keep.reshape(-1) & (np.abs(w) > 0))
+    assert rows.size > 100
+    for k in range(P):
+        h = 1e-4 * max(1.0, abs(th[k]))
+        up, dn = th.copy(), th.copy()
+        up[k] += h
+        dn[k] -= h
+        fd = (jm.predict(up) - jm.predict(dn)) / (2 * h)
+        got = U[rows, k] / w[rows]
+        scale = np.max(np.abs(fd[rows])) + 1e-12
+        assert np.max(np.abs(got - fd[rows])) < 2e-3 * scale, rep.joint.names[k]
+
+
+def test_predicted_information_inverse_is_the_fitted_covariance(fitted, monkeypatch):
+    # the design's safety margin below the ceiling off: the same entries as the fit's cuts
+    monkeypatch.setattr(design, "CEILING_SAFETY", 0.0)
+    _, poses, rep = fitted
+    s = _samples(rep, poses)
+    info = design.information(rep.joint, rep.fit.values, s, rep.observation, rep.ceiling.value)
+    M = info.matrix(np.full(len(poses), 3))
+    se_pred = np.sqrt(np.diag(design.covariance(M)))
+    ratio = rep.fit.stderr / se_pred
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), str(dict(zip(rep.fit.names, np.round(ratio, 3).tolist())))
+    # entries predicted at the ceiling carry nothing
+    lam = info.lam.reshape(-1)
+    assert not info.keep.reshape(-1)[lam > rep.ceiling.value].any()
+    assert np.all(info.U.reshape(-1, M.shape[0])[~info.keep.reshape(-1)] == 0)
+
+
+def test_greedy_spends_the_budget_on_information_and_reaches_a_target(fitted):
+    _, poses, rep = fitted
+    s = _samples(rep, poses)
+    info = design.information(rep.joint, rep.fit.values, s, rep.observation, rep.ceiling.value)
+    a, b, r = design.informative_ranges(s, info)
+    preds = design.predictions(rep.joint, rep.fit.values, alpha_max=a, beta_max=b, r_ranges=r)
+    held = np.linalg.inv(rep.fit.cov)
+    before = design.precision(design.covariance(held), preds)
+
+    def moves(i, idx):
+        return np.full(len(idx), 5.0 if i is None else 2.0)
+
+    ch = design.greedy(prior=held, info=info, preds=preds, budget_s=120.0, seconds_per_matrix=0.57,
+                       move_from=moves, block=4)
+    assert ch.stopped == "budget" and ch.cost_s <= 120.0
+    assert ch.precision < before
+    # the greedy's cost: the matrices, the move from the start, one move to each further pose
+    n_pos = int((ch.repeats > 0).sum())
+    assert ch.cost_s == pytest.approx(ch.repeats.sum() * 0.57 + 5.0 + 2.0 * (n_pos - 1))
+    # the information it says it added is that of the repeats it chose
+    np.testing.assert_allclose(ch.added, info.matrix(ch.repeats), rtol=1e-9, atol=1e-9)
+    # a target already met costs nothing
+    done = design.greedy(prior=held, info=info, preds=preds, budget_s=120.0,
+                         seconds_per_matrix=0.57, move_from=moves, target=before * 1.01)
+    assert done.stopped == "target" and not done.picks
+
+
+def test_sensor_facing_away_carries_nothing():
+    truth = ModelSet.published()
+    s = design.candidate_samples(truth.platform, range_cm=[20.0], theta_rad=[0.0], phi_rad=[0.0],
+                                 power=[255])
+    obs = Gaussian(2.0)
+    lam = np.zeros(36)
+    w, keep = design.entry_weights(lam, obs, 179.0)
+    assert not keep.any() and np.all(w == 0)
+    assert s.n_entries == 36
+
+
+@pytest.mark.parametrize("text,seconds", [("45m", 2700), ("2h", 7200), ("1h30m", 5400),
+                                          ("5400s", 5400), ("90", 90), ("1.5h", 5400)])
+def test_budget_parsing(text, seconds):
+    assert dp.parse_duration(text) == pytest.approx(seconds)
+
+
+@pytest.mark.parametrize("text", ["", "soon", "-5m", "0s", "5x", "m", "1h-3m"])
+def test_bad_budgets_are_input_errors(text):
+    from analysis.errors import InputError
+    with pytest.raises(InputError, match="--budget"):
+        dp.parse_duration(text)
+
+
+@pytest.mark.parametrize("text,value", [("0.25%", 0.0025), ("0.01", 0.01)])
+def test_target_parsing(text, value):
+    assert dp.parse_precision(text) == pytest.approx(value)
+
+
+@pytest.mark.parametrize("text", ["0%", "150%", "x", "-1%"])
+def test_bad_targets_are_input_errors(text):
+    from analysis.errors import InputError
+    with pytest.raises(InputError, match="--target"):
+        dp.parse_precision(text)
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["calibrate", "--emulate", "--out", "{d}", "--budget", "soon"], "--budget"),
+    (["calibrate", "--emulate", "--out", "{d}", "--target", "7 %%"], "--target"),
+    (["calibrate", "--emulate"], "--out"),
+    (["calibrate", "--out", "{d}"], "--emulate"),
+    (["calibrate", "--emulate", "--gantry", "/dev/null", "--out", "{d}"], "--emulate"),
+    (["calibrate", "--emulate", "--out", "{d}", "--resume"], "no design.json"),
+    (["calibrate", "--emulate", "--out", "{d}", "--world", "/nonexistent.toml"], "no such world"),
+    (["calibrate", "--emulate", "--out", "{d}", "--budget", "1m"], "first round"),
+])
+def test_cli_bad_input_is_one_line_error(tmp_path, capsys, argv, msg):
+    from rig.cli import main
+    d = tmp_path / "cal"
+    rc = main([a.replace("{d}", str(d)) for a in argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("droplet-rig: error: ") and msg in err[0], err
+
+
+def test_points_plan_keeps_its_order_and_refuses_bad_rows():
+    from analysis.errors import InputError
+    from rig.plans import make_plan
+    pts = [[20.0, 0.0, 180.0, 255, 3, "sensor"], [10.0, -30.0, 150.0, 250, 1, "amplitude-low"]]
+    plan = make_plan("points", points=pts)
+    got = [(p.pose.range_cm, p.power, p.repeats, p.metadata["sweep"]) for p in plan.points()]
+    assert got == [(20.0, 255, 3, "sensor"), (10.0, 250, 1, "amplitude-low")]
+    with pytest.raises(InputError, match=r"points\[1\]"):
+        make_plan("points", points=[pts[0], [10.0, 0.0, 0.0, 300, 1, "x"]])
+    with pytest.raises(InputError, match="points"):
+        make_plan("points")

@@ -115,6 +115,7 @@ def _run_plans(plans, root: Path, world: Path, seed: int) -> tuple[list[Path], f
     from rig.runstore import summarize
 
     dirs = []
+    root.mkdir(parents=True, exist_ok=True)
     for k, plan in enumerate(plans):
         d = root / f"{k}-{plan.name}"
         run_emulated(plan, d, world=world, seed=seed + k, handle_sigint=False)
@@ -163,12 +164,14 @@ def measure(world: tuple, methods=METHODS) -> list[tuple]:
             rows.append((label, "designed", summary["rig_time_s"], errors(rep, truth),
                          f"{summary['rounds']} rounds, fit's own precision "
                          f"{100 * summary['precision']:.3f} %", time.perf_counter() - t0))
+            print(rows[-1], flush=True)
         if "shrunk" in methods:
             t0 = time.perf_counter()
             plans, scale = shrunk_plans(budget, kin)
             dirs, rig_s = _run_plans(plans, tmp / "shrunk", wpath, seed)
             rows.append((label, f"paper plans, --scale {scale:.3f}", rig_s, errors(_fit(dirs), truth),
                          "", time.perf_counter() - t0))
+            print(rows[-1], flush=True)
         if "full" in methods:
             t0 = time.perf_counter()
             dirs, rig_s = _run_plans([make_plan(n) for n in dp.PAPER_PLANS], tmp / "full", wpath, seed)

@@ -503,8 +503,10 @@ def _plan_round(journal, k, state, *, budget_left, budget, kin, target, log) -> 
 
 
 def calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
-              starter: Callable[..., Any] | None = None, kin: Kinematics | None = None) -> dict:
-    """Run the designed calibration into ``opts.out`` (see the module docstring); the summary."""
+              starter: Callable[..., Any] | None = None, kin: Kinematics | None = None,
+              ports: tuple[str, str] | None = None) -> dict:
+    """Run the designed calibration into ``opts.out`` (see the module docstring); the summary.
+    ``ports``: (gantry, droplet) of a rig already running (``reproduce``'s emulator)."""
     from calibration import save_models
     from rig.config import RigConfig
 
@@ -515,6 +517,9 @@ def calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
     if opts.world is not None and not Path(opts.world).is_file():
         raise InputError(f"{opts.world}: no such world file")
     journal = prepare(opts)
+    if journal.get("status") == "complete" and (opts.out / SUMMARY).is_file():
+        _say(f"calibrate: {opts.out} is complete; nothing to resume", log)
+        return json.loads((opts.out / SUMMARY).read_text())
     o = journal["options"]
     budget = float(o["budget_s"] if o.get("budget_s") else paper_protocol_s(kin) / 10.0)
     o["budget_s"] = budget
@@ -562,7 +567,9 @@ def calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
                 break
         return "complete"
 
-    if opts.emulated:
+    if ports is not None:
+        status = run(ports)
+    elif opts.emulated:
         if starter is None:
             from firmware_sim import start_emulator as starter
         with starter(world=o.get("world"), seed=o.get("seed")) as emu:

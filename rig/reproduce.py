@@ -63,6 +63,11 @@ QUICK = {
     "heading": (0.5, 6),
 }
 
+#: --calibration: the paper's plans (default: the paper's figures stay reproducible) or the
+#: designed calibration (``rig.design_plan``: a tenth of their rig time) into DIR/calibration.
+CALIBRATIONS = ("paper", "designed")
+CALIBRATION_DIR = "calibration"
+
 MANIFEST = "reproduce.json"
 MODELS = "models.json"
 REPORT_DIR = "report"
@@ -77,7 +82,7 @@ def _run_rel(name: str) -> str:
 
 #: Where this command writes inside DIR (besides its manifest): a user's file at any of
 #: these paths is never overwritten or deleted.
-OUTPUT_PATHS = tuple(_run_rel(n) for n in PLANS) + (MODELS, REPORT, SUMMARY)
+OUTPUT_PATHS = tuple(_run_rel(n) for n in PLANS) + (MODELS, REPORT, SUMMARY, CALIBRATION_DIR)
 
 
 @dataclass
@@ -91,6 +96,7 @@ class Options:
     gantry: str | None = None
     droplet: str | None = None
     force: bool = False
+    calibration: str = "paper"
 
     @property
     def emulated(self) -> bool:
@@ -99,8 +105,11 @@ class Options:
     def identity(self) -> dict[str, Any]:
         """The options a resumed reproduce must share with the first session."""
         world = str(Path(self.world).resolve()) if self.world else None
-        return {"quick": self.quick, "seed": self.seed, "world": world,
-                "emulated": self.emulated, "gantry": self.gantry, "droplet": self.droplet}
+        out = {"quick": self.quick, "seed": self.seed, "world": world,
+               "emulated": self.emulated, "gantry": self.gantry, "droplet": self.droplet}
+        if self.calibration != "paper":
+            out["calibration"] = self.calibration
+        return out
 
 
 @dataclass
@@ -315,6 +324,31 @@ def _sweep(name: str, *, opts: Options, ports: tuple[str, str], config: RigConfi
     return res.status
 
 
+def _designed(*, opts: Options, ports: tuple[str, str], reporter: Reporter,
+              outputs: Outputs) -> str:
+    """The designed calibration (``droplet-rig calibrate``) into DIR/calibration on the running
+    rig, continued when an earlier session started it; its status."""
+    from rig import design_plan
+
+    d = opts.out / CALIBRATION_DIR
+    outputs.claim(CALIBRATION_DIR, kind="tree", check=design_plan.SUMMARY)
+    try:
+        summary = design_plan.calibrate(
+            design_plan.Options(out=d, world=opts.world, seed=opts.seed,
+                                resume=(d / design_plan.DESIGN).is_file()),
+            ports=ports, log=reporter.line)
+    finally:
+        outputs.written(CALIBRATION_DIR)
+    return summary.get("status", "error")
+
+
+def calibration_dirs(out: Path, calibration: str = "paper") -> list[Path]:
+    """The run directories the calibration step fits."""
+    if calibration == "designed":
+        return sorted((out / CALIBRATION_DIR / "runs").glob("round-[0-9][0-9]"))
+    return [out / RUNS / name for name in CALIBRATION_PLANS]
+
+
 # -- world and configuration for the report -------------------------------------------
 
 def emulated_world(world: str | None) -> dict:
@@ -364,7 +398,8 @@ def sweeps_table(out: Path, plans=PLANS) -> pd.DataFrame:
 
 # -- calibration --------------------------------------------------------------------
 
-def fit_models(out: Path, *, reporter: Reporter, outputs: Outputs | None = None):
+def fit_models(out: Path, *, reporter: Reporter, outputs: Outputs | None = None,
+               calibration: str = "paper"):
     """Fit S, E, A and the noise to the calibration runs (one BLAS thread: the fit's
     matrices are small, and threads only fight the emulator); write DIR/models.json.
     Returns (ModelSet, the ReportData fields of the fit: calibration.report)."""
@@ -373,7 +408,7 @@ def fit_models(out: Path, *, reporter: Reporter, outputs: Outputs | None = None)
     from calibration import fit_runs, save_models
     from calibration.report import calibration_parts
 
-    frames = [load_run(out / RUNS / name) for name in CALIBRATION_PLANS]
+    frames = [load_run(d) for d in calibration_dirs(out, calibration)]
     with threadpool_limits(limits=1):
         rep = fit_runs(frames, progress=reporter.line)
     if outputs is not None:
@@ -398,6 +433,9 @@ def reproduce(opts: Options, *, reporter: Reporter | None = None,
               starter: Callable[..., Any] | None = None) -> Result:
     """Run every sweep, fit, evaluate and write the report (see the module docstring)."""
     reporter = reporter or Reporter()
+    if opts.calibration not in CALIBRATIONS:
+        raise InputError(f"--calibration must be one of {', '.join(CALIBRATIONS)}, "
+                         f"got {opts.calibration!r}")
     if (opts.gantry is None) != (opts.droplet is None):
         raise InputError("give both --gantry PORT and --droplet PORT (or neither, to emulate)")
     if opts.world is not None and not Path(opts.world).is_file():
@@ -415,7 +453,13 @@ def reproduce(opts: Options, *, reporter: Reporter | None = None,
     extra = {"reproduce": {"quick": opts.quick}}
 
     def run_all(ports):
-        for name in PLANS:
+        if opts.calibration == "designed":
+            status = _designed(opts=opts, ports=ports, reporter=reporter, outputs=outputs)
+            manifest["stages"]["calibration"] = status
+            _write_manifest(out, manifest)
+            if status != "complete":
+                return status
+        for name in (VALIDATION_PLANS if opts.calibration == "designed" else PLANS):
             status = _sweep(name, opts=opts, ports=ports, config=config, reporter=reporter,
                             extra=extra, outputs=outputs)
             manifest["stages"][name] = status
@@ -451,7 +495,7 @@ def reproduce(opts: Options, *, reporter: Reporter | None = None,
     result = analyse(out, quick=opts.quick, seed=opts.seed, world=world, rig=config.snapshot(),
                      source=("emulated rig (firmware_sim on ptys)" if opts.emulated
                              else f"real rig: gantry {opts.gantry}, droplet {opts.droplet}"),
-                     reporter=reporter, outputs=outputs)
+                     reporter=reporter, outputs=outputs, calibration=opts.calibration)
     manifest["stages"].update({"fit": "complete", "evaluate": "complete", "report": "complete"})
     manifest["status"] = "complete"
     manifest["wall_s_last_session"] = time.monotonic() - t0
@@ -460,7 +504,7 @@ def reproduce(opts: Options, *, reporter: Reporter | None = None,
 
 
 def analyse(out: Path, *, quick: bool, seed: int | None, world: dict, rig: dict, source: str,
-            reporter: Reporter, outputs: Outputs | None = None) -> Result:
+            reporter: Reporter, outputs: Outputs | None = None, calibration: str = "paper") -> Result:
     """From the run directories in DIR/runs: fit (DIR/models.json), evaluate every estimator,
     and write DIR/report/index.html and DIR/summary.json (recorded in ``outputs``, if given)."""
     from analysis.allocator import release_freed_memory
@@ -469,7 +513,7 @@ def analyse(out: Path, *, quick: bool, seed: int | None, world: dict, rig: dict,
 
     reporter.line("reproduce: fitting the sensor, emitter, amplitude and noise models")
     release_freed_memory()      # what the sweeps freed
-    models, cal = fit_models(out, reporter=reporter, outputs=outputs)
+    models, cal = fit_models(out, reporter=reporter, outputs=outputs, calibration=calibration)
     release_freed_memory()      # the fit's million-entry arrays: not the evaluation's to carry
     reporter.line("reproduce: evaluating the estimators on the validation sweeps")
     runs = {name: load_run(out / RUNS / name) for name in VALIDATION_PLANS}

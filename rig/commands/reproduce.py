@@ -30,6 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, metavar="S", help="seed (the emulator's random generator)")
     p.add_argument("--gantry", metavar="PORT", help="real gantry port (with --droplet)")
     p.add_argument("--droplet", metavar="PORT", help="real RX Droplet port (with --gantry)")
+    p.add_argument("--calibration", choices=("paper", "designed"), default="paper",
+                   help="the calibration step: the paper's plans (default) or the designed "
+                        "calibration of `droplet-rig calibrate` (a tenth of their rig time) into "
+                        "DIR/calibration")
     p.add_argument("--force", action="store_true",
                    help="replace the outputs an earlier reproduce wrote in DIR (only those)")
 
@@ -38,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
     from rig.reproduce import Options, reproduce
 
     opts = Options(out=Path(args.out), world=args.world, quick=args.quick, seed=args.seed,
-                   gantry=args.gantry, droplet=args.droplet, force=args.force)
+                   gantry=args.gantry, droplet=args.droplet, force=args.force,
+                   calibration=args.calibration)
     res = reproduce(opts)
     if res.status != "complete":
         print(f"droplet-rig: reproduce {res.status}: {res.message}", flush=True)

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from benchmarks.calibration_truth import calibration_truth
+from benchmarks.design import design_targets
 from benchmarks.common import Results, best_time
+from benchmarks.observation import observation_targets
 
 
 def _poses(rng, N, rmin=6.0, rmax=30.0):
@@ -438,6 +441,7 @@ SECTIONS = {
     "sweep-scaling": sweep_scaling,
     "fit": fit,
     "reproduce": reproduce,
-    "observation": __import__("benchmarks.observation", fromlist=["x"]).observation_targets,
-    "design": __import__("benchmarks.design", fromlist=["x"]).design_targets,
+    "observation": observation_targets,
+    "calibration-truth": calibration_truth,
+    "design": design_targets,
 }

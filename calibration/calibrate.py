@@ -253,7 +253,8 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
     first = first_entries(samples, top)
     state = FitState(samples=samples, comps=_initial_components(samples, first), top=top,
                      fit_units=fit_units, offset_gauge=offset_gauge, noise_fitter=fit_noise,
-                     progress=progress, subsample=first & (samples.row % row_stride(samples) == 0))
+                     progress=progress, subsample=first & (samples.row % row_stride(samples) == 0),
+                     forced=observation != "auto")
     run_passes(state, COMMON_PASSES)
     members = observe.MEMBERS if observation == "auto" else (observation,)
     fitted = {m: run_passes(dataclasses.replace(state), MEMBER_PASSES[m]) for m in members}
@@ -265,9 +266,10 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
     final_units = joint.units(res.values)
     S_model, E_model, A_models = joint.models(res.values, tolerant=False)
     derived = _derived(joint, res)
-    stand = fit_stand_ins(joint=joint, res=res, samples=samples, used=used, sd=state.sd,
-                          offset_gauge=offset_gauge, progress=progress,
-                          observation=state.observation if choice["chosen"] == "firmware" else None) \
+    firmware = choice["chosen"] == "firmware"
+    stand = fit_stand_ins(joint=joint, res=res, samples=samples, used=used,
+                          sd=state.obs_sd if firmware else state.sd, offset_gauge=offset_gauge,
+                          progress=progress, observation=state.observation if firmware else None) \
         if stand_ins else []
 
     clean, sat, small = state.clean, state.sat, state.small
@@ -321,6 +323,7 @@ def _choose(fitted: dict, *, forced: bool) -> dict:
         lam = st.joint.predict(st.result.values, st.samples)[common]
         out[name] = {**observe.aic(y=st.samples.y[common], lam=lam, observation=st.observation,
                                    n_params=len(st.result.values)),
+                     "converged": bool(st.result.success), "evaluations": int(st.result.nfev),
                      "observation": st.observation.to_dict()}
     if forced:
         chosen = next(iter(fitted))

@@ -33,7 +33,14 @@ HUBER_SCALE_SD = 3.0         # pass 2: robust loss scale in noise sd
 OUTLIER_SD = 5.0             # an entry this many sd off the fit is an outlier
 OUTLIER_ROW_FRACTION = 0.25  # a row with this fraction of outlier entries is an outlier row
 SUBSAMPLE_ENTRIES = 60000    # passes 0 and 1 use every k-th row to stay near this many entries
-NEAR_ZERO_ENTRIES = 30000    # the firmware passes use every k-th row's tiny entries, about this many
+NEAR_ZERO_ENTRIES = 10000    # the firmware passes use every k-th row's tiny entries, about this many
+                             # (its first pass every k-th row's entries, SUBSAMPLE_ENTRIES or fewer)
+#: The firmware passes stop after this many evaluations: on its own data the statistic converges
+#: in 4-10; where it is the wrong model (Gaussian readings) it would wander for hundreds. A first
+#: pass that stops unconverged ends the member there (no sigma refit, no second pass): its AIC
+#: at the stop is what the choice compares.
+FIRMWARE_MAX_NFEV = 20
+FIRMWARE_FIRST_NFEV = 15     # the first pass (6-7 evaluations on the worlds measured)
 START_SD_COUNTS = 2.0        # the noise sd assumed for the saturation cut before any fit
 
 
@@ -52,6 +59,7 @@ class FitState:
     offset_gauge: str
     noise_fitter: Callable          # (residual counts, lambda) -> a noise fit with .sd_at
     progress: Callable[[str], None] | None = None
+    forced: bool = False            # the member is forced: it runs all its passes
     subsample: np.ndarray | None = None
     candidates: np.ndarray | None = None
     clean: np.ndarray | None = None
@@ -65,6 +73,7 @@ class FitState:
     sd: np.ndarray | float = 1.0
     noise: object = None
     observed: np.ndarray | None = None      # the firmware passes' entries (tiny ones included)
+    observed_start: np.ndarray | None = None   # every k-th row's of them (the first pass)
     observation: object = None              # the member's observation model (analysis.observation)
     obs_sd: np.ndarray | None = None        # its sd at the fitted intensities (counts)
     values: dict | None = None
@@ -87,13 +96,15 @@ class Pass:
     loss: str                       # "linear" | "huber" | "soft_l1"
     f_scale: float                  # robust scale, in whitened residuals
     mean: str = "lambda"            # "lambda" | "observation" (the state's observation model)
+    max_nfev: int = 200             # residual evaluations at most
     before: Callable[[FitState], None] | None = None
     then: Callable[[FitState], None] | None = None
+    when: Callable[[FitState], bool] | None = None   # fit only if true (``then`` runs either way)
 
 
 def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | None, loss: str,
              f_scale: float, fit_units: bool, fixed_units: Units | None, offset_gauge: str,
-             extra_params: int = 0, observation=None) -> tuple[JointModel, FitResult]:
+             extra_params: int = 0, observation=None, max_nfev: int = 200) -> tuple[JointModel, FitResult]:
     """One least-squares fit of the joint model to the entries ``keep`` (sd in counts): of
     lambda itself, or of the mean of a reported entry at lambda under ``observation``."""
     S, E, amps = comps
@@ -104,7 +115,7 @@ def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | Non
     x0 = joint.x0 if start is None else start_for(joint, start)
     sd_sub = np.broadcast_to(np.asarray(sd, dtype=float), samples.y.shape)[keep]
     res = fit_least_squares(model, sub.y, sd_sub, x0, loss=loss, f_scale=f_scale,
-                            extra_params=extra_params)
+                            max_nfev=max_nfev, extra_params=extra_params)
     return joint, res
 
 
@@ -124,6 +135,11 @@ def by_name(joint: JointModel, res: FitResult) -> dict:
 def run_passes(state: FitState, passes) -> FitState:
     """Run ``passes`` in order on ``state`` (the loop of the fit)."""
     for p in passes:
+        if p.when is not None and not p.when(state):
+            state.log(f"fit: pass {p.name} skipped")
+            if p.then is not None:
+                p.then(state)
+            continue
         if p.before is not None:
             p.before(state)
         keep = getattr(state, p.entries)
@@ -131,7 +147,7 @@ def run_passes(state: FitState, passes) -> FitState:
         state.joint, state.result = fit_pass(
             samples=state.samples, keep=keep, comps=state.comps, sd=sd, start=state.values,
             loss=p.loss, f_scale=p.f_scale, fit_units=state.fit_units, fixed_units=None,
-            offset_gauge=state.offset_gauge,
+            offset_gauge=state.offset_gauge, max_nfev=p.max_nfev,
             observation=state.observation if p.mean == "observation" else None)
         state.values = by_name(state.joint, state.result)
         if p.then is not None:
@@ -231,6 +247,13 @@ def _firmware_levels(st: FitState, lam: np.ndarray, sigma: float):
     return observe.ambient_from_saturation(s.y[sat], sigma=sigma), y0
 
 
+def _observed_sd(st: FitState, lam: np.ndarray) -> np.ndarray:
+    """The observation model's sd (counts) at the observed entries (1 elsewhere: unused)."""
+    sd = np.ones_like(lam)
+    sd[st.observed] = st.observation.sd(lam[st.observed])
+    return sd
+
+
 def start_firmware(st: FitState) -> None:
     """Before the firmware passes: its sigma from the background entries, its ambient from the
     saturated ones, its entries (tiny ones included, every k-th row's) and weights."""
@@ -243,29 +266,42 @@ def start_firmware(st: FitState) -> None:
     tiny = st.clean & ~st.sat & ~st.pole & ~st.outlier_entries & ~st.used
     k = max(1, int(np.ceil(int(tiny.sum()) / NEAR_ZERO_ENTRIES)))
     st.observed = st.used | (tiny & (s.row % k == 0))
-    st.obs_sd = st.observation.sd(lam)
+    n_obs = int(st.observed.sum())
+    st.observed_start = st.observed & (s.row % max(1, int(np.ceil(n_obs / SUBSAMPLE_ENTRIES))) == 0)
+    st.obs_sd = _observed_sd(st, lam)
     st.log(f"fit: firmware statistic: sigma {sigma:.3f} counts from {y0.size} background entries, "
            f"ambient {ambient:.2f} counts; {int(st.observed.sum())} entries")
+
+
+def _going_on(st: FitState) -> bool:
+    """A member goes on after its first pass if it converged there or is forced."""
+    return bool(st.result.success) or st.forced
 
 
 def refit_firmware(st: FitState) -> None:
     """Between the firmware passes: the conversion sigma by maximum likelihood at the fitted
     intensities, the ambient again at that sigma, the weights at the new model."""
+    if not _going_on(st):           # the wrong model for these data: its AIC at the stop
+        st.log(f"fit: pass 3 (firmware mean, {st.result.n} entries): not converged in "
+               f"{st.result.nfev} evaluations, chi2/dof {st.result.reduced_chi2:.3f}")
+        return
     lam = _lam(st)
     obs = observe.fit_firmware_sigma(st.observation, st.samples.y[st.observed], lam[st.observed])
     ambient, _ = _firmware_levels(st, lam, obs.sigma)
     st.observation = observe.firmware(obs.sigma, ambient)
-    st.obs_sd = st.observation.sd(lam)
+    st.obs_sd = _observed_sd(st, lam)
     st.log(f"fit: pass 3 (firmware mean, {st.result.n} entries): chi2/dof "
-           f"{st.result.reduced_chi2:.3f}; sigma {obs.sigma:.3f}, ambient {ambient:.2f} counts")
+           f"{st.result.reduced_chi2:.3f}, {st.result.nfev} evaluations; sigma {obs.sigma:.3f}, "
+           f"ambient {ambient:.2f} counts")
 
 
 def finish_firmware(st: FitState) -> None:
-    """After the last firmware pass: its entries are the fit's, the residual summary."""
-    lam = _lam(st)
-    m = st.observation.moments(lam)
-    st.used, st.sd = st.observed, m.sd
-    st.noise = st.noise_fitter((st.samples.y - m.mean)[st.used], lam[st.used])
+    """After the last firmware pass: its entries are the fit's, the residual summary (the
+    statistic's moments at the used entries only: at every entry they would cost ~25 arrays of
+    a million)."""
+    lam = _lam(st)[st.observed]
+    st.used = st.observed
+    st.noise = st.noise_fitter(st.samples.y[st.used] - st.observation.mean(lam), lam)
     st.log(f"fit: pass 4 (firmware mean, {st.result.n} entries): chi2/dof "
            f"{st.result.reduced_chi2:.3f}, residual mean {st.noise.mean:+.3f} counts, "
            f"{st.result.nfev} evaluations")
@@ -293,10 +329,12 @@ MEMBER_PASSES = {
              then=after_weighted),
     ),
     "firmware": (
-        Pass("firmware", entries="observed", weights="obs_sd", loss="linear", f_scale=1.0,
-             mean="observation", before=start_firmware, then=refit_firmware),
+        Pass("firmware", entries="observed_start", weights="obs_sd", loss="linear", f_scale=1.0,
+             mean="observation", max_nfev=FIRMWARE_FIRST_NFEV, before=start_firmware,
+             then=refit_firmware),
         Pass("firmware-final", entries="observed", weights="obs_sd", loss="linear", f_scale=1.0,
-             mean="observation", then=finish_firmware),
+             mean="observation", max_nfev=FIRMWARE_MAX_NFEV, then=finish_firmware,
+             when=_going_on),
     ),
 }
 

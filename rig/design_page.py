@@ -20,6 +20,16 @@ KIND_COLOURS = {"sensor": "tab:blue", "emitter": "tab:orange", "amplitude": "tab
                 "amplitude-low": "tab:red"}
 
 
+def _finish(fig: Figure, ax, ylabel: str, title: str, size: float) -> Figure:
+    ax.xaxis.get_major_locator().set_params(integer=True)
+    ax.set_xlabel("round")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=size)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def _precision_figure(rounds) -> Figure:
     fig = Figure(figsize=(6.4, 3.6))
     ax = fig.add_subplot()
@@ -31,12 +41,8 @@ def _precision_figure(rounds) -> Figure:
         pred = [100 * (r.get("predicted") or {}).get("curves", {}).get(c, np.nan) for r in rounds]
         ax.plot(ks, pred, "x--", color=ax.lines[-1].get_color(), alpha=0.6)
     ax.set_yscale("log")
-    ax.set_xlabel("round")
-    ax.set_ylabel("largest standard error, % of the peak")
-    ax.set_title("precision after each round (o fit, x predicted before measuring)")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, ax, "largest standard error, % of the peak",
+                   "precision after each round (o fit, x predicted before measuring)", 10)
 
 
 def _sources_figure(rounds) -> Figure:
@@ -47,13 +53,8 @@ def _sources_figure(rounds) -> Figure:
         share = np.array([float((r.get("why") or {}).get(kind, 0.0)) for r in rounds])
         ax.bar([r["round"] for r in rounds], share, bottom=bottom, color=colour, label=kind)
         bottom += share
-    ax.set_xlabel("round")
-    ax.set_ylabel("share")
-    ax.set_title("where the information came from (round 0: share of positions; later: "
-                 "share of the criterion's drop)", fontsize=8)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, ax, "share", "where the information came from (round 0: share of "
+                   "positions; later: share of the criterion's drop)", 8)
 
 
 def _poses_figure(rounds) -> Figure:

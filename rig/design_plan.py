@@ -258,15 +258,12 @@ def prior_state(kin: Kinematics, models=None) -> State:
 
 def fitted_state(report, kin: Kinematics) -> State:
     """The design under a fit: its parameters, its covariance's inverse as the information held."""
-    from calibration import design
-
     cov = np.asarray(report.fit.cov, float)
     held = np.linalg.pinv(cov, hermitian=True) if np.all(np.isfinite(cov)) else np.zeros_like(cov)
     st = design_state(joint=report.joint, theta=report.fit.values, held=held,
                       observation=report.observation, top=report.ceiling.value, kin=kin,
                       platform=report.samples.platform)
     st.noise_held = float(noise_information_of(report))
-    del design
     return st
 
 
@@ -475,7 +472,9 @@ def prepare(opts: Options) -> dict:
     return journal
 
 
-def _plan_round(journal, k, state, *, budget_left, budget, kin, target, log) -> dict | None:
+def _plan_round(k, state, *, budget_left, budget, kin, target) -> dict | None:
+    """Round ``k``'s decisions (round 0: the space-filling design), or None when the budget left
+    is not worth a round."""
     if k == 0:
         tbl = first_round()
         points = round_points(kin, tbl)
@@ -537,8 +536,8 @@ def calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
                 rnd = rounds[k]
             else:
                 spent = rig_time_s(out, k)
-                rnd = _plan_round(journal, k, state, budget_left=budget - spent, budget=budget,
-                                  kin=kin, target=target, log=log)
+                rnd = _plan_round(k, state, budget_left=budget - spent, budget=budget,
+                                  kin=kin, target=target)
                 if rnd is None:
                     journal["stopped"] = "budget"
                     break

@@ -8,7 +8,8 @@ protocol), the same plans shrunk (``--scale``) until their dry runs fit the budg
 ``calibration.accuracy.curve_errors``: S/S(0), E/E(0) and the aligned S(0)E(0)A_p, the largest
 absolute difference over the fitted domain as a fraction of the truth's peak there; and the
 observation model's sigma against the world's (per conversion on firmware worlds, per entry with
-the rounding's 1/12 count^2 on Gaussian ones). Targets for the designed calibration: S, E, A
+the rounding's 1/12 count^2 on Gaussian ones, compared as the entry's sd at 50 counts, so that
+a fitted shot term counts). Targets for the designed calibration: S, E, A
 within 0.25 % and the noise sd within 5 %.
 """
 
@@ -18,6 +19,8 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from benchmarks.common import Results
 
@@ -41,6 +44,7 @@ WORLDS = [
     ("paper-ideal (gaussian, sigma 2)", "paper-ideal.toml", {}, 11),
 ]
 
+NOISE_AT_COUNTS = 50.0
 TARGET_CURVE = 0.0025
 TARGET_NOISE = 0.05
 
@@ -94,9 +98,12 @@ def errors(report, truth) -> dict:
     from calibration.accuracy import curve_errors
 
     c = curve_errors(report, truth)
-    sig_fit = float(report.observation.sigma)
-    sig_true = float(truth.noise.sigma)
-    return {"curve": max(c.values()), "curves": c, "noise": abs(sig_fit / sig_true - 1.0),
+    if truth.noise.name == "gaussian":      # the entry's sd, at a typical entry of 50 counts
+        fit_sd = float(report.observation.moments(np.array([NOISE_AT_COUNTS])).sd[0])
+        noise = abs(fit_sd / float(truth.noise.moments(np.array([NOISE_AT_COUNTS])).sd[0]) - 1.0)
+    else:                                   # the conversion sigma of the firmware statistic
+        noise = abs(float(getattr(report.observation, "sigma", np.nan)) / float(truth.noise.sigma) - 1.0)
+    return {"curve": max(c.values()), "curves": c, "noise": noise,
             "observation": report.observation.name}
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import rig.engine
+import rig.kinematics
 from analysis.models import ModelSet
 from calibration import load_models
 from calibration.accuracy import curve_errors
@@ -19,7 +20,7 @@ from rig import design_plan as dp
 from rig.cli import main
 
 WORLD = str(resources.files("droplet_data") / "worlds" / "paper-ideal.toml")
-BUDGET_S = 480.0
+BUDGET_S = 720.0
 SEED = 21
 
 
@@ -68,15 +69,25 @@ def test_calibrate_spends_its_budget_and_reaches_its_predicted_precision(straigh
         assert r["run"] == f"runs/round-{k:02d}" and (out / r["run"] / "stop.json").is_file()
         assert r["points"] and r["why"] and r["achieved"]["precision"] > 0
     assert sum(r["rig_time_s"] for r in rounds) == pytest.approx(summary["rig_time_s"])
-    # the fit reaches the precision the design predicted for it, within the prediction's own
-    # uncertainty (the prediction is made under the previous round's fit)
+    # the fit reaches the precision the design predicted for it (made under the previous round's
+    # fit, whose own uncertainty moves it: at worst 1.6 times)
     last = rounds[-1]
     for curve, pred in last["predicted"]["curves"].items():
         got = last["achieved"]["curves"][curve]
-        assert 0.6 < got / pred < 1.6, (curve, got, pred)
+        assert got < 1.6 * pred, (curve, got, pred)
+    # under the final fit, the information the design predicts for the rounds it measured is the
+    # fit's: the curves' standard errors agree
+    from calibration import design
+    report = dp._fit(out, len(rounds), stand_ins=False, observation="auto", log=None)
+    kin = rig.kinematics.Kinematics()
+    state = dp.fitted_state(report, kin)
+    M = sum(dp.round_information(state, r["points"])[0] for r in rounds)
+    pred = state.preds.standard_errors(design.covariance(M))
+    got = state.preds.standard_errors(report.fit.cov)
+    for curve in got:
+        assert 0.7 < got[curve] / pred[curve] < 1.4, (curve, got[curve], pred[curve])
     # and the fitted curves are that close to the truth (paper-ideal: the published models)
     models = load_models(out / "models.json")
-    report = dp._fit(out, len(rounds), stand_ins=False, observation="auto", log=None)
     errs = curve_errors(report, ModelSet.published())
     for curve, err in errs.items():
         assert err < 4 * summary["curves"][curve], (curve, err, summary["curves"][curve])

@@ -58,7 +58,7 @@ def straight(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_calibrate_spends_its_budget_and_reaches_its_predicted_precision(straight):
+def test_calibrate_spends_its_budget_and_reaches_its_predicted_precision(straight, monkeypatch):
     out, summary = straight
     assert summary["status"] == "complete" and summary["stopped"] == "budget"
     assert summary["rig_time_s"] <= BUDGET_S * 1.03
@@ -76,8 +76,10 @@ def test_calibrate_spends_its_budget_and_reaches_its_predicted_precision(straigh
         got = last["achieved"]["curves"][curve]
         assert got < 1.6 * pred, (curve, got, pred)
     # under the final fit, the information the design predicts for the rounds it measured is the
-    # fit's: the curves' standard errors agree
+    # fit's: the curves' standard errors agree (the design's safety margin below the ceiling off:
+    # the fit's own cuts)
     from calibration import design
+    monkeypatch.setattr(design, "CEILING_SAFETY", 0.0)
     report = dp._fit(out, len(rounds), stand_ins=False, observation="auto", log=None)
     kin = rig.kinematics.Kinematics()
     state = dp.fitted_state(report, kin)

@@ -20,7 +20,8 @@ from firmware_sim.sensing import measure_matrix
 from firmware_sim.world import load_world
 
 # (conversion sigma, ambient, ADC offset, ceiling); the floor is max(0, offset - 128)
-WORLDS = [(1.5, 20.0, 72, 199), (0.7, 9.3, 72, 199), (2.6, 41.55, 60, 187), (1.1, 15.2, 140, 240)]
+WORLDS = [(1.5, 20.0, 72, 199), (0.7, 9.3, 72, 199), (2.6, 41.55, 60, 187), (1.1, 15.2, 140, 240),
+          (2.0, 120.4, 72, 199)]
 
 
 def _samples(world, lams, draws, seed):
@@ -47,8 +48,8 @@ def test_mean_sd_and_pmf_match_the_emulated_pipeline(sigma, ambient, offset, cei
     model = _model_of(world)
     assert model.floor == max(0, offset - 128)
     top = world.adc.ceiling - ambient
-    lams = np.array([0.0, 0.4, 1.5, 37.2, top - 2.0, top + 0.6])
-    x = _samples(world, lams, 4000, seed=int(10 * sigma))          # 24,000 entries a lam
+    lams = np.array([0.0, 0.4, 1.5, 6.0, 37.2, top - 2.0, top - 0.4, top + 0.6, top + 30.0])
+    x = _samples(world, lams, 5000, seed=int(10 * sigma))          # 20,000 entries a lam
     m = model.moments(lams)
     mc_mean, mc_sd = x.mean(axis=1), x.std(axis=1)
     np.testing.assert_allclose(m.mean, mc_mean, rtol=0.02)
@@ -103,6 +104,8 @@ def test_slopes_are_the_derivatives(model):
     lo, hi, mid = model.moments(lam - h), model.moments(lam + h), model.moments(lam)
     np.testing.assert_allclose(mid.mean_slope, (hi.mean - lo.mean) / (2 * h), atol=1e-5)
     np.testing.assert_allclose(mid.sd_slope, (hi.sd - lo.sd) / (2 * h), atol=1e-5)
+    np.testing.assert_array_equal(model.mean(lam), mid.mean)       # the one-quantity paths
+    np.testing.assert_array_equal(model.sd(lam), mid.sd)
     if isinstance(model, FirmwareStatistic):       # the exact pmf's slope, too
         p_lo, p_hi = model.pmf(lam[:20] - h), model.pmf(lam[:20] + h)
         np.testing.assert_allclose(model.pmf_slope(lam[:20]), (p_hi - p_lo) / (2 * h), atol=1e-6)
@@ -138,6 +141,19 @@ def test_order_of_the_readings_does_not_matter_only_their_counts():
     assert not np.allclose(a.pmf(np.array([4.0])), c.pmf(np.array([4.0])))
 
 
+def test_a_truncating_adc_is_a_rounding_one_half_a_count_lower():
+    """floor(x) = round(x - 1/2): the same entries as a rounding ADC at ambient - 1/2."""
+    lam = np.array([0.0, 0.7, 3.0, 90.0, 178.8])
+    trunc = FirmwareStatistic(ambient=20.3, rounding="truncate")
+    np.testing.assert_allclose(trunc.pmf(lam), FirmwareStatistic(ambient=19.8).pmf(lam), atol=1e-15)
+    # and it is not the rounding ADC at the same ambient (the fractional level matters at small
+    # sigma, the saturation point always)
+    assert not np.allclose(trunc.moments(lam).mean, FirmwareStatistic(ambient=20.3, sigma=1.5).moments(lam).mean,
+                           atol=1e-3)
+    assert trunc.saturation == pytest.approx(FirmwareStatistic(ambient=19.8).saturation)
+    assert observation_from_dict(trunc.to_dict()) == trunc
+
+
 def test_gaussian_member_is_the_old_noise_model():
     g = Gaussian(2.0, 0.5)
     lam = np.array([0.0, 8.0, 100.0])
@@ -158,6 +174,8 @@ def test_gaussian_member_is_the_old_noise_model():
     ({"model": "firmware-statistic", "on": 0}, "on"),
     ({"model": "firmware-statistic", "baseline": 0, "pre": 0, "post": 0}, "baseline"),
     ({"model": "firmware-statistic", "gain": 2}, "gain"),
+    ({"model": "firmware-statistic", "rounding": "up"}, "rounding"),
+    ({"model": "firmware-statistic", "rounding": ["nearest"]}, "rounding"),
     ({"model": "gaussian", "sigma": 0}, "sigma"),
     ({"model": "gaussian", "shot": float("nan")}, "shot"),
     ({"model": "poisson"}, "model"),
@@ -191,7 +209,55 @@ def test_models_file_round_trip_and_old_files(tmp_path):
     gd = json.loads(g.read_text())
     assert gd["observation"] == {"model": "gaussian", "sigma": 2.0, "shot": 0.0}
     assert gd["noise"] == {"model": "constant", "sigma": 2.0, "shot": 0.0}
-    bad = dict(d, observation={"model": "firmware-statistic", "sigma": 0})
-    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    for obs, key in (({"model": "firmware-statistic", "sigma": 0}, "sigma"),
+                     ({"model": "firmware-statistic", "conversions": 2}, "conversions"),
+                     ({"model": "firmware-statistic", "baseline": 0, "pre": 0, "post": 0}, "baseline")):
+        (tmp_path / "bad.json").write_text(json.dumps(dict(d, observation=obs)))
+        with pytest.raises(InputError, match=f"^models file bad.json: observation: {key}"):
+            load_models(tmp_path / "bad.json")
+
+
+def test_ml_reaches_the_bound_on_firmware_readings_only_with_the_observation_model():
+    """Fresh readings of the default world's firmware pipeline at 20 cm: ML under the firmware
+    statistic sits at the bound (under it) in range, bearing and heading; ML that takes an entry
+    for lambda + Gaussian noise of the same sd does not (the issue's 2-3 count offset)."""
+    import dataclasses
+
+    from analysis import crlb
+    from analysis.estimators import ml, paper
+    from analysis.platform import wrap_angle
+    from benchmarks.observation import readings, world_models
+
+    world = load_world()
+    models = world_models(world)
+    assert isinstance(models.observation, FirmwareStatistic)
+    rng = np.random.default_rng(20)
+    N = 150
+    R = np.full(N, 20.0)
+    th, ph = rng.uniform(-np.pi, np.pi, N), rng.uniform(-np.pi, np.pi, N)
+    L, _ = readings(world, R, th, ph, rng)
+    b = crlb.bound(models, R, th, ph)
+
+    def ratios(m):
+        e = ml.estimate(L, m)
+        errs = (e.range_cm - R, wrap_angle(e.bearing - th), wrap_angle(e.heading - ph))
+        return [np.sqrt(np.mean(x ** 2)) / np.sqrt(np.mean(s ** 2))
+                for x, s in zip(errs, (b.range_cm, b.bearing, b.heading))], errs
+
+    good, errs = ratios(models)
+    assert max(good) < 1.3, good
+    pp = paper.estimate(L, models)
+    for x, y in zip(errs, (pp.range_cm - R, wrap_angle(pp.bearing - th), wrap_angle(pp.heading - ph))):
+        assert np.sqrt(np.mean(x ** 2)) < np.sqrt(np.mean(y ** 2))
+    gauss = dataclasses.replace(models, noise=Gaussian(float(models.noise_sigma(50.0))))
+    bad, _ = ratios(gauss)
+    assert bad[0] > 1.5, bad
+
+
+def test_integral_floats_are_integers_and_others_are_refused():
+    m = FirmwareStatistic(ceiling=199.0, floor=np.int64(0), sigma=np.float32(1.5))
+    assert m == FirmwareStatistic() and isinstance(m.ceiling, int)
+    with pytest.raises(InputError, match="observation: ceiling must be an integer"):
+        FirmwareStatistic(ceiling=198.5)
     with pytest.raises(InputError, match="observation: sigma"):
-        load_models(tmp_path / "bad.json")
+        FirmwareStatistic(sigma=float("nan"))

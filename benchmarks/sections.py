@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks.calibration_truth import calibration_truth
+from benchmarks.design import design_targets
 from benchmarks.common import Results, best_time
 from benchmarks.observation import observation_targets
 
@@ -583,4 +584,5 @@ SECTIONS = {
     "reproduce": reproduce,
     "observation": observation_targets,
     "calibration-truth": calibration_truth,
+    "design": design_targets,
 }

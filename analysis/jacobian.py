@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from analysis.platform import wrap_angle
+
 from analysis.models import complex_step
 
 
@@ -143,7 +145,7 @@ def _turn_permutations(psi: np.ndarray):
     channel directions psi (rad) are not evenly spaced."""
     n = psi.size
     turned = psi[None, :] + 2 * np.pi * np.arange(n)[:, None] / n            # (k, j)
-    gap = np.angle(np.exp(1j * (turned[:, :, None] - psi[None, None, :])))  # (k, j, j')
+    gap = wrap_angle(turned[:, :, None] - psi[None, None, :])                # (k, j, j')
     hit = np.abs(gap) < 1e-9
     if not np.all(hit.sum(axis=-1) == 1):
         return None

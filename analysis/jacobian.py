@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from analysis.platform import wrap_angle
-
 from analysis.models import complex_step
+from analysis.platform import wrap_angle
 
 
 def _slopes(model, call):

@@ -505,10 +505,12 @@ def _plan_round(k, state, *, budget_left, budget, kin, target) -> dict | None:
 def calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
               starter: Callable[..., Any] | None = None, kin: Kinematics | None = None,
               ports: tuple[str, str] | None = None,
-              rig_clock: Callable[[], float | None] | None = None) -> dict:
+              rig_clock: Callable[[], float | None] | None = None,
+              emulator: dict[str, Any] | None = None) -> dict:
     """Run the designed calibration into ``opts.out`` (see the module docstring); the summary.
     ``ports``: (gantry, droplet) of a rig already running (``reproduce``'s emulator), with its
-    ``rig_clock`` (virtual seconds; ``EmulatorHandle.clock``) when it is emulated."""
+    ``rig_clock`` (virtual seconds; ``EmulatorHandle.clock``) and ``emulator`` (its world and
+    seed, recorded in each round's start.json) when it is emulated."""
     from calibration import save_models
     from rig.config import RigConfig
 
@@ -570,10 +572,13 @@ def calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
         return "complete"
 
     if ports is not None:
+        if emulator is not None:        # an emulator's ptys are new each session: a resume
+            extra["emulator"] = emulator   # of a round is not checked against their paths
         status = run(ports, rig_clock)
     elif opts.emulated:
         if starter is None:
             from firmware_sim import start_emulator as starter
+        extra["emulator"] = {"world": o.get("world"), "seed": o.get("seed")}
         with starter(world=o.get("world"), seed=o.get("seed")) as emu:
             status = run((emu.gantry_port, emu.droplet_port), getattr(emu, "clock", None))
     else:

@@ -338,7 +338,8 @@ def _designed(*, opts: Options, ports: tuple[str, str], reporter: Reporter,
         summary = design_plan.calibrate(
             design_plan.Options(out=d, world=opts.world, seed=opts.seed,
                                 resume=(d / design_plan.DESIGN).is_file()),
-            ports=ports, rig_clock=rig_clock, log=reporter.line)
+            ports=ports, rig_clock=rig_clock, log=reporter.line,
+            emulator={"world": opts.world, "seed": opts.seed} if opts.emulated else None)
     finally:
         outputs.written(CALIBRATION_DIR)
     return summary.get("status", "error")

@@ -40,7 +40,8 @@ from rig.tally import Tally
 __all__ = ["SweepResult", "run_sweep", "run_emulated", "versions", "resume_differences",
            "check_rows_against_plan", "START_TRIES"]
 
-START_TRIES = 3   # handshakes (reset, $$, get_id, rnb_ck) before the rig is declared mute
+START_TRIES = 6   # handshakes (reset, $$, get_id, rnb_ck) before the rig is declared mute (a port
+#   that vanishes on 8 % of lines, as the faults test does, fails a handshake half the time)
 SETTINGS_READS = 4   # `$$` is read until two reads in a row agree (a garbled digit is not kept)
 
 #: The faults the handshake retries (a garbled or lost reply); anything else is a crash.

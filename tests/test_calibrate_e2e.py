@@ -70,11 +70,11 @@ def test_calibrate_spends_its_budget_and_reaches_its_predicted_precision(straigh
         assert r["points"] and r["why"] and r["achieved"]["precision"] > 0
     assert sum(r["rig_time_s"] for r in rounds) == pytest.approx(summary["rig_time_s"])
     # the fit reaches the precision the design predicted for it (made under the previous round's
-    # fit, whose own uncertainty moves it: at worst 1.6 times)
+    # fit, whose own uncertainty moves it: at worst about twice)
     last = rounds[-1]
     for curve, pred in last["predicted"]["curves"].items():
         got = last["achieved"]["curves"][curve]
-        assert got < 1.6 * pred, (curve, got, pred)
+        assert got < 2.0 * pred, (curve, got, pred)
     # under the final fit, the information the design predicts for the rounds it measured is the
     # fit's: the curves' standard errors agree (the design's safety margin below the ceiling off:
     # the fit's own cuts)

@@ -10,6 +10,7 @@ from importlib import resources
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_limits
 
 import rig
 from analysis.models import ModelSet
@@ -34,7 +35,9 @@ def test_reduced_emulated_sweeps_recover_the_paper_ideal_truth(tmp_path, capsys)
     assert main(["fit", *map(str, dirs), "-o", str(out), "--no-stand-ins"]) == 0
     fitted = load_models(out)
     assert fitted.extra["provenance"]["rows_total"] > 800
-    report = fit_runs(load_runs(dirs, reader=rig.load_run), stand_ins=False)
+    # one BLAS thread, as `droplet-rig fit` runs it: the same arithmetic, the same models
+    with threadpool_limits(limits=1, user_api="blas"):
+        report = fit_runs(load_runs(dirs, reader=rig.load_run), stand_ins=False)
     truth = ModelSet.published()      # paper-ideal's truth: the published models, no unit spread
     for name, err in curve_errors(report, truth).items():
         assert err < 0.02, f"{name}: {err:.4f}"

@@ -29,7 +29,7 @@ def test_every_dependency_has_a_floor_and_ci_pins_it():
     for r in reqs:
         name = re.match(r"[A-Za-z0-9._-]+", r).group(0).lower()
         assert f">={floors[name]}" in r.replace(" ", "")
-    assert tuple(int(x) for x in floors["pyarrow"].split(".")[:1]) >= (15,)   # page checksums
+    assert tuple(int(x) for x in floors["pyarrow"].split(".")[:1]) >= (18,)   # page checksums
 
 
 def test_a_requirement_without_a_floor_is_refused(tmp_path):

@@ -25,6 +25,15 @@ DESCRIPTION = (
 )
 
 
+EXAMPLES = """\
+examples:
+  droplet-rig calibrate --emulate --out cal --budget 45m       a pair in 45 minutes of rig time
+  droplet-rig calibrate --gantry /dev/ttyACM0 --droplet /dev/ttyUSB0 --out pair-7 --target 0.25%
+  droplet-rig calibrate --emulate --out cal --budget 2h --dry-run    what 2 hours buy
+  droplet-rig calibrate --resume --emulate --out cal                  continue a killed calibrate
+"""
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--emulate", action="store_true", help="start the embedded emulator on ptys")
     p.add_argument("--world", metavar="FILE", help="world profile for --emulate")

@@ -516,3 +516,14 @@ def test_the_retry_adapts_to_noise_the_model_understates():
     assert 0 < _retry_candidates(c, K).size < 60
     # a small batch is judged by the chi-square alone: inflated costs are all retried
     assert _retry_candidates(4.0 * rng.chisquare(K - 3, 10) + 200, K).size == 10
+
+
+def test_a_fit_predicting_no_signal_is_flagged_no_signal(published):
+    """A background-only matrix the firmware printed is fitted by a far pose whose brightest
+    predicted entry is within NO_SIGNAL_SD sds of a zero-intensity entry: that is no pose.
+    Poses at the far end of the rig's range predict far more."""
+    R = np.array([80.0, 120.0, 28.0, 20.0])
+    flags = ml._no_signal(published, R, np.zeros(4), np.full(4, np.pi), np.full(4, 255))
+    assert flags.tolist() == [True, True, False, False]
+    zero = published.entry_moments(np.zeros(1))
+    assert ml.NO_SIGNAL_SD * float(zero.sd[0]) + float(zero.mean[0]) == pytest.approx(10.0)

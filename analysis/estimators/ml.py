@@ -44,6 +44,10 @@ from analysis.platform import wrap_angle
 
 #: Defaults of ``estimate``.
 MAX_ITERATIONS = 50
+#: A fit whose brightest predicted entry is within this many sds of a reported entry at zero
+#: intensity (the observation model's mean and sd at lambda = 0) explains a matrix that holds
+#: no signal (a background-only matrix the firmware printed): flagged NO_SIGNAL, not a pose.
+NO_SIGNAL_SD = 5.0
 TOLERANCE = 1e-3          # converged: a Gauss-Newton step shorter than this many standard deviations
 STARTS_CLOSE = 3.0        # a second rotation also starts when its cost is within 3x the best
 RETRY_P = 1e-3            # a fit whose chi-square tail probability is below this is retried
@@ -510,6 +514,23 @@ def _estimate_usable(fwd, models, L, power, ceiling, floor, max_iterations, tol,
     return p[:, 0], p[:, 1], p[:, 2], c, fits.iterations, failed
 
 
+def _no_signal(models, R, theta, phi, power) -> np.ndarray:
+    """Fitted poses whose brightest predicted entry (mean of a reported entry) is within
+    NO_SIGNAL_SD sds of what a reported entry at zero intensity is (bool per row)."""
+    from analysis.forward import brightness
+    out = np.zeros(R.shape, dtype=bool)
+    if R.size == 0:
+        return out
+    zero = models.entry_moments(np.zeros(1))
+    level = float(zero.mean[0]) + NO_SIGNAL_SD * float(zero.sd[0])
+    for p in np.unique(power):
+        sel = power == p
+        lam = brightness(models, R[sel], theta[sel], phi[sel], int(p))
+        peak = models.entry_mean(lam.reshape(int(sel.sum()), -1)).max(axis=-1)
+        out[sel] = peak < level
+    return out
+
+
 def _retry_candidates(c: np.ndarray, K: int) -> np.ndarray:
     """Indices of fits whose cost the noise model cannot explain: above the chi-square
     (K - 3 dof) quantile 1 - RETRY_P, and, when the batch is large enough to tell, above that
@@ -568,6 +589,9 @@ def estimate(L, models, power=255, *, max_iterations: int = MAX_ITERATIONS,
                                max_iterations, tolerance, rotations, retry, max(int(chunk), 1))
         R[good], theta[good], phi[good], cost[good], iters[good], failed = out
         ff[good[failed]] = Flag.NO_CONVERGENCE
+        fitted = good[~failed]
+        ff[fitted[_no_signal(models, R[fitted], theta[fitted], phi[fitted], pf[fitted])]] = \
+            Flag.NO_SIGNAL
     neg1 = np.full(batch, -1)
     est = finish(R.reshape(batch), wrap_angle(theta.reshape(batch)), wrap_angle(phi.reshape(batch)),
                  neg1, neg1, ff.reshape(batch))

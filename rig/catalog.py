@@ -28,12 +28,7 @@ COLUMNS = ("uid", "run_dir", "plan", "state", "world", "gantry_port", "droplet_p
            "ok", "failed", "spurious", "retries", "rig_time_s", "wall_s")
 
 
-def find_runs(root: str | Path) -> Iterator[Path]:
-    """Run directories at or below ``root``, in sorted order (a run's own subfolders
-    are not searched)."""
-    root = Path(root)
-    if not root.is_dir():
-        raise InputError(f"{root}: no such directory")
+def _run_dirs(root: Path) -> Iterator[Path]:
     if (root / "start.json").is_file():
         yield root
         return
@@ -42,6 +37,26 @@ def find_runs(root: str | Path) -> Iterator[Path]:
         if "start.json" in filenames and Path(dirpath) != root:
             dirnames.clear()                     # parts/ and the like are the run's own
             yield Path(dirpath)
+
+
+def _md(start: dict[str, Any]) -> dict[str, Any]:
+    md = start.get("md")
+    return md if isinstance(md, dict) else {}
+
+
+def find_runs(root: str | Path, **md: Any) -> Iterator[Path]:
+    """Run directories at or below ``root``, in sorted order (a run's own subfolders are
+    not searched), keeping those whose start.json ``md`` holds every ``md`` value (compared
+    as strings); only start.json is read."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root}: no such directory")
+    for path in _run_dirs(root):
+        if md:
+            have = _md(read_start(path))
+            if not all(k in have and str(have[k]) == str(v) for k, v in md.items()):
+                continue
+        yield path
 
 
 def _where(start: dict[str, Any]) -> dict[str, Any]:
@@ -60,14 +75,13 @@ def _where(start: dict[str, Any]) -> dict[str, Any]:
 def _row(path: Path) -> dict[str, Any]:
     start = read_start(path)
     s = summarize(path)
-    md = start.get("md")
     row = {
         "uid": start.get("uid"),
         "run_dir": str(path),
         "plan": s["plan"],
         "state": s["state"],
         **_where(start),
-        "md": md if isinstance(md, dict) else {},
+        "md": _md(start),
         "started": start.get("created"),
     }
     for k in COLUMNS:
@@ -82,11 +96,7 @@ def catalog(root: str | Path, **md: Any) -> pd.DataFrame:
     A directory that is not a readable run (a broken start.json) raises InputError
     naming it: a catalog must not hide a damaged run.
     """
-    rows = []
-    for path in find_runs(root):
-        row = _row(path)
-        if all(str(row["md"].get(k)) == str(v) and k in row["md"] for k, v in md.items()):
-            rows.append(row)
+    rows = [_row(path) for path in find_runs(root, **md)]
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
 

@@ -93,8 +93,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     found = 0
     for d in args.rundirs:
-        runs = catalog(d, **where)["run_dir"] if where else list(find_runs(d))
-        for rd in runs:
+        for rd in find_runs(d, **where):
             if found:
                 print()
             print("\n".join(format_summary(summarize(rd))))

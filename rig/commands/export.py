@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import io
 import sys
 from pathlib import Path
 
@@ -38,12 +37,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="overwrite an existing FILE")
 
 
-def _writer(kind: str, df, netcdf=None):
+def _write(kind: str, df, netcdf, target) -> None:
+    """Write the rows (or the Dataset, for netCDF) to ``target``: a path or a stream."""
     if kind == "csv":
-        return lambda tmp: df.to_csv(tmp, index=False)
-    if kind == "parquet":
-        return lambda tmp: df.to_parquet(tmp, index=False)
-    return lambda tmp: netcdf.to_netcdf(tmp, engine="scipy")
+        df.to_csv(target, index=False)
+    elif kind == "parquet":
+        df.to_parquet(target, index=False)
+    else:
+        netcdf.to_netcdf(target, engine="scipy")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,17 +63,12 @@ def run(args: argparse.Namespace) -> int:
         from rig.xr import to_xarray
         ds = to_xarray(df)
     if to_stdout:
-        if kind == "csv":
-            df.to_csv(sys.stdout, index=False)
-        else:
-            buf = io.BytesIO()
-            df.to_parquet(buf, index=False)
-            sys.stdout.flush()
-            sys.stdout.buffer.write(buf.getvalue())
-            sys.stdout.buffer.flush()
+        sys.stdout.flush()
+        _write(kind, df, ds, sys.stdout if kind == "csv" else sys.stdout.buffer)
+        sys.stdout.flush()
         return 0
     try:
-        write_atomic_with(dest, _writer(kind, df, ds), exclusive=not args.force)
+        write_atomic_with(dest, lambda tmp: _write(kind, df, ds, tmp), exclusive=not args.force)
     except FileExistsError:                      # it appeared while we were writing
         raise InputError(f"{dest}: already exists (use --force to overwrite)") from None
     except OSError as exc:

@@ -226,18 +226,36 @@ def run_finished(run_dir: str | Path) -> bool:
     return any(e.get("event") == "session_end" for e in events[last_start + 1:])
 
 
-class LiveWindow:
+class _RowsSoFar:
+    """An engine per-row callback keeping the rows so far and showing them (``_show``) at
+    most every ``every_s`` seconds of wall time."""
+
+    def __init__(self, every_s: float):
+        self.every_s = every_s
+        self.rows: list[dict[str, Any]] = []
+        self._last = 0.0
+
+    def __call__(self, row: Mapping[str, Any]) -> None:
+        self.rows.append(dict(row))
+        now = time.monotonic()
+        if now - self._last >= self.every_s:
+            self._last = now
+            self._show()
+
+    def _show(self) -> None:
+        raise NotImplementedError
+
+
+class LiveWindow(_RowsSoFar):
     """A pyplot window redrawn from the engine's per-row callback, at most every
     ``every_s`` seconds of wall time. ``available()`` says whether pyplot has an
     interactive backend (a display)."""
 
     def __init__(self, *, models=None, title: str = "", every_s: float = 0.5):
         import matplotlib.pyplot as plt          # the CLI's own process: pyplot is fine here
+        super().__init__(every_s)
         self._plt = plt
         self.view = SweepView(models, title=title)
-        self.every_s = every_s
-        self.rows: list[dict[str, Any]] = []
-        self._last = 0.0
         self._fig = None
 
     #: matplotlib's backends that draw to files only (no window)
@@ -250,12 +268,8 @@ class LiveWindow:
         import matplotlib.pyplot  # noqa: F401  (resolves the automatic backend choice)
         return matplotlib.get_backend().lower() not in LiveWindow.FILE_BACKENDS
 
-    def __call__(self, row: Mapping[str, Any]) -> None:
-        self.rows.append(dict(row))
-        now = time.monotonic()
-        if now - self._last >= self.every_s:
-            self._last = now
-            self.redraw()
+    def _show(self) -> None:
+        self.redraw()
 
     def redraw(self) -> None:
         if self._fig is None:
@@ -273,20 +287,18 @@ class LiveWindow:
             self._plt.show(block=True)
 
 
-class LivePage:
+class LivePage(_RowsSoFar):
     """The engine's per-row callback that keeps a watch page of the rows so far (for
     ``sweep --live`` without a display): rewritten at most every ``every_s`` seconds,
     and once more, without the reload, by :meth:`close`."""
 
     def __init__(self, out: str | Path, *, plan: str, run_dir: str | Path, models=None,
                  every_s: float = 2.0, planned: int | None = None):
+        super().__init__(every_s)
         self.out = Path(out)
         self.models = models
-        self.every_s = every_s
-        self.rows: list[dict[str, Any]] = []
         self._summary = {"plan": plan, "run_dir": str(run_dir), "state": "running",
                          "measurements_planned": planned}
-        self._last = 0.0
 
     def _write(self, refresh_s: float | None, state: str) -> None:
         df = pd.DataFrame(self.rows)
@@ -296,12 +308,8 @@ class LivePage:
                  positions_measured=int(df["point"].nunique()) if len(df) else 0)
         write_atomic(self.out, render_watch_page(s, df, models=self.models, refresh_s=refresh_s))
 
-    def __call__(self, row: Mapping[str, Any]) -> None:
-        self.rows.append(dict(row))
-        now = time.monotonic()
-        if now - self._last >= self.every_s:
-            self._last = now
-            self._write(self.every_s, "running")
+    def _show(self) -> None:
+        self._write(self.every_s, "running")
 
     def close(self, state: str = "ended") -> None:
         self._write(None, state)

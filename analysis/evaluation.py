@@ -169,8 +169,9 @@ def _failed_counts(runs: Mapping[str, pd.DataFrame]) -> pd.DataFrame:
         attempts = d["attempts"] if "attempts" in d else pd.Series(1, index=d.index)
         d = d.assign(_failed=(d["status"] == "failed").astype(int), _attempts=attempts)
         g = d.groupby(["sweep", "point"], sort=True)
+        extra = {"power": ("power", "first")} if "power" in d.columns else {}
         agg = g.agg(n_failed=("_failed", "sum"), attempts=("_attempts", "sum"),
-                    **{c: (c, "mean") for c in POSE})
+                    **{c: (c, "mean") for c in POSE}, **extra)
         rows.append(agg.reset_index())
     return pd.concat(rows, ignore_index=True)
 
@@ -180,7 +181,7 @@ def position_errors(measurements: pd.DataFrame,
     """Per (sweep, estimator, point, quantity): the error statistics at that position.
 
     Columns: sweep, estimator, point, range_cm, theta_deg, phi_deg (mean true pose),
-    quantity, unit, mean, sd, mean_abs, rms, count, n_spurious, n_flagged, n_failed,
+    power (the position's TX power, when the measurements carry it), quantity, unit, mean, sd, mean_abs, rms, count, n_spurious, n_flagged, n_failed,
     attempts. ``runs`` (the same mapping given to ``measurement_errors``) supplies the
     failed counts and the pose of positions with no ok measurement; without it
     n_failed is 0.
@@ -190,6 +191,8 @@ def position_errors(measurements: pd.DataFrame,
         flagged = int((g["flag"] != "ok").sum())
         spurious = int(g["spurious"].sum())
         pose = {c: float(g[c].mean()) for c in POSE}
+        if "power" in g.columns:
+            pose["power"] = int(g["power"].iloc[0])
         for q, (_, _, err_col, unit) in QUANTITIES.items():
             s = _stats(g[err_col].to_numpy(dtype=float))
             out.append({"sweep": sweep, "estimator": est, "point": int(point), **pose,
@@ -209,7 +212,8 @@ def position_errors(measurements: pd.DataFrame,
     missing = full.merge(keys, how="left", indicator=True)
     missing = missing[missing["_merge"] == "left_only"].drop(columns="_merge")
     if not missing.empty:
-        missing = missing.merge(failed[["sweep", "point", *POSE]], on=["sweep", "point"])
+        have = [c for c in (*POSE, "power") if c in failed.columns and c in pos.columns]
+        missing = missing.merge(failed[["sweep", "point", *have]], on=["sweep", "point"])
         missing["unit"] = missing["quantity"].map({q: v[3] for q, v in QUANTITIES.items()})
         for c in ("mean", "sd", "mean_abs", "rms"):
             missing[c] = np.nan
@@ -275,21 +279,26 @@ def _span(df: pd.DataFrame, col: str) -> float:
 
 def position_bounds(positions: pd.DataFrame, models, power: int | None = None,
                     bound: Callable | None = None) -> pd.DataFrame:
-    """The Cramer-Rao sd at each position's true pose, per quantity: columns sweep, point,
-    quantity, bound_sd (cm or deg). ``bound(models, R_cm, theta_rad, phi_rad, power)`` returns
-    the three sds (R cm, theta rad, phi rad) as arrays; default: ``analysis.crlb``."""
+    """The Cramer-Rao sd at each position's true pose and TX power, per quantity: columns sweep,
+    point, quantity, bound_sd (cm or deg). A position's power is its ``power`` column (the
+    power its matrices were taken at), else ``power`` (default 255).
+    ``bound(models, R_cm, theta_rad, phi_rad, power)`` returns the three sds (R cm, theta rad,
+    phi rad) as arrays; default: ``analysis.crlb``."""
     if bound is None:
         bound = _crlb_sd()
-    pose = positions.drop_duplicates(["sweep", "point"])[["sweep", "point", *POSE]]
-    pw = 255 if power is None else int(power)
-    sd_r, sd_t, sd_p = bound(models, pose["range_cm"].to_numpy(float),
-                             np.deg2rad(pose["theta_deg"].to_numpy(float)),
-                             np.deg2rad(pose["phi_deg"].to_numpy(float)), pw)
+    fallback = 255 if power is None else int(power)
+    pose = positions.drop_duplicates(["sweep", "point"])
+    powers = (pose["power"].fillna(fallback).astype(int) if "power" in pose.columns
+              else pd.Series(fallback, index=pose.index))
     rows = []
-    for q, vals in (("range", np.asarray(sd_r, float)),
-                    ("bearing", np.rad2deg(np.asarray(sd_t, float))),
-                    ("heading", np.rad2deg(np.asarray(sd_p, float)))):
-        rows.append(pose[["sweep", "point"]].assign(quantity=q, bound_sd=vals))
+    for pw, at in pose.groupby(powers.to_numpy(), sort=True):
+        sd_r, sd_t, sd_p = bound(models, at["range_cm"].to_numpy(float),
+                                 np.deg2rad(at["theta_deg"].to_numpy(float)),
+                                 np.deg2rad(at["phi_deg"].to_numpy(float)), int(pw))
+        for q, vals in (("range", np.asarray(sd_r, float)),
+                        ("bearing", np.rad2deg(np.asarray(sd_t, float))),
+                        ("heading", np.rad2deg(np.asarray(sd_p, float)))):
+            rows.append(at[["sweep", "point"]].assign(quantity=q, bound_sd=vals))
     return pd.concat(rows, ignore_index=True)
 
 
@@ -355,9 +364,7 @@ def evaluate(runs: Mapping[str, pd.DataFrame], models,
     if bound is True and fn is None:
         notes.append("Cramer-Rao bound left out: analysis.crlb is not available.")
     if fn is not None:
-        powers = sorted(meas["power"].unique())
-        power = int(powers[0]) if len(powers) == 1 else 255
-        b = position_bounds(pos, models, power, fn)
+        b = position_bounds(pos, models, None, fn)
         pos = pos.merge(b, on=["sweep", "point", "quantity"], how="left")
         has_bound = True
     comp = comparison(meas, pos)

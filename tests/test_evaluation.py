@@ -149,3 +149,22 @@ def test_identical_units_variant_is_the_paper_without_unit_terms():
     # ignoring the sensors' skew (2.25 deg counter-clockwise on average) biases bearing low
     assert f[IDENTICAL_UNITS] < f["paper"] - 1.5
     assert IDENTICAL_UNITS not in evaluate(runs, MODELS, bound=False).estimators
+
+
+def test_each_position_is_bounded_at_its_own_power():
+    """The range sweep takes its close positions at low power: each position's Cramer-Rao sd
+    is the bound at the power its matrices were taken at, also where every row failed."""
+    runs = known_run()
+    df = runs["bearing"]
+    runs = {"bearing": df.assign(power=np.where(df["point"] == 0, 250, 255))}
+    seen = []
+
+    def bound(models, R, theta, phi, power):
+        seen.append((power, sorted(np.round(R, 6).tolist())))
+        return R * 0 + power, R * 0 + 1.0, R * 0 + 1.0
+
+    ev = evaluate(runs, MODELS, {"oracle": oracle}, bound=bound, identical_units_variant=False)
+    assert sorted(seen) == [(250, [10.0]), (255, [20.0, 30.0])]
+    b = ev.positions[ev.positions["quantity"] == "range"].drop_duplicates("point")
+    assert dict(zip(b["point"], b["bound_sd"])) == {0: 250.0, 1: 255.0, 2: 255.0}
+    assert dict(zip(b["point"], b["power"])) == {0: 250, 1: 255, 2: 255}

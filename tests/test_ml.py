@@ -518,12 +518,30 @@ def test_the_retry_adapts_to_noise_the_model_understates():
     assert _retry_candidates(4.0 * rng.chisquare(K - 3, 10) + 200, K).size == 10
 
 
-def test_a_fit_predicting_no_signal_is_flagged_no_signal(published):
-    """A background-only matrix the firmware printed is fitted by a far pose whose brightest
-    predicted entry is within NO_SIGNAL_SD sds of a zero-intensity entry: that is no pose.
-    Poses at the far end of the rig's range predict far more."""
-    R = np.array([80.0, 120.0, 28.0, 20.0])
-    flags = ml._no_signal(published, R, np.zeros(4), np.full(4, np.pi), np.full(4, 255))
-    assert flags.tolist() == [True, True, False, False]
-    zero = published.entry_moments(np.zeros(1))
-    assert ml.NO_SIGNAL_SD * float(zero.sd[0]) + float(zero.mean[0]) == pytest.approx(10.0)
+def test_background_only_matrices_are_flagged_no_signal_and_weak_real_ones_are_not():
+    """A background-only matrix (TX never lit; the firmware prints it when noise alone reaches
+    its not-heard threshold) is explained no better by any pose than by lambda = 0: the
+    likelihood-ratio test flags it no_signal. Real matrices at the far end of the rig's range
+    (26-32 cm), weaker than any the paper's sweeps take, keep their pose."""
+    from benchmarks.observation import readings, world_models
+    from firmware_sim.sensing import measure_matrix
+    from firmware_sim.world import load_world
+
+    world = load_world()
+    models = world_models(world)
+    rng = np.random.default_rng(44)
+    background = np.stack([measure_matrix(world, rng, None)[0] for _ in range(400)]).astype(float)
+    assert background.max() >= 7           # some would pass the firmware's not-heard check
+    est = ml.estimate(background, models)
+    assert np.all(est.flag != Flag.OK), np.unique(est.flag, return_counts=True)
+    assert np.mean(est.flag == Flag.NO_SIGNAL) > 0.95
+    R = np.repeat([26.0, 32.0], 100)
+    th, ph = rng.uniform(-np.pi, np.pi, R.size), rng.uniform(-np.pi, np.pi, R.size)
+    L, _ = readings(world, R, th, ph, rng)
+    real = ml.estimate(L, models)
+    assert np.sum(real.flag == Flag.NO_SIGNAL) <= 2
+    ok = real.flag == Flag.OK
+    assert np.sqrt(np.mean((real.range_cm[ok] - R[ok]) ** 2)) < 1.0
+    # the threshold: 2 x the log-likelihood ratio at chi-square (3 dof) p = 1e-6
+    assert ml.NO_SIGNAL_CHI2 == pytest.approx(30.66, abs=0.01)
+

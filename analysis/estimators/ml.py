@@ -44,16 +44,21 @@ from analysis.platform import wrap_angle
 
 #: Defaults of ``estimate``.
 MAX_ITERATIONS = 50
-#: A fit whose brightest predicted entry is within this many sds of a reported entry at zero
-#: intensity (the observation model's mean and sd at lambda = 0) explains a matrix that holds
-#: no signal (a background-only matrix the firmware printed): flagged NO_SIGNAL, not a pose.
-NO_SIGNAL_SD = 5.0
+#: No signal (a background-only matrix the firmware printed: the request was not heard and TX
+#: never lit): the fit does not explain the matrix better than lambda = 0 in every entry does,
+#: by this much in the objective (2 x the log-likelihood ratio; chi-square, 3 dof, p = 1e-6).
+#: Such a matrix is flagged NO_SIGNAL, not given a pose.
+NO_SIGNAL_CHI2 = float(chdtri(3, 1e-6))
 TOLERANCE = 1e-3          # converged: a Gauss-Newton step shorter than this many standard deviations
 STARTS_CLOSE = 3.0        # a second rotation also starts when its cost is within 3x the best
 RETRY_P = 1e-3            # a fit whose chi-square tail probability is below this is retried
 #: the retry's starts: range factors and bearing, heading offsets (rad) about the paper's estimate
 RETRY_GRID = np.array([(f, np.deg2rad(a), np.deg2rad(b)) for f in (0.6, 0.8, 1.0, 1.25)
                        for a in (-20, -10, 0, 10, 20) for b in (-30, -15, 0, 15, 30)])
+#: a fit whose range is off the paper's by more than this factor (either way) is retried too: a
+#: wrong basin that the noise could explain (at the head-on poses of the range sweep, a fit at
+#: two thirds of the range, chi-square p ~ 0.1)
+RETRY_RANGE_FACTOR = 1.25
 RETRY_KEPT = 4            # of those, how many take a head start
 RETRY_BLOCK = 128         # matrices retried together (the grid multiplies the working set)
 RETRY_MIN_BATCH = 32      # below this many matrices the batch median says too little
@@ -426,10 +431,14 @@ def _finish_stragglers(prob: _Problem, fits: lm.Fits, max_iterations: int, tol: 
 
 def _retry_improbable(prob: _Problem, fits: lm.Fits, p0, max_iterations: int, tol: float,
                       pause_at, chunk: int) -> None:
-    """Fits the noise cannot explain (``_retry_candidates``) may sit in a wrong basin: refit them
-    from RETRY_GRID about the paper's estimate p0 (m, 3), keeping a refit where it lowers the
-    cost; ``fits`` is updated in place."""
-    bad = _retry_candidates(fits.cost, prob.L.shape[1])
+    """Fits the noise cannot explain (``_retry_candidates``) or whose range is off the paper's
+    by more than RETRY_RANGE_FACTOR may sit in a wrong basin: refit them from RETRY_GRID about
+    the paper's estimate p0 (m, 3), keeping a refit where it lowers the cost; ``fits`` is
+    updated in place."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        off = np.abs(np.log(fits.x[:, 0] / p0[:, 0])) > np.log(RETRY_RANGE_FACTOR)
+    bad = np.union1d(_retry_candidates(fits.cost, prob.L.shape[1]),
+                     np.flatnonzero(off & np.isfinite(fits.cost)))
     if bad.size == 0:
         return
     again = _empty_fits(bad.size)
@@ -480,7 +489,8 @@ def _estimate_usable(fwd, models, L, power, ceiling, floor, max_iterations, tol,
                      retry, chunk):
     """ML for usable matrices L (m, K), in stages over the whole batch (each in batches of
     ``chunk``): the n rotation starts, the stragglers together, the chi-square retry, the rows
-    stuck on a kink. Returns (R, theta, phi, cost, iterations, failed)."""
+    stuck on a kink. Returns (R, theta, phi, cost, iterations, failed, no_signal), no_signal
+    the fits that explain L no better than no signal does (``NO_SIGNAL_CHI2``)."""
     m, K = L.shape
     n = models.platform.n
     pw = power if np.unique(power).size > 1 else int(power[0])
@@ -511,24 +521,17 @@ def _estimate_usable(fwd, models, L, power, ceiling, floor, max_iterations, tol,
     _move_off_kinks(prob, fits, max_iterations, tol, chunk)
     p, c = fits.x, fits.cost
     failed = (fits.status != lm.CONVERGED) | ~np.isfinite(c)
-    return p[:, 0], p[:, 1], p[:, 2], c, fits.iterations, failed
+    no_signal = _no_signal(prob, c)
+    return p[:, 0], p[:, 1], p[:, 2], c, fits.iterations, failed, no_signal
 
 
-def _no_signal(models, R, theta, phi, power) -> np.ndarray:
-    """Fitted poses whose brightest predicted entry (mean of a reported entry) is within
-    NO_SIGNAL_SD sds of what a reported entry at zero intensity is (bool per row)."""
-    from analysis.forward import brightness
-    out = np.zeros(R.shape, dtype=bool)
-    if R.size == 0:
-        return out
-    zero = models.entry_moments(np.zeros(1))
-    level = float(zero.mean[0]) + NO_SIGNAL_SD * float(zero.sd[0])
-    for p in np.unique(power):
-        sel = power == p
-        lam = brightness(models, R[sel], theta[sel], phi[sel], int(p))
-        peak = models.entry_mean(lam.reshape(int(sel.sum()), -1)).max(axis=-1)
-        out[sel] = peak < level
-    return out
+def _no_signal(prob: _Problem, fitted_cost) -> np.ndarray:
+    """Rows whose fitted cost is not NO_SIGNAL_CHI2 below the cost of no signal (lambda = 0 in
+    every entry: what RX reads when TX never lit), a likelihood-ratio test against "not
+    heard" (bool per row). The fitted pose cannot reach lambda = 0 (an amplitude model's
+    offset stays at any range), so the test is against the matrix itself, not a far pose."""
+    background = prob.cost_of_prediction(np.zeros_like(prob.L))
+    return ~(background - fitted_cost >= NO_SIGNAL_CHI2)
 
 
 def _retry_candidates(c: np.ndarray, K: int) -> np.ndarray:
@@ -587,11 +590,9 @@ def estimate(L, models, power=255, *, max_iterations: int = MAX_ITERATIONS,
     if good.size:
         out = _estimate_usable(PoseJacobian(models), models, Lf[good], pf[good], ceiling, floor,
                                max_iterations, tolerance, rotations, retry, max(int(chunk), 1))
-        R[good], theta[good], phi[good], cost[good], iters[good], failed = out
+        R[good], theta[good], phi[good], cost[good], iters[good], failed, no_signal = out
         ff[good[failed]] = Flag.NO_CONVERGENCE
-        fitted = good[~failed]
-        ff[fitted[_no_signal(models, R[fitted], theta[fitted], phi[fitted], pf[fitted])]] = \
-            Flag.NO_SIGNAL
+        ff[good[no_signal & ~failed]] = Flag.NO_SIGNAL
     neg1 = np.full(batch, -1)
     est = finish(R.reshape(batch), wrap_angle(theta.reshape(batch)), wrap_angle(phi.reshape(batch)),
                  neg1, neg1, ff.reshape(batch))

@@ -41,7 +41,8 @@ from calibration.fitting import FitResult
 from calibration.joint import JointModel, Units
 from calibration.noise import NoiseFit, fit_noise
 from calibration.passes import (COMMON_PASSES, MEMBER_PASSES, OUTLIER_ROW_FRACTION, OUTLIER_SD,
-                                FitState, first_entries, row_stride, run_passes)
+                                UNHEARD_LR, FitState, first_entries, row_stride,
+                                run_passes)
 from calibration.samples import Samples, build_samples
 from calibration.stand_ins import StandIn, fit_stand_ins
 
@@ -175,7 +176,8 @@ def _saturation_summary(samples: Samples, sat: np.ndarray) -> dict:
     return out
 
 
-def _provenance(*, samples: Samples, frames, used, cut, outlier_rows, ceiling, sd) -> dict:
+def _provenance(*, samples: Samples, frames, used, cut, outlier_rows, unheard_rows, ceiling,
+                sd) -> dict:
     """Where the entries came from and which cuts removed how many (models.json "provenance")."""
     rows = samples.rows
     runs = []
@@ -210,6 +212,9 @@ def _provenance(*, samples: Samples, frames, used, cut, outlier_rows, ceiling, s
                 "near_pole": f"closer than r0 + {cuts.POLE_CUT_CM:g} cm to the pole of A(r) = a/(r - r0)^2 + c",
                 "outlier_rows": f">= {100 * OUTLIER_ROW_FRACTION:g} % of a row's entries beyond {OUTLIER_SD:g} sd",
                 "outlier_entries": f"entries beyond {OUTLIER_SD:g} sd of the robust fit",
+                "unheard_rows": "rows read as background alone where the fit expects signal "
+                                f"(log-likelihood ratio > {UNHEARD_LR / 2:.1f}): TX never lit; "
+                                "counted among the outlier rows",
             },
             "not_finite_entries": int(samples.dropped.get("not_finite_entries", 0)),
             **{k: int(v.sum()) for k, v in cut.items()},
@@ -218,6 +223,7 @@ def _provenance(*, samples: Samples, frames, used, cut, outlier_rows, ceiling, s
             "noise_sd_for_cuts_counts": float(np.median(sd)),
         },
         "outlier_rows": {"count": int(len(outlier_rows)), "listed": listed},
+        "unheard_rows": int(len(unheard_rows)),
     }
 
 
@@ -276,6 +282,7 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
     cut = {"saturated": clean & sat, "near_pole": clean & state.pole, "tiny": clean & small,
            "outlier_rows": ~clean, "outlier_entries": state.outlier_entries & ~sat & ~small}
     prov = _provenance(samples=samples, frames=frames, used=used, cut=cut, outlier_rows=state.bad_rows,
+                       unheard_rows=state.unheard_rows,
                        ceiling=ceiling, sd=state.sd)
     seconds = time.perf_counter() - t_start
 

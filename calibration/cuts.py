@@ -26,6 +26,7 @@ import numpy as np
 MIN_PILE = 5
 PILE_RATIO = 3.0
 TOP_WINDOW = 0.03      # fraction of the maximum (at least 3 counts)
+PILE_SEARCH = 2.0      # the pile's window may end this many windows below the maximum
 MARGIN_FRACTION = 0.05
 SD_MARGIN = 3.0
 POLE_CUT_CM = 0.5
@@ -47,15 +48,28 @@ class Ceiling:
 
 
 def estimate_ceiling(y: np.ndarray) -> Ceiling:
-    """The ceiling from the pile-up of entries at the largest values (counts)."""
+    """The ceiling from the pile-up of entries at the largest values (counts).
+
+    The pile is looked for in windows of width w (TOP_WINDOW of the maximum m, at least 3
+    counts) whose top edge lies within PILE_SEARCH windows of m: where the firmware reports a
+    difference of clipped readings, the pile sits a few counts below the largest entries (the
+    background reading subtracted varies), so a window anchored at m can miss it. The densest
+    such window is compared with the 2 w below it. The ceiling reported is m, the largest value
+    (an entry above the pile is as saturated as one in it)."""
     y = np.asarray(y, dtype=float)
     y = y[np.isfinite(y)]
     if y.size == 0:
         return Ceiling(None, float("nan"), 0, 0.0, 0.0)
     m = float(y.max())
     w = max(3.0, TOP_WINDOW * m)
-    n_top = int(np.sum(y >= m - w))
-    n_below = int(np.sum((y >= m - 3 * w) & (y < m - w)))
+    top_y = np.sort(y[y >= m - (PILE_SEARCH + 3) * w])
+    best = (-1, 0, m)
+    for u in np.arange(m, m - PILE_SEARCH * w - 0.5, -1.0):
+        n_top = int(np.searchsorted(top_y, u, "right") - np.searchsorted(top_y, u - w, "left"))
+        if n_top > best[0]:
+            n_below = int(np.searchsorted(top_y, u - w, "left") - np.searchsorted(top_y, u - 3 * w, "left"))
+            best = (n_top, n_below, u)
+    n_top, n_below, _ = best
     top_d, below_d = n_top / w, n_below / (2 * w)
     piled = n_top >= MIN_PILE and top_d >= PILE_RATIO * max(below_d, 1.0 / w)
     return Ceiling(m if piled else None, m, n_top, top_d, below_d)

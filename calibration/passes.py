@@ -32,6 +32,12 @@ SOFT_L1_SCALE_COUNTS = 5.0   # pass 1: robust loss scale before the noise is kno
 HUBER_SCALE_SD = 3.0         # pass 2: robust loss scale in noise sd
 OUTLIER_SD = 5.0             # an entry this many sd off the fit is an outlier
 OUTLIER_ROW_FRACTION = 0.25  # a row with this fraction of outlier entries is an outlier row
+#: An unheard row: a request the firmware took for heard although TX never lit (background
+#: noise alone reached its not-heard threshold), so every entry reads background. Its entries
+#: where the fit expects signal are explained better by the background level than by the fit,
+#: by this much in sum of squared whitened residuals (2 x the log-likelihood ratio of the two
+#: simple hypotheses, pose known; 2 ln 1e6). A row with too little expected signal to tell stays.
+UNHEARD_LR = 2.0 * float(np.log(1e6))
 SUBSAMPLE_ENTRIES = 60000    # passes 0 and 1 use every k-th row to stay near this many entries
 NEAR_ZERO_ENTRIES = 10000    # the firmware passes use every k-th row's tiny entries, about this many
                              # (its first pass every k-th row's entries, SUBSAMPLE_ENTRIES or fewer)
@@ -69,6 +75,7 @@ class FitState:
     pole: np.ndarray | None = None
     outlier_entries: np.ndarray | None = None
     bad_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    unheard_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     mad_sd: float = 1.0
     sd: np.ndarray | float = 1.0
     noise: object = None
@@ -171,12 +178,40 @@ def outlier_rows(samples: Samples, z: np.ndarray, considered: np.ndarray) -> np.
     return np.flatnonzero((bad >= 1) & (frac >= OUTLIER_ROW_FRACTION))
 
 
+def background_level(y: np.ndarray, lam: np.ndarray) -> float:
+    """What an entry reads with no signal (counts): the median of the entries the fit expects
+    none in (lambda < 0.5 counts); about 0.4 sd for rounded Gaussian readings clipped at 0, the
+    statistic's 2-5 counts on the 2013 firmware."""
+    quiet = lam < 0.5
+    return float(np.median(y[quiet])) if quiet.any() else 0.0
+
+
+def unheard_rows(samples: Samples, lam: np.ndarray, sd: float, top: float | None) -> np.ndarray:
+    """Rows whose entries are explained better by background alone than by the fit at the
+    row's known pose, by UNHEARD_LR (see there). The background level is the median of the
+    entries the fit expects none in (lambda < 0.5 counts); the compared entries are those the
+    fit expects above 3 sd, their prediction capped at the ceiling ``top``."""
+    y = samples.y
+    background = background_level(y, lam)
+    bright = lam >= cuts.SD_MARGIN * sd
+    pred = lam[bright] if top is None else np.minimum(lam[bright], top)
+    yb = y[bright]
+    gain = ((yb - pred) ** 2 - (yb - background) ** 2) / (sd * sd)
+    lr = np.bincount(samples.row[bright], weights=gain, minlength=len(samples.rows))
+    return np.flatnonzero(lr > UNHEARD_LR)
+
+
 def _clean_rows(st: FitState, lam: np.ndarray, z: np.ndarray, sd: float, pole: np.ndarray) -> None:
-    """Outlier rows (their entries disagree with the fit wherever signal is expected) and the
-    clean mask of the other rows."""
+    """Outlier rows (their entries disagree with the fit wherever signal is expected), unheard
+    rows (background only where the fit expects signal) and the clean mask of the other rows."""
     expected_sat = cuts.saturated(np.zeros_like(lam), lam, st.top, sd) | pole
-    considered = ~expected_sat & (~cuts.tiny(lam, sd) | (np.abs(z) > OUTLIER_SD))
-    st.bad_rows = outlier_rows(st.samples, z, considered)
+    small = cuts.tiny(lam, sd)
+    # an entry the fit expects (almost) nothing in is far off when it is far from what no signal
+    # reads, not from lambda: the firmware's statistic reads 2-5 counts there
+    z = np.where(small, (st.samples.y - np.maximum(lam, background_level(st.samples.y, lam))) / sd, z)
+    considered = ~expected_sat & (~small | (np.abs(z) > OUTLIER_SD))
+    st.unheard_rows = unheard_rows(st.samples, lam, sd, st.top)
+    st.bad_rows = np.union1d(outlier_rows(st.samples, z, considered), st.unheard_rows)
     st.clean = ~np.isin(st.samples.row, st.bad_rows)
 
 
@@ -207,16 +242,18 @@ def after_huber(st: FitState) -> None:
     clean = st.clean
     keep = clean & ~cuts.saturated(y, lam, st.top, sd1) & ~cuts.tiny(lam, sd1)
     sat = cuts.saturated(y, lam, st.top, sd1) & ~pole
-    outliers = clean & ~sat & ~pole & (np.abs(z) > OUTLIER_SD)
-    inl = keep & ~outliers & ~pole
+    far_off = np.abs(z) > OUTLIER_SD
+    inl = keep & ~(clean & ~sat & far_off) & ~pole
     noise = st.noise_fitter((y - lam)[inl], lam[inl])
     sd = noise.sd_at(lam)
     del z
     st.sat = cuts.saturated(y, lam, st.top, sd) & ~pole
     st.small = cuts.tiny(lam, sd) & ~st.sat & ~pole
     st.pole = pole
-    st.outlier_entries = outliers
-    st.used = clean & ~st.sat & ~st.small & ~pole & ~outliers
+    # outliers among the entries the fit will use: the saturation cut at the noise model's sd
+    # (narrower than the robust scale's) keeps entries the robust cut had called saturated
+    st.outlier_entries = clean & ~st.sat & ~pole & far_off
+    st.used = clean & ~st.sat & ~st.small & ~pole & ~st.outlier_entries
     st.sd = sd
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from analysis.errors import InputError
+from analysis.forward import brightness
 from analysis.models import ModelSet, OffsetInverseSquare, PaperEmitter, PaperSensor
 from analysis.platform import Platform
 from analysis.table import intensity_columns
@@ -219,3 +220,39 @@ def test_the_lean_solver_gives_the_same_fit(published_fit, monkeypatch):
     assert lean.fit.names == by_trf.fit.names
     assert np.all(np.abs(lean.fit.values - by_trf.fit.values) < 1e-3 * by_trf.fit.stderr)
     np.testing.assert_allclose(lean.fit.stderr, by_trf.fit.stderr, rtol=1e-4)
+
+
+def test_unheard_rows_are_found_and_do_not_bias_the_noise():
+    """A request TX never heard, taken for heard because background noise alone reached the
+    firmware's threshold (largest entry >= 7), is a matrix of background at a known pose. Rows
+    where the fit expects signal are found by the likelihood ratio (provenance "unheard_rows"),
+    no heard row is called unheard, and the noise sd is the pipeline's."""
+    truth = ModelSet.published()
+    rng = np.random.default_rng(33)
+    sigma = 3.0
+    frames = paper_runs(truth, rng, sigma=sigma, angle_step_deg=1.8, r_step_cm=0.4)
+    cols = intensity_columns()
+    injected, expect_found = set(), set()
+    for f in frames:
+        k = rng.choice(len(f), size=int(0.015 * len(f)), replace=False)
+        bg = np.clip(np.rint(rng.normal(0.0, sigma, (len(k), len(cols)))), 0, 179)
+        bg[:, 0] = np.maximum(bg[:, 0], 7)             # what the firmware lets through
+        lam = np.stack([brightness(truth, f["range_cm"].iloc[i], np.deg2rad(f["theta_deg"].iloc[i]),
+                                   np.deg2rad(f["phi_deg"].iloc[i]), int(f["power"].iloc[i])).ravel()
+                        for i in k])
+        f.loc[k, cols] = bg.astype(np.int64)
+        keys = list(zip(f["run"].iloc[k], f["point"].iloc[k].astype(int), f["repeat"].iloc[k].astype(int)))
+        injected |= set(keys)
+        expect_found |= {key for key, top in zip(keys, lam.max(axis=1)) if top >= 30.0}
+    report = fit_runs(frames, stand_ins=False, observation="gaussian")
+    rows = report.samples.rows
+    assert len(expect_found) > 20
+    assert report.provenance["unheard_rows"] >= len(expect_found)
+    bad = {(rows["run"].iloc[k], int(rows["point"].iloc[k]), int(rows["repeat"].iloc[k]))
+           for k in report.outlier_rows}
+    assert expect_found <= bad
+    assert bad <= injected
+    observed = np.sqrt(sigma ** 2 + 1 / 12)
+    assert abs(float(report.noise.sd_at(50.0)) / observed - 1) < 0.03
+    for name, err in curve_errors(report, truth).items():
+        assert err < 0.01, f"{name}: {err:.4f} of the peak"

@@ -108,6 +108,16 @@ def test_ceiling_from_the_pile_up():
     spread = np.where(smooth > 150, 180 + rng.integers(-2, 3, smooth.size), smooth)
     c = cuts.estimate_ceiling(np.rint(spread)).value
     assert c is not None and 180 <= c <= 182
+    # the 2013 firmware with a noisy ADC: the pile sits a few counts below a tail of larger
+    # entries (ceiling less the lowest of the background readings), and a window at the
+    # maximum alone holds less than the one below it
+    # (the shape measured on such a world: sigma 2.4, ceiling 193, ambient 33.7)
+    counts = {159: 190, 160: 797, 161: 1246, 162: 822, 163: 300, 164: 76, 165: 6, 166: 1}
+    pile = np.repeat(list(counts), list(counts.values())).astype(float)
+    below = np.rint(rng.uniform(60.0, 159.0, 7000))          # ~70 a count below the pile
+    c = cuts.estimate_ceiling(np.concatenate([below, pile]))
+    assert c.value == 166 and c.top_density > 3 * c.below_density
+    assert cuts.estimate_ceiling(np.concatenate([below, below[:3438] + 3])).value is None
     assert cuts.margin(180.0, 2.0) == pytest.approx(9.0)
 
 

@@ -41,8 +41,7 @@ from calibration.fitting import FitResult
 from calibration.joint import JointModel, Units
 from calibration.noise import NoiseFit, fit_noise
 from calibration.passes import (COMMON_PASSES, MEMBER_PASSES, OUTLIER_ROW_FRACTION, OUTLIER_SD,
-                                UNHEARD_LR, FitState, first_entries, row_stride,
-                                run_passes)
+                                FitState, first_entries, row_stride, run_passes)
 from calibration.samples import Samples, build_samples
 from calibration.stand_ins import StandIn, fit_stand_ins
 
@@ -176,8 +175,8 @@ def _saturation_summary(samples: Samples, sat: np.ndarray) -> dict:
     return out
 
 
-def _provenance(*, samples: Samples, frames, used, cut, outlier_rows, unheard_rows, ceiling,
-                sd) -> dict:
+def _provenance(*, samples: Samples, frames, used, cut, outlier_rows, unheard_rows,
+                unheard_share, ceiling, sd) -> dict:
     """Where the entries came from and which cuts removed how many (models.json "provenance")."""
     rows = samples.rows
     runs = []
@@ -212,9 +211,10 @@ def _provenance(*, samples: Samples, frames, used, cut, outlier_rows, unheard_ro
                 "near_pole": f"closer than r0 + {cuts.POLE_CUT_CM:g} cm to the pole of A(r) = a/(r - r0)^2 + c",
                 "outlier_rows": f">= {100 * OUTLIER_ROW_FRACTION:g} % of a row's entries beyond {OUTLIER_SD:g} sd",
                 "outlier_entries": f"entries beyond {OUTLIER_SD:g} sd of the robust fit",
-                "unheard_rows": "rows read as background alone where the fit expects signal "
-                                f"(log-likelihood ratio > {UNHEARD_LR / 2:.1f}): TX never lit; "
-                                "counted among the outlier rows",
+                "unheard_rows": "rows more likely background alone (TX never lit) than the fit at "
+                                "their pose, in a two-component mixture fitted by EM; counted "
+                                "among the outlier rows; every other row weighted by its "
+                                "posterior of being heard",
             },
             "not_finite_entries": int(samples.dropped.get("not_finite_entries", 0)),
             **{k: int(v.sum()) for k, v in cut.items()},
@@ -224,6 +224,7 @@ def _provenance(*, samples: Samples, frames, used, cut, outlier_rows, unheard_ro
         },
         "outlier_rows": {"count": int(len(outlier_rows)), "listed": listed},
         "unheard_rows": int(len(unheard_rows)),
+        "unheard_share": float(unheard_share),
     }
 
 
@@ -282,7 +283,7 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
     cut = {"saturated": clean & sat, "near_pole": clean & state.pole, "tiny": clean & small,
            "outlier_rows": ~clean, "outlier_entries": state.outlier_entries & ~sat & ~small}
     prov = _provenance(samples=samples, frames=frames, used=used, cut=cut, outlier_rows=state.bad_rows,
-                       unheard_rows=state.unheard_rows,
+                       unheard_rows=state.unheard_rows, unheard_share=state.unheard_share,
                        ceiling=ceiling, sd=state.sd)
     seconds = time.perf_counter() - t_start
 

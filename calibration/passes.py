@@ -21,6 +21,8 @@ from typing import Callable
 
 import numpy as np
 
+from scipy.special import expit
+
 from calibration import cuts, observe
 from calibration.fitting import FitResult, fit_least_squares
 from calibration.joint import JointModel, Units
@@ -32,12 +34,14 @@ SOFT_L1_SCALE_COUNTS = 5.0   # pass 1: robust loss scale before the noise is kno
 HUBER_SCALE_SD = 3.0         # pass 2: robust loss scale in noise sd
 OUTLIER_SD = 5.0             # an entry this many sd off the fit is an outlier
 OUTLIER_ROW_FRACTION = 0.25  # a row with this fraction of outlier entries is an outlier row
-#: An unheard row: a request the firmware took for heard although TX never lit (background
-#: noise alone reached its not-heard threshold), so every entry reads background. Its entries
-#: where the fit expects signal are explained better by the background level than by the fit,
-#: by this much in sum of squared whitened residuals (2 x the log-likelihood ratio of the two
-#: simple hypotheses, pose known; 2 ln 1e6). A row with too little expected signal to tell stays.
-UNHEARD_LR = 2.0 * float(np.log(1e6))
+#: Unheard rows: a request TX never heard that the firmware took for heard (background noise
+#: alone reached its not-heard threshold) is a matrix of background at a known pose. Each row
+#: is heard or unheard, a two-component mixture: the heard one the fit at the row's pose, the
+#: unheard one the background level in every entry. Its share starts at UNHEARD_PRIOR and is
+#: found by EM from the rows (UNHEARD_EM_STEPS); each row's posterior of being heard weights
+#: its entries, and a row more likely unheard than heard is left out.
+UNHEARD_PRIOR = 0.01
+UNHEARD_EM_STEPS = 25
 SUBSAMPLE_ENTRIES = 60000    # passes 0 and 1 use every k-th row to stay near this many entries
 NEAR_ZERO_ENTRIES = 10000    # the firmware passes use every k-th row's tiny entries, about this many
                              # (its first pass every k-th row's entries, SUBSAMPLE_ENTRIES or fewer)
@@ -76,6 +80,8 @@ class FitState:
     outlier_entries: np.ndarray | None = None
     bad_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     unheard_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    heard: np.ndarray | None = None         # per row: the posterior that its request was heard
+    unheard_share: float = 0.0              # the mixture's share of unheard rows
     mad_sd: float = 1.0
     sd: np.ndarray | float = 1.0
     noise: object = None
@@ -111,9 +117,11 @@ class Pass:
 
 def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | None, loss: str,
              f_scale: float, fit_units: bool, fixed_units: Units | None, offset_gauge: str,
-             extra_params: int = 0, observation=None, max_nfev: int = 200) -> tuple[JointModel, FitResult]:
+             extra_params: int = 0, observation=None, max_nfev: int = 200,
+             row_weight: np.ndarray | None = None) -> tuple[JointModel, FitResult]:
     """One least-squares fit of the joint model to the entries ``keep`` (sd in counts): of
-    lambda itself, or of the mean of a reported entry at lambda under ``observation``."""
+    lambda itself, or of the mean of a reported entry at lambda under ``observation``;
+    ``row_weight`` (per row, 0-1) scales each row's weights (its sd by 1 / sqrt(weight))."""
     S, E, amps = comps
     sub = samples.subset(keep)
     joint = JointModel(sub, S, E, amps, fit_units=fit_units, fixed_units=fixed_units,
@@ -121,6 +129,8 @@ def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | Non
     model = joint if observation is None else observe.ObservedModel(joint, observation)
     x0 = joint.x0 if start is None else start_for(joint, start)
     sd_sub = np.broadcast_to(np.asarray(sd, dtype=float), samples.y.shape)[keep]
+    if row_weight is not None:
+        sd_sub = sd_sub / np.sqrt(np.maximum(row_weight[samples.row[keep]], 1e-12))
     res = fit_least_squares(model, sub.y, sd_sub, x0, loss=loss, f_scale=f_scale,
                             max_nfev=max_nfev, extra_params=extra_params)
     return joint, res
@@ -155,7 +165,8 @@ def run_passes(state: FitState, passes) -> FitState:
             samples=state.samples, keep=keep, comps=state.comps, sd=sd, start=state.values,
             loss=p.loss, f_scale=p.f_scale, fit_units=state.fit_units, fixed_units=None,
             offset_gauge=state.offset_gauge, max_nfev=p.max_nfev,
-            observation=state.observation if p.mean == "observation" else None)
+            observation=state.observation if p.mean == "observation" else None,
+            row_weight=None if p.weights == "unit" else state.heard)
         state.values = by_name(state.joint, state.result)
         if p.then is not None:
             p.then(state)
@@ -186,19 +197,32 @@ def background_level(y: np.ndarray, lam: np.ndarray) -> float:
     return float(np.median(y[quiet])) if quiet.any() else 0.0
 
 
-def unheard_rows(samples: Samples, lam: np.ndarray, sd: float, top: float | None) -> np.ndarray:
-    """Rows whose entries are explained better by background alone than by the fit at the
-    row's known pose, by UNHEARD_LR (see there). The background level is the median of the
-    entries the fit expects none in (lambda < 0.5 counts); the compared entries are those the
-    fit expects above 3 sd, their prediction capped at the ceiling ``top``."""
+def heard_posterior(samples: Samples, lam: np.ndarray, sd: float, top: float | None
+                    ) -> tuple[np.ndarray, float]:
+    """Per row, the posterior that its request was heard (the mixture of ``UNHEARD_PRIOR``),
+    and the unheard share the EM found. The evidence is the row's entries where the fit expects
+    signal (lambda >= 3 sd), their prediction capped at the ceiling ``top``: 2 x the
+    log-likelihood ratio of background over the fit is the sum of the entries'
+    ((y - lambda)^2 - (y - background)^2) / sd^2. A row without such an entry has no evidence
+    (posterior 1: its entries are what background reads under either component)."""
     y = samples.y
     background = background_level(y, lam)
     bright = lam >= cuts.SD_MARGIN * sd
     pred = lam[bright] if top is None else np.minimum(lam[bright], top)
     yb = y[bright]
     gain = ((yb - pred) ** 2 - (yb - background) ** 2) / (sd * sd)
-    lr = np.bincount(samples.row[bright], weights=gain, minlength=len(samples.rows))
-    return np.flatnonzero(lr > UNHEARD_LR)
+    n_rows = len(samples.rows)
+    half_lr = 0.5 * np.bincount(samples.row[bright], weights=gain, minlength=n_rows)
+    seen = np.bincount(samples.row[bright], minlength=n_rows) > 0
+    heard = np.ones(n_rows)
+    share = UNHEARD_PRIOR
+    if not seen.any():
+        return heard, 0.0
+    for _ in range(UNHEARD_EM_STEPS):
+        p = expit(np.log(share / (1.0 - share)) + half_lr[seen])
+        share = float(np.clip(p.mean(), 1e-6, 0.5))
+    heard[seen] = 1.0 - expit(np.log(share / (1.0 - share)) + half_lr[seen])
+    return heard, share
 
 
 def _clean_rows(st: FitState, lam: np.ndarray, z: np.ndarray, sd: float, pole: np.ndarray) -> None:
@@ -210,7 +234,8 @@ def _clean_rows(st: FitState, lam: np.ndarray, z: np.ndarray, sd: float, pole: n
     # reads, not from lambda: the firmware's statistic reads 2-5 counts there
     z = np.where(small, (st.samples.y - np.maximum(lam, background_level(st.samples.y, lam))) / sd, z)
     considered = ~expected_sat & (~small | (np.abs(z) > OUTLIER_SD))
-    st.unheard_rows = unheard_rows(st.samples, lam, sd, st.top)
+    st.heard, st.unheard_share = heard_posterior(st.samples, lam, sd, st.top)
+    st.unheard_rows = np.flatnonzero(st.heard < 0.5)
     st.bad_rows = np.union1d(outlier_rows(st.samples, z, considered), st.unheard_rows)
     st.clean = ~np.isin(st.samples.row, st.bad_rows)
 

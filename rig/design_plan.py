@@ -473,9 +473,22 @@ def prepare(opts: Options) -> dict:
     return journal
 
 
-def _plan_round(k, state, *, budget_left, budget, kin, target) -> dict | None:
+def pace(rounds: list[dict]) -> float:
+    """The rig's time over the dry run's estimate on the rounds measured so far (1 before any):
+    retries for unheard requests and the firmware's diagnostics cost what the estimate cannot
+    know; a later round's dry run is held to its share of the budget over this. Clipped to
+    0.8-1.5."""
+    done = [r for r in rounds if r.get("rig_time_s") and r.get("predicted_rig_s")]
+    if not done:
+        return 1.0
+    ratio = sum(r["rig_time_s"] for r in done) / sum(r["predicted_rig_s"] for r in done)
+    return float(np.clip(ratio, 0.8, 1.5))
+
+
+def _plan_round(k, state, *, budget_left, budget, kin, target, rig_pace: float = 1.0
+                ) -> dict | None:
     """Round ``k``'s decisions (round 0: the space-filling design), or None when the budget left
-    is not worth a round."""
+    is not worth a round. ``rig_pace``: the rig's time over the dry run's so far (``pace``)."""
     if k == 0:
         tbl = first_round()
         points = round_points(kin, tbl)
@@ -494,9 +507,10 @@ def _plan_round(k, state, *, budget_left, budget, kin, target) -> dict | None:
         budget_left * ROUND_SHARE
     if spend < MIN_ROUND_S:
         return None
-    ch = choose(state, budget_s=spend, kin=kin, target=target)
+    ch = choose(state, budget_s=spend / rig_pace, kin=kin, target=target)
     if not ch["points"]:
         return None
+    ch["pace"] = rig_pace
     pred = predicted(state, ch.pop("added"))
     return {"round": k, "run": _rel(k), **ch, "predicted_before": predicted(state),
             "predicted": pred}
@@ -542,7 +556,7 @@ def calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
             else:
                 spent = rig_time_s(out, k)
                 rnd = _plan_round(k, state, budget_left=budget - spent, budget=budget,
-                                  kin=kin, target=target)
+                                  kin=kin, target=target, rig_pace=pace(rounds))
                 if rnd is None:
                     journal["stopped"] = "budget"
                     break

@@ -160,3 +160,25 @@ def test_points_plan_keeps_its_order_and_refuses_bad_rows():
         make_plan("points", points=[pts[0], [10.0, 0.0, 0.0, 300, 1, "x"]])
     with pytest.raises(InputError, match="points"):
         make_plan("points")
+
+
+def test_later_rounds_are_held_to_the_rigs_own_pace(monkeypatch):
+    """A round that took longer than its dry run (retries for unheard requests) makes the next
+    round's dry run smaller by the same factor, so the rounds together keep to the budget."""
+    assert dp.pace([]) == 1.0
+    assert dp.pace([{"predicted_rig_s": 600.0}]) == 1.0               # not measured yet
+    rounds = [{"predicted_rig_s": 600.0, "rig_time_s": 690.0},
+              {"predicted_rig_s": 400.0, "rig_time_s": 520.0}]
+    assert dp.pace(rounds) == pytest.approx(1210.0 / 1000.0)
+    assert dp.pace([{"predicted_rig_s": 100.0, "rig_time_s": 900.0}]) == 1.5   # clipped
+    seen = []
+
+    def choose(state, *, budget_s, kin, target):
+        seen.append(budget_s)
+        return {"points": [], "predicted_rig_s": 0.0, "stopped": "budget"}
+
+    monkeypatch.setattr(dp, "choose", choose)
+    for p in (1.0, 1.25):
+        dp._plan_round(1, None, budget_left=1000.0, budget=2000.0, kin=None, target=None,
+                       rig_pace=p)
+    assert seen == [pytest.approx(500.0), pytest.approx(400.0)]

@@ -41,7 +41,7 @@ HTML = "design.html"
 RUNS = "runs"
 PAPER_PLANS = ("sensor", "emitter", "amplitude", "amplitude-low")
 
-#: A matrix on the real rig: the firmware's 520 ms and the share of requests asked again.
+#: A matrix on the real rig: the firmware's time and the share of requests asked again.
 SECONDS_PER_MATRIX_WITH_RETRIES = SECONDS_PER_MATRIX + RETRY_FRACTION * RETRY_SECONDS
 #: Candidates: the paper's kinds of points at finer steps (the paper: 0.9 deg, 4 ranges, 2 mm).
 CANDIDATE_ANGLE_STEP_DEG = 0.6

@@ -46,9 +46,13 @@ from rig.kinematics import Kinematics, LimitError, MachinePos, Pose, wrap_deg
 PSI_DEG = (-30.0, -90.0, -150.0, 150.0, 90.0, 30.0)
 FULL_POWER = 255
 LOW_POWER = 250
-SECONDS_PER_MATRIX = 0.52   # DESIGN.md 5: one matrix takes about 520 ms
-RETRY_FRACTION = 0.05       # dry-run budget: share of IR requests that go unheard
-RETRY_SECONDS = 1.0         # an unheard request: the firmware waits 1 s and asks again
+#: One matrix on the paper's firmware (cu-droplet 264557f): its result line starts 0.750 s after
+#: ``rnb_c`` and takes ~17 ms to print (docs/protocol.md, "Timing"). DESIGN.md's 520 ms is the
+#: extended console's; on 264557f the paper protocol's 33,172 matrices took 0.81 s each with
+#: retries (the dry run at 0.52 s said 6 h 07 min; the emulated rig took 8 h 22 min).
+SECONDS_PER_MATRIX = 0.77
+RETRY_FRACTION = 0.03       # dry-run budget: share of IR requests that go unheard (TX's IR loss)
+RETRY_SECONDS = 1.61        # an unheard try: 1000 ticks' pause, then the request and readings again
 
 
 @dataclass(frozen=True)
@@ -440,7 +444,7 @@ class DryRun:
 
 def dry_run(plan: Plan, kin: Kinematics) -> DryRun:
     """Walk `plan`: check every pose against the travel, add up moves (trapezoidal, from home),
-    ~0.52 s a matrix and a retries budget."""
+    SECONDS_PER_MATRIX a matrix and a retries budget."""
     pos = MachinePos(0.0, 0.0, 0.0)
     home = pos
     move_s = 0.0

@@ -12,7 +12,7 @@ import pytest
 from analysis.errors import InputError
 from rig.cli import main as cli_main
 from rig.kinematics import Kinematics, wrap_deg
-from rig.plans import PLANS, PSI_DEG, dry_run, grid_from_dict, make_plan, plan_from_params
+from rig.plans import PLANS, PSI_DEG, SECONDS_PER_MATRIX, dry_run, grid_from_dict, make_plan, plan_from_params
 
 KIN = Kinematics()
 
@@ -149,7 +149,7 @@ def test_dry_run_cli_prints_counts_and_time(capsys, tmp_path):
 def test_dry_run_time_is_matrices_plus_moves():
     d = dry_run(make_plan("range", repeats=10), KIN)
     assert d.measurements == 230
-    assert d.measure_s == pytest.approx(230 * 0.52)
+    assert d.measure_s == pytest.approx(230 * SECONDS_PER_MATRIX)
     assert 0 < d.move_s < 120 and d.retry_s > 0
     assert d.total_s == pytest.approx(d.move_s + d.measure_s + d.retry_s)
 

@@ -545,3 +545,45 @@ def test_background_only_matrices_are_flagged_no_signal_and_weak_real_ones_are_n
     # the threshold: 2 x the log-likelihood ratio at chi-square (3 dof) p = 1e-6
     assert ml.NO_SIGNAL_CHI2 == pytest.approx(30.66, abs=0.01)
 
+
+def test_a_lone_background_entry_is_judged_by_the_exact_distribution(monkeypatch):
+    """A background-only matrix (the default world's validation sweep, seed 7) whose one entry
+    of 8 is 5.6 sds above zero intensity's mean under the normal of the statistic's moments, far
+    less improbable under the statistic's own distribution: no signal by the exact ratio, a
+    pose at 47 cm by the normal one."""
+    from benchmarks.observation import world_models
+    from firmware_sim.world import load_world
+
+    models = world_models(load_world())
+    L = np.array([[3, 3, 3, 3, 2, 2], [3, 2, 4, 2, 4, 4], [4, 4, 2, 3, 3, 4],
+                  [8, 3, 4, 3, 3, 5], [2, 5, 4, 4, 3, 3], [3, 3, 3, 4, 2, 3]], float)
+    assert ml.estimate(L[None], models).flag.tolist() == [Flag.NO_SIGNAL]
+    monkeypatch.setattr(ml, "NO_SIGNAL_EXACT_BELOW", 0.0)
+    assert ml.estimate(L[None], models).flag.tolist() == [Flag.OK]
+
+
+
+def test_head_on_wrong_basins_near_contact_are_retried(monkeypatch):
+    """At the range sweep's head-on poses (theta 0, phi 180 deg, low power) a second basin lies
+    near contact, at a rotated heading, and the paper's start, itself short, leads into it.
+    Fits nearer than RETRY_NEAR_DIAMETERS are retried from the grid (whose ranges reach 1.6x the
+    paper's): fewer fits end above the truth's cost by more than chance allows."""
+    from benchmarks.observation import readings, world_models
+    from firmware_sim.world import load_world
+
+    world = load_world()
+    models = world_models(world)
+    rng = np.random.default_rng(67)
+    R = np.repeat([8.4, 9.6, 10.2], 1500)
+    th, ph = np.zeros(R.size), np.full(R.size, np.pi)
+    L, _ = readings(world, R, th, ph, rng, power=250)
+    truth_cost = ml.cost(L, models, R, th, ph, 250)
+
+    def wrong_basins():
+        e = ml.estimate(L, models, 250)
+        return int(np.sum((np.abs(e.range_cm - R) > 1.0) & (e.cost > truth_cost + 9.0)))
+
+    now = wrong_basins()
+    monkeypatch.setattr(ml, "RETRY_NEAR_DIAMETERS", 0.0)
+    monkeypatch.setattr(ml, "RETRY_GRID", ml.RETRY_GRID[ml.RETRY_GRID[:, 0] < 1.5])
+    assert now <= 1 < wrong_basins()

@@ -49,16 +49,25 @@ MAX_ITERATIONS = 50
 #: by this much in the objective (2 x the log-likelihood ratio; chi-square, 3 dof, p = 1e-6).
 #: Such a matrix is flagged NO_SIGNAL, not given a pose.
 NO_SIGNAL_CHI2 = float(chdtri(3, 1e-6))
+#: Below this the ratio is taken again from the observation model's exact distribution when it
+#: has one (the firmware statistic's tails are heavier than the normal of its moments: a lone
+#: background entry of 8 is 5.6 sds above zero intensity's mean, and far less improbable)
+NO_SIGNAL_EXACT_BELOW = 4.0 * NO_SIGNAL_CHI2
+NO_SIGNAL_EXACT_CHUNK = 256   # matrices whose exact likelihood is evaluated together
 TOLERANCE = 1e-3          # converged: a Gauss-Newton step shorter than this many standard deviations
 STARTS_CLOSE = 3.0        # a second rotation also starts when its cost is within 3x the best
 RETRY_P = 1e-3            # a fit whose chi-square tail probability is below this is retried
 #: the retry's starts: range factors and bearing, heading offsets (rad) about the paper's estimate
-RETRY_GRID = np.array([(f, np.deg2rad(a), np.deg2rad(b)) for f in (0.6, 0.8, 1.0, 1.25)
+RETRY_GRID = np.array([(f, np.deg2rad(a), np.deg2rad(b)) for f in (0.6, 0.8, 1.0, 1.25, 1.6)
                        for a in (-20, -10, 0, 10, 20) for b in (-30, -15, 0, 15, 30)])
 #: a fit whose range is off the paper's by more than this factor (either way) is retried too: a
 #: wrong basin that the noise could explain (at the head-on poses of the range sweep, a fit at
 #: two thirds of the range, chi-square p ~ 0.1)
 RETRY_RANGE_FACTOR = 1.25
+#: so is a fit nearer than this many body diameters: at the head-on poses the second basin lies
+#: near contact (R 5.2-5.9 cm for true ranges of 6.6-10.2 cm, the paper's estimate itself
+#: short there, so the range test above misses it)
+RETRY_NEAR_DIAMETERS = 1.4
 RETRY_KEPT = 4            # of those, how many take a head start
 RETRY_BLOCK = 128         # matrices retried together (the grid multiplies the working set)
 RETRY_MIN_BATCH = 32      # below this many matrices the batch median says too little
@@ -431,12 +440,13 @@ def _finish_stragglers(prob: _Problem, fits: lm.Fits, max_iterations: int, tol: 
 
 def _retry_improbable(prob: _Problem, fits: lm.Fits, p0, max_iterations: int, tol: float,
                       pause_at, chunk: int) -> None:
-    """Fits the noise cannot explain (``_retry_candidates``) or whose range is off the paper's
-    by more than RETRY_RANGE_FACTOR may sit in a wrong basin: refit them from RETRY_GRID about
+    """Fits the noise cannot explain (``_retry_candidates``), whose range is off the paper's
+    by more than RETRY_RANGE_FACTOR or nearer than RETRY_NEAR_DIAMETERS may sit in a wrong basin: refit them from RETRY_GRID about
     the paper's estimate p0 (m, 3), keeping a refit where it lowers the cost; ``fits`` is
     updated in place."""
     with np.errstate(invalid="ignore", divide="ignore"):
         off = np.abs(np.log(fits.x[:, 0] / p0[:, 0])) > np.log(RETRY_RANGE_FACTOR)
+        off |= fits.x[:, 0] < RETRY_NEAR_DIAMETERS * prob.r_min
     bad = np.union1d(_retry_candidates(fits.cost, prob.L.shape[1]),
                      np.flatnonzero(off & np.isfinite(fits.cost)))
     if bad.size == 0:
@@ -521,17 +531,33 @@ def _estimate_usable(fwd, models, L, power, ceiling, floor, max_iterations, tol,
     _move_off_kinks(prob, fits, max_iterations, tol, chunk)
     p, c = fits.x, fits.cost
     failed = (fits.status != lm.CONVERGED) | ~np.isfinite(c)
-    no_signal = _no_signal(prob, c)
+    no_signal = _no_signal(prob, c, p)
     return p[:, 0], p[:, 1], p[:, 2], c, fits.iterations, failed, no_signal
 
 
-def _no_signal(prob: _Problem, fitted_cost) -> np.ndarray:
+def _no_signal(prob: _Problem, fitted_cost, p) -> np.ndarray:
     """Rows whose fitted cost is not NO_SIGNAL_CHI2 below the cost of no signal (lambda = 0 in
     every entry: what RX reads when TX never lit), a likelihood-ratio test against "not
-    heard" (bool per row). The fitted pose cannot reach lambda = 0 (an amplitude model's
-    offset stays at any range), so the test is against the matrix itself, not a far pose."""
-    background = prob.cost_of_prediction(np.zeros_like(prob.L))
-    return ~(background - fitted_cost >= NO_SIGNAL_CHI2)
+    heard" (bool per row); near the threshold (below NO_SIGNAL_EXACT_BELOW) with the
+    observation model's exact distribution when it has one. The fitted pose cannot reach
+    lambda = 0 (an amplitude model's offset stays at any range), so the test is against the
+    matrix itself, not a far pose. ``p``: the fitted poses (M, 3)."""
+    ratio = prob.cost_of_prediction(np.zeros_like(prob.L)) - fitted_cost
+    obs = getattr(prob.models, "observation", None)
+    close = np.flatnonzero(np.isfinite(ratio) & (ratio < NO_SIGNAL_EXACT_BELOW))
+    if close.size and hasattr(obs, "pmf"):
+        zero = np.log(np.maximum(obs.pmf(np.zeros(1))[0], 1e-300))
+        for lo in range(0, close.size, NO_SIGNAL_EXACT_CHUNK):
+            rows = close[lo:lo + NO_SIGNAL_EXACT_CHUNK]
+            sub = prob.take(rows)
+            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+                lam = sub.fwd.evaluate(p[rows, 0], p[rows, 1], p[rows, 2], sub.power,
+                                       jacobian=False)
+            k = np.clip(np.rint(sub.L), 0, zero.size - 1).astype(np.intp)
+            fit = np.log(np.maximum(np.take_along_axis(obs.pmf(lam), k[..., None], -1)[..., 0],
+                                    1e-300))
+            ratio[rows] = 2.0 * (fit.sum(axis=-1) - zero[k].sum(axis=-1))
+    return ~(ratio >= NO_SIGNAL_CHI2)
 
 
 def _retry_candidates(c: np.ndarray, K: int) -> np.ndarray:

@@ -4,7 +4,8 @@ protocol's rig time, beside the paper's plans shrunk to the same budget and the 
 Every world is emulated end to end (firmware_sim on ptys, the run engine, the fit): the paper's
 ``sensor``, ``emitter``, ``amplitude`` and ``amplitude-low`` plans at their counts (the full
 protocol), the same plans shrunk (``--scale``) until their dry runs fit the budget, and
-``calibrate`` with that budget (one tenth of the full protocol's dry-run rig time). Errors as
+``calibrate`` with that budget (one tenth of the full protocol's rig time on the same world, run
+first; a tenth of its dry run when the full protocol is not among the methods). Errors as
 ``calibration.accuracy.curve_errors``: S/S(0), E/E(0) and the aligned S(0)E(0)A_p, the largest
 absolute difference over the fitted domain as a fraction of the truth's peak there; and the
 observation model's sigma against the world's (per conversion on firmware worlds, per entry with
@@ -147,8 +148,10 @@ def shrunk_plans(budget_s: float, kin):
 METHODS = ("designed", "shrunk", "full")
 
 
-def measure(world: tuple, methods=METHODS) -> list[tuple]:
-    """(label, calibration, rig_s, errors, note, wall_s) rows of one world."""
+def measure(world: tuple, methods=METHODS) -> tuple[list[tuple], float]:
+    """(label, calibration, rig_s, errors, note, wall_s) rows of one world, and the budget (s):
+    a tenth of the full protocol's rig time on that world when it is measured, else of its dry
+    run (the 264557f console's pace)."""
     from rig import design_plan as dp
     from rig.config import RigConfig
     from rig.kinematics import Kinematics
@@ -163,6 +166,13 @@ def measure(world: tuple, methods=METHODS) -> list[tuple]:
     try:
         wpath = world_file(tmp, base, over)
         _, truth = truth_of(wpath)
+        if "full" in methods:       # first: the budget is a tenth of its rig time on this world
+            t0 = time.perf_counter()
+            dirs, rig_s = _run_plans([make_plan(n) for n in dp.PAPER_PLANS], tmp / "full", wpath, seed)
+            full = (label, "full protocol", rig_s, errors(_fit(dirs), truth), "",
+                    time.perf_counter() - t0)
+            budget = rig_s / 10.0
+            print(full, flush=True)
         if "designed" in methods:
             t0 = time.perf_counter()
             out = tmp / "designed"
@@ -180,17 +190,15 @@ def measure(world: tuple, methods=METHODS) -> list[tuple]:
                          "", time.perf_counter() - t0))
             print(rows[-1], flush=True)
         if "full" in methods:
-            t0 = time.perf_counter()
-            dirs, rig_s = _run_plans([make_plan(n) for n in dp.PAPER_PLANS], tmp / "full", wpath, seed)
-            rows.append((label, "full protocol", rig_s, errors(_fit(dirs), truth), "",
-                         time.perf_counter() - t0))
+            rows.append(full)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return rows
+    return rows, budget
 
 
-def report(res: Results, rows, budget_s: float) -> None:
+def report(res: Results, rows, budgets: dict) -> None:
     for label, name, rig_s, err, note, wall in rows:
+        budget_s = budgets[label]
         designed = name == "designed"
         res.add(f"{label}: {name}: rig time", rig_s / 60.0, "min",
                 f"<= {budget_s / 60:.1f}" if designed else "",
@@ -215,16 +223,11 @@ def report(res: Results, rows, budget_s: float) -> None:
 def design_targets(res: Results, quick: bool = False) -> None:
     """Designed vs shrunk vs full calibration on emulated worlds (issue 18); --quick: the first
     world, designed and shrunk only."""
-    from rig import design_plan as dp
-    from rig.config import RigConfig
-    from rig.kinematics import Kinematics
-
-    cfg = RigConfig()
-    budget = dp.paper_protocol_s(Kinematics(cfg.mount, cfg.gantry.settings)) / 10.0
-    rows = []
+    rows, budgets = [], {}
     for w in (WORLDS[:1] if quick else WORLDS):
-        rows += measure(w, ("designed", "shrunk") if quick else METHODS)
-    report(res, rows, budget)
+        got, budgets[w[0]] = measure(w, ("designed", "shrunk") if quick else METHODS)
+        rows += got
+    report(res, rows, budgets)
 
 
 def main(argv=None) -> int:
@@ -232,17 +235,12 @@ def main(argv=None) -> int:
     (the section split across processes)."""
     import argparse
 
-    from rig import design_plan as dp
-    from rig.config import RigConfig
-    from rig.kinematics import Kinematics
-
     p = argparse.ArgumentParser(prog="python -m benchmarks.design")
     p.add_argument("--world", type=int, required=True, choices=range(len(WORLDS)))
     p.add_argument("--methods", default=",".join(METHODS))
     a = p.parse_args(argv)
-    cfg = RigConfig()
-    budget = dp.paper_protocol_s(Kinematics(cfg.mount, cfg.gantry.settings)) / 10.0
-    report(Results(), measure(WORLDS[a.world], tuple(a.methods.split(","))), budget)
+    rows, budget = measure(WORLDS[a.world], tuple(a.methods.split(",")))
+    report(Results(), rows, {WORLDS[a.world][0]: budget})
     return 0
 
 

@@ -77,11 +77,15 @@ def test_homing_takes_virtual_time_and_ends_at_minus_the_pull_off():
     s = g.settings
     seek, loc, pull, deb = s[25] / 60, s[24] / 60, s[27], s[26] / 1000
     per = lambda d: d / seek + pull / seek + 2 * pull / loc + 3 * deb
-    assert t == pytest.approx(per(45 + pull) + max(per(100 + pull), per(90 + pull)), rel=1e-6)
+    # from power-up, one pull-off (whole steps: 1 mm on X, 0.9 deg on Y and Z) from the switches
+    assert t == pytest.approx(per(45 + 0.9) + max(per(100 + 1.0), per(90 + 0.9)), rel=1e-6)
     st, mpos, enc = status(g)
     # limits.c: sys_position = lround(-$27 * $10x); 1.111 steps/deg: -1 step = -0.9 deg
     assert (st, mpos, enc) == ("Idle", (-1.0, -0.9, -0.9), -1.0)
-    assert g.actual_position() == pytest.approx((-1.0, -1.0, -1.0))
+    # the pull-off itself is a planned move of lround($27 * $10x) steps from the switch, so
+    # the axes are where MPos says: a rotary axis 0.9 deg from its switch, not 1.0 (the host,
+    # which counts whole steps, knows the RX and TX angles to the step)
+    assert g.actual_position() == pytest.approx((-1.0, -0.9, -0.9))
 
 
 def test_soft_limit_alarm_locks_until_reset():
@@ -140,9 +144,9 @@ def test_rotary_axes_quantise_to_whole_steps():
     run_out(g)
     _, mpos, _ = status(g)
     assert mpos[1:] == (-0.9, -1.8)                        # 400 steps/rev: 0.9 deg
-    # homing left the counters at -1 step (-0.9 deg) with the table at -$27 = -1 deg: the
-    # table has moved 0 and 1 whole steps from there
-    assert g.actual_position()[1:] == pytest.approx((-1.0, -1.9))
+    # homing left the counters and the table at -1 step (-0.9 deg): the table has moved 0
+    # and 1 whole steps from there
+    assert g.actual_position()[1:] == pytest.approx((-0.9, -1.8))
 
 
 @pytest.mark.parametrize("move, expected", [

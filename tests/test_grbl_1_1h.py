@@ -62,7 +62,8 @@ def test_homing_leaves_minus_the_pull_off_or_the_origin():
     """limits_go_home: sys_position = lround(-$27 * $10x), or 0 with HOMING_FORCE_SET_ORIGIN."""
     g = homed(settings={"27": 2.0, "100": 100.0})
     assert mpos(g) == (-2.0, -1.8, -1.8)               # 1.111 steps/deg: -2.22 -> -2 steps
-    assert g.actual_position() == pytest.approx((-2.0, -2.0, -2.0))
+    # the pull-off is planned in the same whole steps: the tables stand where MPos says
+    assert g.actual_position() == pytest.approx((-2.0, -1.8, -1.8))
     g0 = homed(settings={"27": 2.0}, build=Build(homing_force_set_origin=True))
     assert mpos(g0) == (0.0, 0.0, 0.0)
     assert g0.actual_position() == pytest.approx((0.0, 0.0, 0.0))

@@ -5,7 +5,8 @@ Not firmware: the world the controller cannot see directly. Positions are
 equal GRBL's machine position when no step was lost. The home switch of each
 axis sits at machine 0 on a stock build (GRBL sets the position to minus the
 pull-off after homing) and at +pull-off with HOMING_FORCE_SET_ORIGIN (machine 0
-is the pulled-off point); the far switch sits one pull-off beyond the travel.
+is the pulled-off point), the pull-off in whole steps as the planner moves it;
+the far switch sits one pull-off beyond the travel.
 Faults: a move of X may lose ``missed_steps_mm`` of travel (probability
 ``missed_steps``), any move may see a spurious limit trigger (``limit_hit``).
 """
@@ -18,6 +19,12 @@ import numpy as np
 
 from .config import N_AXIS
 from .planner import lround
+
+
+def pulled_off(pull: float, steps_per_unit: float) -> float:
+    """How far (units) the homing pull-off leaves an axis from its switch: the planner's
+    lround(pull-off x steps/unit) whole steps (1 deg of $27 at 400 steps a turn: 0.9 deg)."""
+    return lround(pull * steps_per_unit) / steps_per_unit
 
 
 class Axes:
@@ -34,12 +41,14 @@ class Axes:
         self.limit_hit = float(limit_hit)
         pull = settings.homing_pulloff
         self.spu = tuple(settings.steps_per_mm)
-        self.hi = tuple(pull if force_origin else 0.0 for _ in range(N_AXIS))   # home switches
+        # the pull-off is a planned move: lround($27 x $10x) whole steps from the switch
+        self.pulled = tuple(pulled_off(pull, self.spu[i]) for i in range(N_AXIS))
+        self.hi = tuple(self.pulled[i] if force_origin else 0.0 for i in range(N_AXIS))  # home switches
         self.lo = tuple(-(settings.max_travel[i] + pull) for i in range(N_AXIS))  # far switches
         self.steps = [0] * N_AXIS          # the step counters of a block-free machine
         # actual - steps / spu (units): at power-up the carriage rests where a homing
         # cycle leaves it, one pull-off from the home switch, and the counters read 0
-        self.offset = [self.hi[i] - pull for i in range(N_AXIS)]
+        self.offset = [self.hi[i] - self.pulled[i] for i in range(N_AXIS)]
 
     def clamp(self, i: int, a: float) -> float:
         return min(max(a, self.lo[i]), self.hi[i])

@@ -83,9 +83,10 @@ def homing_cycle(g):
         return None
     yield times[2] + max(times[0], times[1])
     # phase 3: set the machine position, answer a status request made meanwhile
+    # the final pull-off is a planned move of whole steps (Axes.pulled) from the switch
     origin = [0.0 if g.build.homing_force_set_origin else -pull] * N_AXIS
     steps = [lround(origin[i] * s.steps_per_mm[i]) for i in range(N_AXIS)]
-    g.axes.set_position(steps, [hi[i] - pull for i in range(N_AXIS)])
+    g.axes.set_position(steps, [hi[i] - g.axes.pulled[i] for i in range(N_AXIS)])
     g.sync_positions()
     if g.status_requested:
         g.status_requested = False

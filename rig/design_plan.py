@@ -477,12 +477,12 @@ def pace(rounds: list[dict]) -> float:
     """The rig's time over the dry run's estimate on the rounds measured so far (1 before any):
     retries for unheard requests and the firmware's diagnostics cost what the estimate cannot
     know; a later round's dry run is held to its share of the budget over this. Clipped to
-    0.8-1.5."""
+    0.5-2."""
     done = [r for r in rounds if r.get("rig_time_s") and r.get("predicted_rig_s")]
     if not done:
         return 1.0
     ratio = sum(r["rig_time_s"] for r in done) / sum(r["predicted_rig_s"] for r in done)
-    return float(np.clip(ratio, 0.8, 1.5))
+    return float(np.clip(ratio, 0.5, 2.0))
 
 
 def _plan_round(k, state, *, budget_left, budget, kin, target, rig_pace: float = 1.0

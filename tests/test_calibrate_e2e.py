@@ -2,7 +2,9 @@
 and a kill (at a fit and in the middle of a round) then --resume with the same decisions.
 
 The first round is made coarser here (fewer angles and distances) so that a run takes about
-ten minutes of rig time: the design's steps are the same.
+twenty minutes of rig time (the first round takes 8.5 of them, and with less after it the
+prediction for the last round is made under a fit whose emitter is still 9 % uncertain): the
+design's steps are the same.
 """
 
 import json
@@ -20,7 +22,7 @@ from rig import design_plan as dp
 from rig.cli import main
 
 WORLD = str(resources.files("droplet_data") / "worlds" / "paper-ideal.toml")
-BUDGET_S = 720.0
+BUDGET_S = 1200.0
 SEED = 21
 
 
@@ -60,8 +62,9 @@ def straight(tmp_path_factory):
 @pytest.mark.slow
 def test_calibrate_spends_its_budget_and_reaches_its_predicted_precision(straight, monkeypatch):
     out, summary = straight
-    assert summary["status"] == "complete" and summary["stopped"] == "budget"
-    assert summary["rig_time_s"] <= BUDGET_S * 1.03
+    # it stops at the budget or after its last round (MAX_ROUNDS here), the budget spent
+    assert summary["status"] == "complete" and summary["stopped"] in ("budget", "rounds")
+    assert 0.9 * BUDGET_S <= summary["rig_time_s"] <= BUDGET_S * 1.03
     journal = json.loads((out / "design.json").read_text())
     rounds = journal["rounds"]
     assert len(rounds) >= 2 and all(r["status"] == "measured" for r in rounds)

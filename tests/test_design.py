@@ -170,7 +170,7 @@ def test_later_rounds_are_held_to_the_rigs_own_pace(monkeypatch):
     rounds = [{"predicted_rig_s": 600.0, "rig_time_s": 690.0},
               {"predicted_rig_s": 400.0, "rig_time_s": 520.0}]
     assert dp.pace(rounds) == pytest.approx(1210.0 / 1000.0)
-    assert dp.pace([{"predicted_rig_s": 100.0, "rig_time_s": 900.0}]) == 1.5   # clipped
+    assert dp.pace([{"predicted_rig_s": 100.0, "rig_time_s": 900.0}]) == 2.0   # clipped
     seen = []
 
     def choose(state, *, budget_s, kin, target):

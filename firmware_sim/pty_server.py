@@ -8,8 +8,10 @@ missed; elsewhere: the master's POLLHUP going away), and, as a real Arduino
 resets on the DTR pulse of each open, the gantry resets then
 (``Rig.opened``). Its output, the banner first, is held for ``GREET_DELAY_S``
 (pyserial flushes input on open, so a banner written earlier would be lost),
-and bytes the host sends meanwhile are lost, as they are to an Arduino still
-in its bootloader.
+and bytes the host sends before the banner goes out are lost, as they are to an
+Arduino still in its bootloader: those read meanwhile, and those still waiting
+in the pty when the hold ends (a loop that runs late, under load, must not
+deliver them after the hold).
 
 When a port vanishes (fault injection) its master is closed, so the host's
 reads and writes fail, and the symlink is removed; when it returns, a new pty
@@ -125,7 +127,7 @@ class PtyPort:
         self.returns_at: float | None = None
         self.gone_for_good = False
         self.slave_path: str | None = None
-        self.booting_until: float | None = None   # wall time: input is lost until then
+        self.booting = False             # the gantry reset on this open: input before the banner is lost
         self.wd: int | None = None       # the OpenWatch descriptor of the current slave
 
     @property
@@ -142,6 +144,7 @@ class PtyPort:
         self.slave_path = name
         self.attached = False
         self.greet_at = None
+        self.booting = False
         self.pending.clear()
         tmp = f"{self.link}.{os.getpid()}.tmp"
         try:
@@ -164,6 +167,7 @@ class PtyPort:
         self.master = None
         self.attached = False
         self.greet_at = None
+        self.booting = False
         self.pending.clear()
 
     def check_attached(self) -> bool:
@@ -172,6 +176,15 @@ class PtyPort:
         p.register(self.master, select.POLLIN)
         ev = p.poll(0)
         return not (ev and ev[0][1] & _HUP)
+
+    def drain(self) -> None:
+        """Discard what the host has sent and the loop has not read yet."""
+        while self.master is not None:
+            try:
+                if not os.read(self.master, READ_CHUNK):
+                    return
+            except OSError:          # EAGAIN: nothing more; EIO: no host
+                return
 
     def flush(self) -> None:
         """Write as much pending output as the pty takes now (none while the output
@@ -289,11 +302,8 @@ class PtyServer:
                         data = os.read(fd, READ_CHUNK)
                     except OSError:
                         data = b""
-                    if data and port.booting_until is not None:
-                        if time.monotonic() < port.booting_until:
-                            data = b""                 # the bootloader does not listen
-                        else:
-                            port.booting_until = None
+                    if port.booting:
+                        data = b""                     # the bootloader does not listen
                     if data:
                         got_input = True
                         if rig.feed(dev, data):
@@ -332,6 +342,9 @@ class PtyServer:
             if self._watch is None and port.is_open and not port.attached and port.check_attached():
                 self._attach(dev, now_wall)             # no inotify: seen by POLLHUP going away
             if port.greet_at is not None and now_wall >= port.greet_at:
+                if port.booting:                        # what came in the window, read or not, is lost
+                    port.drain()
+                    port.booting = False
                 port.greet_at = None                    # the held output may go now
 
     def _host_opened(self, wds: list[int]) -> None:
@@ -351,7 +364,7 @@ class PtyServer:
         self.rig.read(dev)                              # stale bytes for the last session
         reset = self.rig.opened(dev)
         port.greet_at = now_wall + GREET_DELAY_S
-        port.booting_until = port.greet_at if reset else None
+        port.booting = reset
 
     def _run_virtual(self) -> None:
         """Jump through events until output piles up or the budget is spent."""

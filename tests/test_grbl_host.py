@@ -7,6 +7,7 @@ banner on every open of the port.
 """
 
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -14,6 +15,8 @@ import pytest
 import serial
 
 import firmware_sim
+from firmware_sim.emulator import Rig
+from firmware_sim.pty_server import PtyServer
 from firmware_sim.world import default_world_path, load_world
 from rig.engine import run_sweep
 from rig.gantry import GrblAlarm, GrblClient, GrblProtocolError
@@ -196,3 +199,38 @@ def test_bytes_sent_while_the_controller_boots_are_lost():
         port.write(b"$I\n")
         assert port.read_until(b"ok\r\n").endswith(b"[OPT:V,15,128]\r\nok\r\n")
         port.close()
+
+
+def test_bytes_sent_while_the_controller_boots_are_lost_when_the_server_runs_late(tmp_path, monkeypatch):
+    """The same when the server runs again only after the bootloader window (a loaded
+    CPU): the early reset and line, read late, are still lost (they used to be fed then,
+    a second banner that made grbl-streamer drop the job it had started streaming)."""
+    sent = threading.Event()
+    attach = PtyServer._attach
+
+    def descheduled(self, dev, now_wall):
+        attach(self, dev, now_wall)
+        if dev == "gantry":                       # the host writes, then the window ends
+            assert sent.wait(5)
+            time.sleep(max(self.ports[dev].greet_at - time.monotonic(), 0.0))
+
+    monkeypatch.setattr(PtyServer, "_attach", descheduled)
+    server = PtyServer(Rig(seed=6), str(tmp_path))
+    server.open()
+    t = threading.Thread(target=server.serve, daemon=True)
+    t.start()
+    try:
+        port = serial.Serial(server.paths["gantry"], 115200, timeout=5)
+        port.write(b"\x18$I\n")
+        port.flush()
+        sent.set()
+        out = port.read_until(b"unlock]\r\n")
+        port.write(b"$I\n")
+        out += port.read_until(b"ok\r\n")
+        assert out == (f"\r\n{BANNER}\r\n[MSG:'$H'|'$X' to unlock]\r\n".encode()
+                       + b"[VER:1.1h.20190830:]\r\n[OPT:V,15,128]\r\nok\r\n")
+        port.close()
+    finally:
+        server.stop()
+        t.join(10)
+        server.close()

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import queue
 import re
+import threading
 import time
 
 import numpy as np
@@ -180,39 +181,60 @@ def test_grbl_streamer_library_streams_unchanged(emu):
     """grbl-streamer (PyPI, the successor of gerbil): a callback-driven GRBL 1.1 client
     that streams with character counting against a 128-byte RX buffer. Chosen as the
     published library: it speaks 1.1 (status with '|'), keeps its own copy of the
-    state, and is not ours."""
+    state, and is not ours. Driven as docs/protocol.md says it must be: ``job_run`` in
+    its callback, on its reader thread, once ``$$`` (sent on the banner) and ``$H`` are
+    answered; polling after the job. (Called from this thread, an ``ok`` handled while
+    it filled the buffer made both threads send: lines twice or never.)"""
     gs = pytest.importorskip("grbl_streamer")
     events: queue.Queue = queue.Queue()
-    g = gs.GrblStreamer(lambda event, *data: events.put((event, data)), name="rig")
-    g.setup_logging()
+    oks = 0                     # ok's since the banner, counted on the reader thread
 
-    def wait_for(name, timeout=60.0):
-        deadline = time.monotonic() + timeout
+    def callback(event, *data):
+        nonlocal oks
+        events.put((event, data, threading.current_thread()))
+        if event == "on_rx_buffer_percent" and g.connected:     # an ok (not the boot's 0)
+            oks += 1
+            if oks == 1:            # $$, sent on the banner
+                g.homing()
+            elif oks == 2:          # $H
+                g.job_run()
+
+    g = gs.GrblStreamer(callback, name="rig")
+    g.setup_logging()
+    g.incremental_streaming = False          # character counting
+    g.write([line for line in JOB if not line.startswith("M2")])
+
+    def wait_for(name, accept=lambda data: True, timeout=60.0):
+        """The events up to the first ``name`` whose data ``accept``s (none an error)."""
         seen = []
+        deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
-                event, data = events.get(timeout=0.2)
+                item = events.get(timeout=0.2)
             except queue.Empty:
                 continue
-            seen.append(event)
-            assert event not in ("on_error", "on_alarm"), (event, data)
-            if event == name:
-                return data
-        raise AssertionError(f"no {name}; saw {sorted(set(seen))}")
+            seen.append(item)
+            assert item[0] not in ("on_error", "on_alarm"), item
+            if item[0] == name and accept(item[1]):
+                return seen
+        raise AssertionError(f"no {name}; saw {sorted({e for e, _, _ in seen})}")
 
     g.cnect(emu.gantry_port, 115200)
     try:
-        wait_for("on_boot")            # (its on_settings_downloaded wants 0.9's "$n=v (text)")
+        boot = wait_for("on_boot")               # (its on_settings_downloaded wants 0.9's "$n=v (text)")
+        reader = boot[-1][2]
+        run = wait_for("on_job_completed")
+        assert not any(e == "on_boot" for e, _, _ in run)          # one banner: the open's
+        assert {t for e, _, t in run if e in ("on_write", "on_line_sent")} == {reader}
+        sent = [d for e, d, _ in run if e == "on_line_sent"]       # as it cleaned them up
+        assert [n for n, _ in sent] == list(range(1, g.buffer_size + 1))
+        lines = [line for _, line in sent]
+        assert [d[0] for e, d, _ in run if e == "on_write" and d[0][0] != "$"] == [
+            line + "\n" for line in lines]                         # each once, in order
+        assert [d[1] for e, d, _ in run if e == "on_processed_command"] == lines
         g.poll_interval = 0.05
         g.poll_start()
-        g.homing()
-        g.incremental_streaming = False          # character counting
-        g.write([line for line in JOB if not line.startswith("M2")])
-        g.job_run()
-        wait_for("on_job_completed")
-        deadline = time.monotonic() + 30
-        while not (g.cmode == "Idle" and g.cmpos == pytest.approx((-5.5, -10.8, -1.8), abs=1e-3)):
-            assert time.monotonic() < deadline, (g.cmode, g.cmpos)
-            time.sleep(0.05)
+        idle = wait_for("on_stateupdate", lambda data: data[0] == "Idle")
+        assert idle[-1][1][1] == pytest.approx((-5.5, -10.8, -1.8), abs=1e-3)
     finally:
         g.disconnect()

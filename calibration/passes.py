@@ -32,7 +32,12 @@ INITIAL_MIN_COUNTS = 6.0     # pass 0/1: entries measured below this are left ou
 START_SCALE_COUNTS = 20.0    # pass 0: robust loss scale from the generic start
 SOFT_L1_SCALE_COUNTS = 5.0   # pass 1: robust loss scale before the noise is known
 HUBER_SCALE_SD = 3.0         # pass 2: robust loss scale in noise sd
-OUTLIER_SD = 5.0             # an entry this many sd off the fit is an outlier
+#: An entry this many robust sds off the fit is an outlier (a row: see OUTLIER_ROW_FRACTION).
+#: A guard against gross errors, so beyond the entries' own tails: the firmware's statistic
+#: (max - min of medians) has a heavy right tail, and at a conversion sigma of 2.4 one entry in
+#: a thousand lay beyond 5 robust sds of clean data; cut (with the 28 rows they made outliers),
+#: they bent E by 0.2-0.3 % of its peak near its breakpoint.
+OUTLIER_SD = 8.0
 OUTLIER_ROW_FRACTION = 0.25  # a row with this fraction of outlier entries is an outlier row
 #: Unheard rows: a request TX never heard that the firmware took for heard (background noise
 #: alone reached its not-heard threshold) is a matrix of background at a known pose. Each row

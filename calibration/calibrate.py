@@ -10,7 +10,7 @@ The passes are declared in ``calibration.passes`` and run by one loop:
 1. soft_l1 loss (scale 5 counts) from there; then the noise sd is the MAD of its
    residuals and rows whose entries mostly disagree with it are outlier rows;
 2. Huber loss (scale 3 sd) on all clean rows, entries selected by the fitted
-   intensity (cuts.py); entries beyond 5 sd are outlier entries;
+   intensity (cuts.py); entries beyond 8 sd are outlier entries;
 3. per member of the observation model (``analysis.observation``), weighted least squares of
    the mean of a reported entry at lambda: the Gaussian member (entry = lambda + noise) on the
    clean entries above 3 sd, weighted by the noise model fitted to pass 2's residuals, then that

@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-
 from scipy.special import expit
 
 from calibration import cuts, observe
@@ -204,8 +203,8 @@ def background_level(y: np.ndarray, lam: np.ndarray) -> float:
 
 def heard_posterior(samples: Samples, lam: np.ndarray, sd: float, top: float | None
                     ) -> tuple[np.ndarray, float]:
-    """Per row, the posterior that its request was heard (the mixture of ``UNHEARD_PRIOR``),
-    and the unheard share the EM found. The evidence is the row's entries where the fit expects
+    """Per row, the posterior that its request was heard (the mixture described at
+    ``UNHEARD_PRIOR``), and the unheard share the EM found. The evidence is the row's entries where the fit expects
     signal (lambda >= 3 sd), their prediction capped at the ceiling ``top``: 2 x the
     log-likelihood ratio of background over the fit is the sum of the entries'
     ((y - lambda)^2 - (y - background)^2) / sd^2. A row without such an entry has no evidence

@@ -181,7 +181,8 @@ def position_errors(measurements: pd.DataFrame,
     """Per (sweep, estimator, point, quantity): the error statistics at that position.
 
     Columns: sweep, estimator, point, range_cm, theta_deg, phi_deg (mean true pose),
-    power (the position's TX power, when the measurements carry it), quantity, unit, mean, sd, mean_abs, rms, count, n_spurious, n_flagged, n_failed,
+    power (the position's TX power, when the measurements carry it), quantity, unit, mean,
+    sd, mean_abs, rms, count, n_spurious, n_flagged, n_failed,
     attempts. ``runs`` (the same mapping given to ``measurement_errors``) supplies the
     failed counts and the pose of positions with no ok measurement; without it
     n_failed is 0.

@@ -67,7 +67,8 @@ def estimate_ceiling(y: np.ndarray) -> Ceiling:
     for u in np.arange(m, m - PILE_SEARCH * w - 0.5, -1.0):
         n_top = int(np.searchsorted(top_y, u, "right") - np.searchsorted(top_y, u - w, "left"))
         if n_top > best[0]:
-            n_below = int(np.searchsorted(top_y, u - w, "left") - np.searchsorted(top_y, u - 3 * w, "left"))
+            n_below = int(np.searchsorted(top_y, u - w, "left")
+                          - np.searchsorted(top_y, u - 3 * w, "left"))
             best = (n_top, n_below, u)
     n_top, n_below, _ = best
     top_d, below_d = n_top / w, n_below / (2 * w)

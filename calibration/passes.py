@@ -201,16 +201,16 @@ def background_level(y: np.ndarray, lam: np.ndarray) -> float:
     return float(np.median(y[quiet])) if quiet.any() else 0.0
 
 
-def heard_posterior(samples: Samples, lam: np.ndarray, sd: float, top: float | None
-                    ) -> tuple[np.ndarray, float]:
+def heard_posterior(samples: Samples, lam: np.ndarray, sd: float, top: float | None,
+                    background: float) -> tuple[np.ndarray, float]:
     """Per row, the posterior that its request was heard (the mixture described at
     ``UNHEARD_PRIOR``), and the unheard share the EM found. The evidence is the row's entries where the fit expects
     signal (lambda >= 3 sd), their prediction capped at the ceiling ``top``: 2 x the
     log-likelihood ratio of background over the fit is the sum of the entries'
     ((y - lambda)^2 - (y - background)^2) / sd^2. A row without such an entry has no evidence
-    (posterior 1: its entries are what background reads under either component)."""
+    (posterior 1: its entries are what background reads under either component).
+    ``background``: what an entry reads with no signal (``background_level``)."""
     y = samples.y
-    background = background_level(y, lam)
     bright = lam >= cuts.SD_MARGIN * sd
     pred = lam[bright] if top is None else np.minimum(lam[bright], top)
     yb = y[bright]
@@ -234,11 +234,12 @@ def _clean_rows(st: FitState, lam: np.ndarray, z: np.ndarray, sd: float, pole: n
     rows (background only where the fit expects signal) and the clean mask of the other rows."""
     expected_sat = cuts.saturated(np.zeros_like(lam), lam, st.top, sd) | pole
     small = cuts.tiny(lam, sd)
+    background = background_level(st.samples.y, lam)
     # an entry the fit expects (almost) nothing in is far off when it is far from what no signal
     # reads, not from lambda: the firmware's statistic reads 2-5 counts there
-    z = np.where(small, (st.samples.y - np.maximum(lam, background_level(st.samples.y, lam))) / sd, z)
+    z = np.where(small, (st.samples.y - np.maximum(lam, background)) / sd, z)
     considered = ~expected_sat & (~small | (np.abs(z) > OUTLIER_SD))
-    st.heard, st.unheard_share = heard_posterior(st.samples, lam, sd, st.top)
+    st.heard, st.unheard_share = heard_posterior(st.samples, lam, sd, st.top, background)
     st.unheard_rows = np.flatnonzero(st.heard < 0.5)
     st.bad_rows = np.union1d(outlier_rows(st.samples, z, considered), st.unheard_rows)
     st.clean = ~np.isin(st.samples.row, st.bad_rows)

@@ -411,9 +411,6 @@ def table_cases(inputs_table: bytes):
                      with_bad_bytes(head.replace(b",", b",1e308,", 1)))
 
 
-_TABLE_HEAD = None
-
-
 def _table_head() -> bytes:
     """A header and two rows like an export's (36 columns and a tag), built without a run."""
     cols = [f"l_s{i}_e{j}" for i in range(6) for j in range(6)]

@@ -441,9 +441,9 @@ def _finish_stragglers(prob: _Problem, fits: lm.Fits, max_iterations: int, tol: 
 def _retry_improbable(prob: _Problem, fits: lm.Fits, p0, max_iterations: int, tol: float,
                       pause_at, chunk: int) -> None:
     """Fits the noise cannot explain (``_retry_candidates``), whose range is off the paper's
-    by more than RETRY_RANGE_FACTOR or nearer than RETRY_NEAR_DIAMETERS may sit in a wrong basin: refit them from RETRY_GRID about
-    the paper's estimate p0 (m, 3), keeping a refit where it lowers the cost; ``fits`` is
-    updated in place."""
+    by more than RETRY_RANGE_FACTOR, or nearer than RETRY_NEAR_DIAMETERS, may sit in a wrong
+    basin: refit them from RETRY_GRID about the paper's estimate p0 (m, 3), keeping a refit
+    where it lowers the cost; ``fits`` is updated in place."""
     with np.errstate(invalid="ignore", divide="ignore"):
         off = np.abs(np.log(fits.x[:, 0] / p0[:, 0])) > np.log(RETRY_RANGE_FACTOR)
         off |= fits.x[:, 0] < RETRY_NEAR_DIAMETERS * prob.r_min

@@ -43,7 +43,8 @@ class Axes:
         self.spu = tuple(settings.steps_per_mm)
         # the pull-off is a planned move: lround($27 x $10x) whole steps from the switch
         self.pulled = tuple(pulled_off(pull, self.spu[i]) for i in range(N_AXIS))
-        self.hi = tuple(self.pulled[i] if force_origin else 0.0 for i in range(N_AXIS))  # home switches
+        # the home switches
+        self.hi = tuple(self.pulled[i] if force_origin else 0.0 for i in range(N_AXIS))
         self.lo = tuple(-(settings.max_travel[i] + pull) for i in range(N_AXIS))  # far switches
         self.steps = [0] * N_AXIS          # the step counters of a block-free machine
         # actual - steps / spu (units): at power-up the carriage rests where a homing

@@ -18,10 +18,13 @@ kinds), the costs (gantry moves, the firmware's time a matrix) and measures what
 - The criterion is I-optimal for the models' predictions: the average variance of
   S(alpha) / S(0), E(beta) / E(0) and S(0) E(0) A_p(r) (each relative to its peak) over the
   range the estimators use (``Predictions``: the angles and distances where entries carry
-  information). ``greedy`` picks (candidate, repeats) blocks by the drop of that average per
-  second of rig time (the block's matrices plus the move to it from the nearest pose already
-  chosen) until the round's budget is spent or the predicted precision (the largest relative
-  standard error of any predicted point) reaches the target.
+  information). Once something has been measured, each point is weighted by its current
+  variance (``BALANCE_POWER``): the criterion becomes, to first order, the sum of the squared
+  variances, which leans towards the largest one, the precision the targets are on.
+  ``greedy`` picks (candidate, repeats) blocks by the drop of the criterion per second of rig
+  time (the block's matrices plus the move to it from the nearest pose already chosen) until
+  the round's budget is spent or the predicted precision (the largest relative standard error
+  of any predicted point) reaches the target.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
+from analysis.errors import InputError
 from analysis.table import intensity_columns
 from calibration import cuts
 from calibration.joint import JointModel
@@ -46,6 +50,9 @@ SIGMA_STEP = 1e-3
 #: no information either: the current fit's prediction may be a few per cent low, and an entry
 #: measured at the cut is lost to the next fit.
 CEILING_SAFETY = 0.08
+#: The criterion the greedy choice lowers, once balanced: the sum over the predicted points of
+#: their variance to this power (1: the I-criterion's mean; larger: nearer the largest).
+BALANCE_POWER = 2.0
 
 
 def candidate_samples(platform, *, range_cm, theta_rad, phi_rad, power) -> Samples:
@@ -182,18 +189,25 @@ class Predictions:
         mean over the curves of each curve's mean relative variance (equal weights by default)."""
         counts = {g: int((self.group == g).sum()) for g in self.groups}
         gw = group_weights or {g: 1.0 / len(counts) for g in counts}
-        wts = np.array([gw[g] / counts[g] for g in self.group])
-        return (self.G * wts[:, None]).T @ self.G
+        return self.point_weight(np.array([gw[g] / counts[g] for g in self.group]))
 
-    def balancing_weights(self, cov) -> dict:
-        """Weights proportional to each curve's current mean relative variance: the criterion
-        then spends where the worst curve is (the targets are on the largest error)."""
+    def point_weight(self, w) -> np.ndarray:
+        """B = G^T diag(w) G for a weight a predicted point."""
+        return (self.G * np.asarray(w, float)[:, None]).T @ self.G
+
+    def balancing_weights(self, cov) -> np.ndarray:
+        """A weight a predicted point, proportional to its current variance to the power
+        ``BALANCE_POWER - 1``: trace(M^-1 B) under them is, to first order, the sum of the
+        points' variances to the power ``BALANCE_POWER``, so the greedy step spends where the
+        largest errors are (the targets are on the largest error of any point, and the points
+        where it lies change as rounds are measured: an edge of a curve's range, a curve no
+        round has spent on yet)."""
         var = np.einsum("kp,pq,kq->k", self.G, cov, self.G)
-        v = {g: float(np.mean(var[self.group == g])) for g in self.groups}
-        if not all(np.isfinite(x) and x > 0 for x in v.values()):
-            return {g: 1.0 / len(v) for g in v}
-        tot = sum(v.values())
-        return {g: x / tot for g, x in v.items()}
+        if not np.all(np.isfinite(var)) or not np.any(var > 0):
+            counts = {g: int((self.group == g).sum()) for g in self.groups}
+            return np.array([1.0 / (len(counts) * counts[g]) for g in self.group])
+        w = np.maximum(var, 0.0) ** (BALANCE_POWER - 1)
+        return w / w.sum()
 
     def standard_errors(self, cov) -> dict:
         """Largest predicted standard error of each curve, relative to its peak."""
@@ -214,6 +228,39 @@ def _component_gradient(comp, values, x):
     return np.stack(cols, axis=1) if cols else np.zeros((len(x), 0)), base
 
 
+def _kink_gradient(comp, values, x_max: float):
+    """d (error where the breakpoint moves to) / d values (1, len(values)) for a family of two
+    branches that meet at a breakpoint b (the paper's S and E), or None (no breakpoint within
+    [0, x_max]). Between the true and the fitted breakpoint the fit is on the other branch than
+    the truth, an error of (slope jump) x (shift of b) that no gradient at a fixed angle sees;
+    at the fitted b it is grad inner(b) + (s_inner - s_outer) grad b, to first order. On a noisy
+    world that is where the largest error of E(b)/E(0) lies (0.74 % at the kink, 4x the standard
+    error of any fixed angle)."""
+    model = comp.build(values)
+    if not hasattr(model, "breakpoint") or not len(values):
+        return None
+    try:
+        b = float(model.breakpoint)
+    except InputError:
+        return None
+    if not 0.0 < b < x_max:
+        return None
+    eps = 1e-7 * b
+    (_, s_in), (_, s_out) = (model.value_and_slope(np.array([x])) for x in (b - eps, b + eps))
+    jump = float(np.real(s_in[0] - s_out[0]))
+    d_inner, _ = _component_gradient(comp, values, np.array([b - eps]))
+    grad_b = np.zeros(len(values))
+    for k in range(len(values)):
+        h = 1e-6 * max(1.0, abs(values[k]))
+        v = np.array(values, dtype=float)
+        v[k] += h
+        try:
+            grad_b[k] = (float(comp.build(v).breakpoint) - b) / h
+        except InputError:
+            return None
+    return d_inner + jump * grad_b[None, :]
+
+
 def predictions(joint: JointModel, theta, *, alpha_max: float, beta_max: float,
                 r_ranges: dict, points: int = GRID_POINTS) -> Predictions:
     """The curves accuracy is judged on: S(a)/S(0) on [0, alpha_max], E(b)/E(0) on [0, beta_max],
@@ -225,11 +272,13 @@ def predictions(joint: JointModel, theta, *, alpha_max: float, beta_max: float,
     def add(label, comp, x, scale):
         sl = joint.slices[comp.label]
         d, base = _component_gradient(comp, th[sl], x)
-        g = np.zeros((x.size, P))
+        kink = _kink_gradient(comp, th[sl], float(x.max()))
+        d = d if kink is None else np.vstack([d, kink])
+        g = np.zeros((d.shape[0], P))
         g[:, sl] = d * scale
         peak = float(np.max(np.abs(base * scale)))
         rows.append(g / max(peak, 1e-300))
-        groups.extend([label] * x.size)
+        groups.extend([label] * d.shape[0])
         grids[label] = x
 
     S0 = float(np.real(joint.sensor.build(th[joint.slices["sensor"]])(0.0)))
@@ -318,14 +367,15 @@ def greedy(*, prior: np.ndarray, info: Information, preds: Predictions, budget_s
     prior: information already held (P, P). move_from(i, idx): move times (s) from candidate i
     (None: the gantry's start) to the candidates ``idx``. Stops when the next pick does not fit the
     budget, when the predicted precision reaches ``target``, or when nothing gains. With
-    ``balance`` the curves' weights follow their current mean relative variance (recomputed
-    every ``reweight_every`` picks), so the criterion spends where the worst curve is.
-    """
+    ``balance`` each predicted point is weighted by its current variance
+    (``Predictions.balancing_weights``, recomputed every ``reweight_every`` picks), so the
+    criterion spends where the largest errors are. The picks are drawn from a shortlist of
+    ``max_candidates`` holding each curve's best candidates (``_shortlist``)."""
     P = prior.shape[0]
     def weighted(Mcur):
         if not balance:
             return preds.weight()
-        return preds.weight(preds.balancing_weights(covariance(Mcur)))
+        return preds.point_weight(preds.balancing_weights(covariance(Mcur)))
 
     B = weighted(prior + ridge * np.eye(P))
     scale = np.sqrt(np.maximum(np.diag(prior), 0.0) + info.matrix(np.ones(len(info.U))).diagonal())
@@ -335,11 +385,9 @@ def greedy(*, prior: np.ndarray, info: Information, preds: Predictions, budget_s
     M = prior / np.outer(scale, scale) + ridge * np.eye(P)
     F = np.einsum("cmp,cmq->cpq", Us, Us)
     active = np.flatnonzero(np.einsum("cpp->c", F) > 0)
-    if active.size > max_candidates:                     # the most informative per second
-        Minv = np.linalg.inv(M)
-        gain1 = _gains(M, F[active] * block, Bs, Minv)
-        cost1 = block * seconds_per_matrix + move_from(None, active)
-        active = active[np.argsort(-gain1 / cost1)[:max_candidates]]
+    if active.size > max_candidates:
+        active = _shortlist(M, F, active, preds, scale, block * seconds_per_matrix
+                            + move_from(None, active), block, max_candidates)
     F = F[active]
     near = np.asarray(move_from(None, active), dtype=float)
     repeats = np.zeros(len(info.U), dtype=int)
@@ -381,6 +429,30 @@ def greedy(*, prior: np.ndarray, info: Information, preds: Predictions, budget_s
         picks.append(Pick(c, block, float(gains[k]), float(cost[k]), prec))
     prec = precision(covariance(M * np.outer(scale, scale)), preds)
     return Choice(picks, repeats, added, spent, prec, stopped)
+
+
+def _shortlist(M, F, active, preds: Predictions, scale, cost, block: int, size: int) -> np.ndarray:
+    """The candidates the greedy choice considers: for each predicted curve in turn, the most
+    informative per second about that curve alone, until ``size`` are kept. One list ranked
+    under the round's first weights would hold only what the worst curve needs then, and a
+    curve that becomes the worst later in the round would find none of its candidates."""
+    Minv = np.linalg.inv(M)
+    ranked = []
+    for g in preds.groups:
+        Bg = preds.weight({h: float(h == g) for h in preds.groups}) / np.outer(scale, scale)
+        ratio = _gains(M, F[active] * block, Bg, Minv) / cost
+        ranked.append(active[np.argsort(-ratio)])
+    keep: list[int] = []
+    seen: set[int] = set()
+    for rank in range(active.size):
+        for order in ranked:
+            c = int(order[rank])
+            if c not in seen:
+                seen.add(c)
+                keep.append(c)
+        if len(keep) >= size:
+            break
+    return np.asarray(sorted(keep[:size]), dtype=int)
 
 
 def _gains(M, F, B, Minv) -> np.ndarray:

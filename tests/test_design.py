@@ -95,6 +95,81 @@ def test_greedy_spends_the_budget_on_information_and_reaches_a_target(fitted):
     assert done.stopped == "target" and not done.picks
 
 
+def _design_inputs(rep, poses):
+    s = _samples(rep, poses)
+    info = design.information(rep.joint, rep.fit.values, s, rep.observation, rep.ceiling.value)
+    a, b, r = design.informative_ranges(s, info)
+    preds = design.predictions(rep.joint, rep.fit.values, alpha_max=a, beta_max=b, r_ranges=r)
+    return info, preds, np.linalg.inv(rep.fit.cov)
+
+
+def test_balancing_weights_follow_each_points_variance(fitted):
+    _, poses, rep = fitted
+    _, preds, held = _design_inputs(rep, poses)
+    cov = design.covariance(held)
+    var = np.einsum("kp,pq,kq->k", preds.G, cov, preds.G)
+    w = preds.balancing_weights(cov)
+    assert w.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(w, var ** (design.BALANCE_POWER - 1) / np.sum(var ** (design.BALANCE_POWER - 1)))
+    # the criterion under them is the gradient of sum var^p / p: a point twice as uncertain
+    # weighs 2^(p-1) as much
+    B = preds.point_weight(w)
+    np.testing.assert_allclose(B, (preds.G * w[:, None]).T @ preds.G)
+    # nothing known: each curve's points share an equal weight of the curve's
+    flat = preds.balancing_weights(np.full_like(cov, np.inf))
+    for g in preds.groups:
+        assert flat[preds.group == g].sum() == pytest.approx(1.0 / len(preds.groups))
+
+
+def test_shortlist_keeps_each_curves_best_candidates(fitted):
+    _, poses, rep = fitted
+    info, preds, held = _design_inputs(rep, poses)
+    P = held.shape[0]
+    F = np.einsum("cmp,cmq->cpq", info.U, info.U)
+    active = np.flatnonzero(np.einsum("cpp->c", F) > 0)
+    scale = np.ones(P)
+    cost = np.full(active.size, 1.0)
+    M = held + 1e-9 * np.eye(P)
+    short = design._shortlist(M, F, active, preds, scale, cost, 1, 12)
+    assert short.size == 12 and len(set(short.tolist())) == 12
+    Minv = np.linalg.inv(M)
+    for g in preds.groups:
+        Bg = preds.weight({h: float(h == g) for h in preds.groups})
+        best = active[int(np.argmax(design._gains(M, F[active], Bg, Minv)))]
+        assert best in short, g
+    # the low power's curve gets its own candidates: only low-power poses inform it
+    powers = poses["power"].to_numpy()
+    assert (powers[short] == 250).any() and (powers[short] == 255).any()
+
+
+@pytest.mark.parametrize("role", ["sensor", "emitter"])
+def test_kink_gradient_is_the_error_where_the_breakpoint_moves(role):
+    # the published S and E: two branches meeting at a breakpoint b; move the parameters so
+    # that b moves out, and the fit's value at its own b is on the inner branch while the
+    # truth's is already on the outer one
+    from calibration.families import emitter_component, sensor_component
+    truth = ModelSet.published()
+    model = truth.sensor_model if role == "sensor" else truth.emitter_model
+    comp = sensor_component() if role == "sensor" else emitter_component()
+    v0 = np.array([model.params[k] for k in comp.free])
+    row = design._kink_gradient(comp, v0, np.pi / 2)
+    assert row is not None and row.shape == (1, v0.size)
+    b0 = comp.build(v0).breakpoint
+    grad_b = np.array([(comp.build(v0 + 1e-7 * np.eye(v0.size)[k]).breakpoint - b0) / 1e-7
+                       for k in range(v0.size)])
+    step = 2e-4 * grad_b / np.linalg.norm(grad_b)
+    v1 = v0 + step
+    b1 = comp.build(v1).breakpoint
+    assert b1 > b0
+    err = float(np.real(comp.build(v1)(b1) - comp.build(v0)(b1)))
+    assert err == pytest.approx(float(row[0] @ step), rel=0.02)
+    # the gradient of the curve at b alone misses most of it: the slope jumps there
+    d_at_b, _ = design._component_gradient(comp, v0, np.array([b0 * (1 - 1e-7)]))
+    assert abs(float(d_at_b[0] @ step)) < 0.5 * abs(err)
+    # no breakpoint within the range judged: no row
+    assert design._kink_gradient(comp, v0, 0.5 * b0) is None
+
+
 def test_sensor_facing_away_carries_nothing():
     truth = ModelSet.published()
     s = design.candidate_samples(truth.platform, range_cm=[20.0], theta_rad=[0.0], phi_rad=[0.0],

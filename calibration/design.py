@@ -233,9 +233,10 @@ def _kink_gradient(comp, values, x_max: float):
     branches that meet at a breakpoint b (the paper's S and E), or None (no breakpoint within
     [0, x_max]). Between the true and the fitted breakpoint the fit is on the other branch than
     the truth, an error of (slope jump) x (shift of b) that no gradient at a fixed angle sees;
-    at the fitted b it is grad inner(b) + (s_inner - s_outer) grad b, to first order. On a noisy
-    world that is where the largest error of E(b)/E(0) lies (0.74 % at the kink, 4x the standard
-    error of any fixed angle)."""
+    at the fitted b it is grad inner(b) + (s_inner - s_outer) grad b, to first order. The
+    curve's standard error peaks there too, between two points of an even grid: on the Gaussian
+    sigma-3 world the largest error of E/E(0), 0.79 %, lay at 41.2 deg, 0.1 deg inside the
+    fitted b, where the grid's nearest points put the standard error 15 % lower."""
     model = comp.build(values)
     if not hasattr(model, "breakpoint") or not len(values):
         return None

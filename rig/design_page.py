@@ -17,7 +17,7 @@ from analysis.files import write_atomic
 from analysis.report import figure_data_uri
 
 KIND_COLOURS = {"sensor": "tab:blue", "emitter": "tab:orange", "amplitude": "tab:green",
-                "amplitude-low": "tab:red"}
+                "amplitude-low": "tab:red", "general": "tab:purple", "general-low": "tab:brown"}
 
 
 def _finish(fig: Figure, ax, ylabel: str, title: str, size: float) -> Figure:

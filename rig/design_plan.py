@@ -4,8 +4,8 @@ Round 0 is a coarse space-filling design that makes the joint fit identifiable w
 beyond the model families (``first_round``: the four calibration plans' kinds of points at
 coarse steps, one matrix each). After every round all rounds so far are fitted
 (``calibration.fit_runs``) and the next round is chosen by ``calibration.design.greedy`` over
-``candidates`` (the same kinds of points at finer steps than the paper's plans), under that
-fit, with the cost of a pose its matrices (the firmware's time a matrix and its retries) plus
+``candidates`` (the same kinds of points at finer steps than the paper's plans, and general
+poses: both tables turned freely, on a 15 deg grid), under that fit, with the cost of a pose its matrices (the firmware's time a matrix and its retries) plus
 the gantry's move to it (``rig.kinematics`` move times); the chosen poses are visited in a
 nearest-neighbour order. Each round is a run directory ``DIR/runs/round-NN`` of the ``points``
 plan, measured by the run engine, so it is journaled and resumable; its decisions are written
@@ -48,6 +48,12 @@ CANDIDATE_ANGLE_STEP_DEG = 0.6
 CANDIDATE_RANGES_CM = (10.0, 14.0, 18.0, 22.0, 26.0, 30.0)
 CANDIDATE_R_STEP_CM = 0.1
 AMPLITUDE_R_CM = {FULL_POWER: (8.0, 30.0), LOW_POWER: (4.6, 14.0)}
+#: ... and general poses: both tables turned freely, every (theta, phi) on this grid at each
+#: range of its power. A matrix there sees each sensor and each emitter off its axis at once.
+GENERAL_ANGLE_STEP_DEG = 15.0
+GENERAL_RANGES_CM = {FULL_POWER: (10.0, 14.0, 18.0, 22.0, 26.0, 30.0),
+                     LOW_POWER: (5.0, 6.5, 8.0, 10.0, 12.0, 14.0)}
+GENERAL_KINDS = {FULL_POWER: "general", LOW_POWER: "general-low"}
 #: Round 0: angles every 15 deg at two ranges; four distances for each of the 36 pairs a power (A_p
 #: has three constants; the nearest pins its pole r0, which the near-range relative error needs).
 FIRST_ANGLE_STEP_DEG = 15.0
@@ -132,12 +138,25 @@ def point_table(*, angle_step_deg: float, ranges_cm, amplitude_r: dict) -> pd.Da
     return pd.DataFrame(rows, columns=["kind", "range_cm", "theta_deg", "phi_deg", "power"])
 
 
+def general_table(*, angle_step_deg: float, ranges_cm: dict) -> pd.DataFrame:
+    """General poses: every (theta, phi) on the grid at each listed range of each power."""
+    ang = _circle(angle_step_deg)
+    rows = [(GENERAL_KINDS[power], r, t, f, power)
+            for power, rs in ranges_cm.items() for r in rs for t in ang for f in ang]
+    return pd.DataFrame(rows, columns=["kind", "range_cm", "theta_deg", "phi_deg", "power"]
+                        ).astype({"range_cm": float, "theta_deg": float, "phi_deg": float,
+                                  "power": int})
+
+
 def candidates() -> pd.DataFrame:
-    """The candidate poses at the design's resolution."""
+    """The candidate poses at the design's resolution: the four calibration kinds and the
+    general poses."""
     amp = {p: np.round(np.arange(lo, hi + 1e-9, CANDIDATE_R_STEP_CM), 3).tolist()
            for p, (lo, hi) in AMPLITUDE_R_CM.items()}
-    return point_table(angle_step_deg=CANDIDATE_ANGLE_STEP_DEG, ranges_cm=CANDIDATE_RANGES_CM,
-                       amplitude_r=amp)
+    kinds = point_table(angle_step_deg=CANDIDATE_ANGLE_STEP_DEG, ranges_cm=CANDIDATE_RANGES_CM,
+                        amplitude_r=amp)
+    general = general_table(angle_step_deg=GENERAL_ANGLE_STEP_DEG, ranges_cm=GENERAL_RANGES_CM)
+    return pd.concat([kinds, general], ignore_index=True)
 
 
 def first_round() -> pd.DataFrame:

@@ -34,7 +34,12 @@ def _smaller(mp):
     mp.setattr(dp, "CANDIDATE_ANGLE_STEP_DEG", 3.0)
     mp.setattr(dp, "CANDIDATE_RANGES_CM", (12.0, 20.0, 28.0))
     mp.setattr(dp, "CANDIDATE_R_STEP_CM", 0.5)
-    mp.setattr(dp, "MAX_ROUNDS", 2)
+    mp.setattr(dp, "GENERAL_ANGLE_STEP_DEG", 30.0)
+    mp.setattr(dp, "GENERAL_RANGES_CM", {255: (12.0, 20.0), 250: (6.0, 10.0)})
+    # three adaptive rounds: the coarse first round leaves E unidentified, the first adaptive
+    # round goes to it, and a last round planned under a fit that still has A_250 at 35 %
+    # overshoots its prediction (2.8x measured); the product's design has six
+    mp.setattr(dp, "MAX_ROUNDS", 3)
 
 
 @pytest.fixture(autouse=True)

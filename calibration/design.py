@@ -382,9 +382,8 @@ def greedy(*, prior: np.ndarray, info: Information, preds: Predictions, budget_s
     scale = np.sqrt(np.maximum(np.diag(prior), 0.0) + info.matrix(np.ones(len(info.U))).diagonal())
     scale = np.where(scale > 0, scale, 1.0)
     Bs = B / np.outer(scale, scale)
-    Us = info.U / scale                                  # equilibrated parameters
     M = prior / np.outer(scale, scale) + ridge * np.eye(P)
-    F = np.einsum("cmp,cmq->cpq", Us, Us)
+    F = np.einsum("cmp,cmq->cpq", info.U, info.U) / np.outer(scale, scale)   # equilibrated
     active = np.flatnonzero(np.einsum("cpp->c", F) > 0)
     if active.size > max_candidates:
         active = _shortlist(M, F, active, preds, scale, block * seconds_per_matrix
@@ -456,8 +455,12 @@ def _shortlist(M, F, active, preds: Predictions, scale, cost, block: int, size: 
     return np.asarray(sorted(keep[:size]), dtype=int)
 
 
-def _gains(M, F, B, Minv) -> np.ndarray:
-    """trace(M^-1 B) - trace((M + F_c)^-1 B) for each candidate (C,)."""
+def _gains(M, F, B, Minv, chunk: int = 2000) -> np.ndarray:
+    """trace(M^-1 B) - trace((M + F_c)^-1 B) for each candidate (C,), ``chunk`` at a time."""
     base = float(np.trace(Minv @ B))
-    X = np.linalg.solve(M[None] + F, np.broadcast_to(B, F.shape))
-    return base - np.einsum("cpp->c", X)
+    out = np.empty(len(F))
+    for a in range(0, len(F), chunk):
+        Fc = F[a:a + chunk]
+        X = np.linalg.solve(M[None] + Fc, np.broadcast_to(B, Fc.shape))
+        out[a:a + chunk] = base - np.einsum("cpp->c", X)
+    return out

@@ -5,11 +5,12 @@ beyond the model families (``first_round``: the four calibration plans' kinds of
 coarse steps, one matrix each). After every round all rounds so far are fitted
 (``calibration.fit_runs``) and the next round is chosen by ``calibration.design.greedy`` over
 ``candidates`` (the same kinds of points at finer steps than the paper's plans, and general
-poses: both tables turned freely, on a 15 deg grid), under that fit, with the cost of a pose its matrices (the firmware's time a matrix and its retries) plus
-the gantry's move to it (``rig.kinematics`` move times); the chosen poses are visited in a
-nearest-neighbour order. Each round is a run directory ``DIR/runs/round-NN`` of the ``points``
-plan, measured by the run engine, so it is journaled and resumable; its decisions are written
-to ``DIR/design.json`` (atomically) before it is measured. It stops at the budget (rig time,
+poses: both tables turned freely, on a 15 deg grid), under that fit, with the cost of a pose
+its matrices (the firmware's time a matrix and its retries) plus the gantry's move to it
+(``rig.kinematics`` move times); the chosen poses are visited in a nearest-neighbour order.
+Each round is a run directory ``DIR/runs/round-NN`` of the ``points`` plan, measured by the run
+engine, so it is journaled and resumable; its decisions are written to ``DIR/design.json``
+(atomically) before it is measured. It stops at the budget (rig time,
 from the run directories' records) or when the fit's predicted precision reaches the target.
 """
 

@@ -110,7 +110,8 @@ def test_balancing_weights_follow_each_points_variance(fitted):
     var = np.einsum("kp,pq,kq->k", preds.G, cov, preds.G)
     w = preds.balancing_weights(cov)
     assert w.sum() == pytest.approx(1.0)
-    np.testing.assert_allclose(w, var ** (design.BALANCE_POWER - 1) / np.sum(var ** (design.BALANCE_POWER - 1)))
+    powered = var ** (design.BALANCE_POWER - 1)
+    np.testing.assert_allclose(w, powered / powered.sum())
     # the criterion under them is the gradient of sum var^p / p: a point twice as uncertain
     # weighs 2^(p-1) as much
     B = preds.point_weight(w)

@@ -253,8 +253,28 @@ def design_state(*, joint, theta, held, observation, top, kin: Kinematics, platf
                  table, info, preds, machine, noise_held, list(joint.names))
 
 
+#: The paper (Sec. IV-C): with an emitter and a sensor aligned at full power, "the sensors became
+#: saturated for R < 12cm". A model set without a measured ceiling (the published one) saturates
+#: where its own aligned intensity at that range is.
+PAPER_SATURATION_R_CM = 12.0
+
+
+def saturation_level(models) -> float:
+    """The ADC ceiling of ``models``, or the paper's: the brightest aligned entry at 12 cm, full
+    power (counts)."""
+    if models.adc_ceiling is not None:
+        return float(models.adc_ceiling)
+    from analysis.forward import brightness
+
+    t = PSI_DEG[0]
+    L = brightness(models, np.array([PAPER_SATURATION_R_CM]), np.deg2rad([t]),
+                   np.deg2rad([wrap_deg(t + 180.0 - PSI_DEG[0])]), FULL_POWER)
+    return float(np.max(L))
+
+
 def prior_state(kin: Kinematics, models=None) -> State:
-    """The design under the published models (``--dry-run``): nothing held yet."""
+    """The design under the published models (``--dry-run``): nothing held yet; entries at the
+    models' ceiling (``saturation_level``) carry nothing, as in a fit."""
     from analysis.models import ModelSet
     from calibration import design
     from calibration.families import amplitude_component, emitter_component, sensor_component
@@ -272,7 +292,8 @@ def prior_state(kin: Kinematics, models=None) -> State:
     theta = design.theta_from_models(joint, models)
     P = len(joint.names)
     return design_state(joint=joint, theta=theta, held=np.zeros((P, P)), observation=models.noise,
-                        top=models.adc_ceiling, kin=kin, platform=models.platform, table=table,
+                        top=saturation_level(models), kin=kin, platform=models.platform,
+                        table=table,
                         machine=machine)
 
 

@@ -171,6 +171,27 @@ def test_kink_gradient_is_the_error_where_the_breakpoint_moves(role):
     assert design._kink_gradient(comp, v0, 0.5 * b0) is None
 
 
+def test_the_dry_runs_prior_saturates_where_the_paper_says():
+    # the paper: aligned at full power, "the sensors became saturated for R < 12cm"
+    import dataclasses
+
+    from analysis.forward import brightness
+    truth = ModelSet.published()
+    assert truth.adc_ceiling is None
+    top = dp.saturation_level(truth)
+    t = dp.PSI_DEG[0]
+
+    def aligned(R):
+        return float(np.max(brightness(truth, np.array([R]), np.deg2rad([t]),
+                                       np.deg2rad([t + 180.0 - dp.PSI_DEG[0]]), 255)))
+    assert aligned(11.0) > top > aligned(13.0)
+    assert top == pytest.approx(aligned(12.0))
+    # an entry the prior puts at that level carries nothing; a measured ceiling is kept as it is
+    _, keep = design.entry_weights(np.array([0.5 * top, top]), truth.noise, top)
+    assert keep.tolist() == [True, False]
+    assert dp.saturation_level(dataclasses.replace(truth, adc_ceiling=179.0)) == 179.0
+
+
 def test_sensor_facing_away_carries_nothing():
     truth = ModelSet.published()
     s = design.candidate_samples(truth.platform, range_cm=[20.0], theta_rad=[0.0], phi_rad=[0.0],

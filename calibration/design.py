@@ -187,9 +187,14 @@ class Predictions:
     def weight(self, group_weights: dict | None = None) -> np.ndarray:
         """B = G^T diag(w_group / K_group) G: the I-criterion is trace(M^-1 B), the weighted
         mean over the curves of each curve's mean relative variance (equal weights by default)."""
+        return self.point_weight(self.curve_weights(group_weights))
+
+    def curve_weights(self, group_weights: dict | None = None) -> np.ndarray:
+        """A weight a predicted point: its curve's weight (equal by default) shared equally
+        among the curve's points."""
         counts = {g: int((self.group == g).sum()) for g in self.groups}
         gw = group_weights or {g: 1.0 / len(counts) for g in counts}
-        return self.point_weight(np.array([gw[g] / counts[g] for g in self.group]))
+        return np.array([gw[g] / counts[g] for g in self.group])
 
     def point_weight(self, w) -> np.ndarray:
         """B = G^T diag(w) G for a weight a predicted point."""
@@ -204,8 +209,7 @@ class Predictions:
         round has spent on yet)."""
         var = np.einsum("kp,pq,kq->k", self.G, cov, self.G)
         if not np.all(np.isfinite(var)) or not np.any(var > 0):
-            counts = {g: int((self.group == g).sum()) for g in self.groups}
-            return np.array([1.0 / (len(counts) * counts[g]) for g in self.group])
+            return self.curve_weights()
         w = np.maximum(var, 0.0) ** (BALANCE_POWER - 1)
         return w / w.sum()
 
@@ -216,16 +220,22 @@ class Predictions:
         return {g: float(se[self.group == g].max()) for g in self.groups}
 
 
-def _component_gradient(comp, values, x):
-    """d comp(x) / d values (len(x), len(values)) and comp(x), by one-sided differences."""
-    base = np.real(comp.build(values)(x))
+def _forward_difference(f, values):
+    """d f / d values (f's shape + (len(values),)) and f(values), by one-sided differences;
+    ``f`` maps a parameter vector to an array."""
+    base = np.asarray(f(np.asarray(values, dtype=float)))
     cols = []
     for k in range(len(values)):
         h = 1e-6 * max(1.0, abs(values[k]))
         v = np.array(values, dtype=float)
         v[k] += h
-        cols.append((np.real(comp.build(v)(x)) - base) / h)
-    return np.stack(cols, axis=1) if cols else np.zeros((len(x), 0)), base
+        cols.append((np.asarray(f(v)) - base) / h)
+    return (np.stack(cols, axis=-1) if cols else np.zeros(base.shape + (0,))), base
+
+
+def _component_gradient(comp, values, x):
+    """d comp(x) / d values (len(x), len(values)) and comp(x), by one-sided differences."""
+    return _forward_difference(lambda v: np.real(comp.build(v)(x)), values)
 
 
 def _kink_gradient(comp, values, x_max: float):
@@ -250,15 +260,10 @@ def _kink_gradient(comp, values, x_max: float):
     (_, s_in), (_, s_out) = (model.value_and_slope(np.array([x])) for x in (b - eps, b + eps))
     jump = float(np.real(s_in[0] - s_out[0]))
     d_inner, _ = _component_gradient(comp, values, np.array([b - eps]))
-    grad_b = np.zeros(len(values))
-    for k in range(len(values)):
-        h = 1e-6 * max(1.0, abs(values[k]))
-        v = np.array(values, dtype=float)
-        v[k] += h
-        try:
-            grad_b[k] = (float(comp.build(v).breakpoint) - b) / h
-        except InputError:
-            return None
+    try:
+        grad_b, _ = _forward_difference(lambda v: float(comp.build(v).breakpoint), values)
+    except InputError:          # a step on which the branches no longer meet
+        return None
     return d_inner + jump * grad_b[None, :]
 
 
@@ -437,10 +442,11 @@ def _shortlist(M, F, active, preds: Predictions, scale, cost, block: int, size: 
     under the round's first weights would hold only what the worst curve needs then, and a
     curve that becomes the worst later in the round would find none of its candidates."""
     Minv = np.linalg.inv(M)
+    Fa = F[active] * block
     ranked = []
     for g in preds.groups:
         Bg = preds.weight({h: float(h == g) for h in preds.groups}) / np.outer(scale, scale)
-        ratio = _gains(M, F[active] * block, Bg, Minv) / cost
+        ratio = _gains(M, Fa, Bg, Minv) / cost
         ranked.append(active[np.argsort(-ratio)])
     keep: list[int] = []
     seen: set[int] = set()

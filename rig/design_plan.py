@@ -67,6 +67,8 @@ MIN_ROUND_S = 60.0            # a round shorter than this is not worth a fit
 MAX_ROUNDS = 6
 #: The dry run's estimate of a round is a few per cent off the rig's own time: plan within this.
 BUDGET_SAFETY = 0.97
+#: The tour's 2-opt stops after this many passes over the path (it converges in a few).
+TOUR_PASSES = 50
 GREEDY_STEPS = 100            # picks a round (the block of repeats follows from the budget)
 
 
@@ -190,7 +192,33 @@ def move_times(kin: Kinematics, a, B: np.ndarray) -> np.ndarray:
 
 
 def tour(kin: Kinematics, machine: np.ndarray) -> list[int]:
-    """A nearest-neighbour order of the positions from the gantry's home (short moves)."""
+    """An order of the positions from the gantry's home with short moves: nearest neighbour,
+    then segment reversals (2-opt) while one shortens the path (the moves are symmetric)."""
+    n = len(machine)
+    if n < 3:
+        return _nearest_neighbour(kin, machine)
+    stops = np.vstack([np.zeros(3), machine])
+    D = np.stack([move_times(kin, a, stops) for a in stops])       # (n + 1, n + 1) s
+    path = np.asarray([0] + [k + 1 for k in _nearest_neighbour(kin, machine)])
+    for _ in range(TOUR_PASSES):
+        improved = False
+        for i in range(1, n):
+            # reverse path[i..j]: the moves into path[i] and out of path[j] change
+            j = np.arange(i + 1, n + 1)
+            after = np.append(path[i + 2:], -1)             # path[j + 1], -1 past the end
+            out_old = np.where(after >= 0, D[path[j], np.maximum(after, 0)], 0.0)
+            out_new = np.where(after >= 0, D[path[i], np.maximum(after, 0)], 0.0)
+            gain = D[path[i - 1], path[i]] + out_old - D[path[i - 1], path[j]] - out_new
+            k = int(np.argmax(gain))
+            if gain[k] > 1e-9:
+                path[i:j[k] + 1] = path[i:j[k] + 1][::-1].copy()
+                improved = True
+        if not improved:
+            break
+    return [int(k) - 1 for k in path[1:]]
+
+
+def _nearest_neighbour(kin: Kinematics, machine: np.ndarray) -> list[int]:
     left = list(range(len(machine)))
     order, here = [], np.zeros(3)
     while left:

@@ -192,6 +192,39 @@ def test_the_dry_runs_prior_saturates_where_the_paper_says():
     assert dp.saturation_level(dataclasses.replace(truth, adc_ceiling=179.0)) == 179.0
 
 
+def _path_s(kin, machine, order):
+    here, total = np.zeros(3), 0.0
+    for k in order:
+        total += float(dp.move_times(kin, here, machine[k:k + 1])[0])
+        here = machine[k]
+    return total
+
+
+def test_tour_visits_every_position_once_and_shortens_the_nearest_neighbours_path():
+    from rig.config import RigConfig
+    from rig.kinematics import Kinematics
+    cfg = RigConfig()
+    kin = Kinematics(cfg.mount, cfg.gantry.settings)
+    machine = dp.machine_positions(kin, dp.first_round())
+    order = dp.tour(kin, machine)
+    assert sorted(order) == list(range(len(machine)))
+    nearest = _path_s(kin, machine, dp._nearest_neighbour(kin, machine))
+    improved = _path_s(kin, machine, order)
+    assert improved < 0.95 * nearest          # round 0: 520 s of moves -> 465 s
+    # no single reversal of the path shortens it further (2-opt's fixed point)
+    stops = np.vstack([np.zeros(3), machine[order]])
+    rng = np.random.default_rng(4)
+    for i, j in rng.integers(1, len(stops), size=(200, 2)):
+        i, j = min(i, j), max(i, j)
+        if i == j:
+            continue
+        trial = np.concatenate([stops[:i], stops[i:j + 1][::-1], stops[j + 1:]])
+        assert _path_s(kin, trial[1:], range(len(trial) - 1)) >= improved - 1e-6
+    # a handful of positions: a permutation too
+    few = machine[:2]
+    assert sorted(dp.tour(kin, few)) == [0, 1]
+
+
 def test_sensor_facing_away_carries_nothing():
     truth = ModelSet.published()
     s = design.candidate_samples(truth.platform, range_cm=[20.0], theta_rad=[0.0], phi_rad=[0.0],

@@ -7,7 +7,7 @@ coarse steps, one matrix each). After every round all rounds so far are fitted
 ``candidates`` (the same kinds of points at finer steps than the paper's plans, and general
 poses: both tables turned freely, on a 15 deg grid), under that fit, with the cost of a pose
 its matrices (the firmware's time a matrix and its retries) plus the gantry's move to it
-(``rig.kinematics`` move times); the chosen poses are visited in a nearest-neighbour order.
+(``rig.kinematics`` move times); the chosen poses are visited in a short order (``tour``).
 Each round is a run directory ``DIR/runs/round-NN`` of the ``points`` plan, measured by the run
 engine, so it is journaled and resumable; its decisions are written to ``DIR/design.json``
 (atomically) before it is measured. It stops at the budget (rig time,
@@ -55,8 +55,10 @@ GENERAL_ANGLE_STEP_DEG = 15.0
 GENERAL_RANGES_CM = {FULL_POWER: (10.0, 14.0, 18.0, 22.0, 26.0, 30.0),
                      LOW_POWER: (5.0, 6.5, 8.0, 10.0, 12.0, 14.0)}
 GENERAL_KINDS = {FULL_POWER: "general", LOW_POWER: "general-low"}
-#: Round 0: angles every 15 deg at two ranges; four distances for each of the 36 pairs a power (A_p
-#: has three constants; the nearest pins its pole r0, which the near-range relative error needs).
+#: Round 0: angles every 15 deg at two ranges; each of the 36 pairs a power aligned at one of
+#: four distances, cycled so that every unit meets all four (A_p has three constants; the
+#: nearest pins its pole r0, which the near-range relative error needs). All 36 pairs at all
+#: four distances cost 806 s, not 363 s, and the later rounds gain less than that buys.
 FIRST_ANGLE_STEP_DEG = 15.0
 FIRST_RANGES_CM = (14.0, 26.0)
 FIRST_AMPLITUDE_R_CM = {FULL_POWER: (12.0, 16.0, 22.0, 30.0), LOW_POWER: (5.0, 7.5, 10.0, 14.0)}
@@ -119,10 +121,13 @@ def _circle(step: float) -> np.ndarray:
     return 180.0 - step * np.arange(n)[::-1]
 
 
-def point_table(*, angle_step_deg: float, ranges_cm, amplitude_r: dict) -> pd.DataFrame:
+def point_table(*, angle_step_deg: float, ranges_cm, amplitude_r: dict,
+                cycled: bool = False) -> pd.DataFrame:
     """Poses of the four calibration kinds: ``sensor`` (theta over the circle, emitter 0 facing
     RX), ``emitter`` (sensor 0 facing TX, beta over the circle), ``amplitude`` /
-    ``amplitude-low`` (each aligned pair at the listed distances, one power each)."""
+    ``amplitude-low`` (each aligned pair at the listed distances, one power each). ``cycled``:
+    pair (i, j) at one distance only, the ((i + j) mod n)-th of the n listed, so every sensor
+    and every emitter still meets every distance."""
     rows = []
     ang = _circle(angle_step_deg)
     for r in ranges_cm:
@@ -132,11 +137,11 @@ def point_table(*, angle_step_deg: float, ranges_cm, amplitude_r: dict) -> pd.Da
             t = PSI_DEG[0]
             rows.append(("emitter", r, t, wrap_deg(t + 180.0 - PSI_DEG[0] - b), FULL_POWER))
     for power, kind in ((FULL_POWER, "amplitude"), (LOW_POWER, "amplitude-low")):
-        rs = amplitude_r[power]
+        rs = tuple(amplitude_r[power])
         for i in range(len(PSI_DEG)):
             for j in range(len(PSI_DEG)):
                 t = PSI_DEG[i]
-                for r in rs:
+                for r in ((rs[(i + j) % len(rs)],) if cycled and rs else rs):
                     rows.append((kind, r, t, wrap_deg(t + 180.0 - PSI_DEG[j]), power))
     return pd.DataFrame(rows, columns=["kind", "range_cm", "theta_deg", "phi_deg", "power"])
 
@@ -165,7 +170,7 @@ def candidates() -> pd.DataFrame:
 def first_round() -> pd.DataFrame:
     """Round 0: the coarse space-filling design (one matrix a pose)."""
     return point_table(angle_step_deg=FIRST_ANGLE_STEP_DEG, ranges_cm=FIRST_RANGES_CM,
-                       amplitude_r=FIRST_AMPLITUDE_R_CM).assign(repeats=1)
+                       amplitude_r=FIRST_AMPLITUDE_R_CM, cycled=True).assign(repeats=1)
 
 
 def machine_positions(kin: Kinematics, table: pd.DataFrame) -> np.ndarray:

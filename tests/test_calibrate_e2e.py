@@ -8,6 +8,7 @@ design's steps are the same.
 """
 
 import json
+import math
 from importlib import resources
 
 import numpy as np
@@ -152,11 +153,12 @@ def test_kill_and_resume_gives_the_same_decisions_and_models(straight, tmp_path,
     journal = json.loads((out / "design.json").read_text())
     for a, b in zip(journal["rounds"][:2], ref_journal["rounds"][:2]):
         assert a["points"] == b["points"]
-    # the same models, to within their standard errors (the killed round's readings after the
-    # kill are new readings)
+    # the same models, to within their standard errors: the killed round's readings after the
+    # kill are new readings, and the rounds planned under them may differ, so the two fits
+    # differ by at most what two independent estimates do (sd sqrt(se^2 + se_ref^2))
     p_ref, p = ref["parameters"], summary["parameters"]
     for name in p_ref:
-        se = max(p_ref[name]["stderr"], p[name]["stderr"])
+        se = math.hypot(p_ref[name]["stderr"], p[name]["stderr"])
         assert abs(p[name]["value"] - p_ref[name]["value"]) < 4 * se, name
     # a complete calibrate resumed is left as it is
     before = (out / "models.json").read_bytes()

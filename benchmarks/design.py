@@ -11,7 +11,8 @@ absolute difference over the fitted domain as a fraction of the truth's peak the
 observation model's sigma against the world's (per conversion on firmware worlds, per entry with
 the rounding's 1/12 count^2 on Gaussian ones, compared as the entry's sd at 50 counts, so that
 a fitted shot term counts). Targets for the designed calibration: S, E, A
-within 0.25 % and the noise sd within 5 %.
+within 0.25 % and the noise sd within 5 %, and (the issue's reading of 0.25 %) no worse than
+twice the full protocol's largest error on the same world.
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ WORLDS = [
 NOISE_AT_COUNTS = 50.0
 TARGET_CURVE = 0.0025
 TARGET_NOISE = 0.05
+#: The issue reads 0.25 % as "no worse than about twice what the full protocol reaches in ten
+#: times the time": the designed calibration's largest error over the full protocol's, same world.
+TARGET_RATIO = 2.0
 
 
 def _value(v) -> str:
@@ -197,6 +201,7 @@ def measure(world: tuple, methods=METHODS) -> tuple[list[tuple], float]:
 
 
 def report(res: Results, rows, budgets: dict) -> None:
+    full = {label: err["curve"] for label, name, _, err, _, _ in rows if name == "full protocol"}
     for label, name, rig_s, err, note, wall in rows:
         budget_s = budgets[label]
         designed = name == "designed"
@@ -207,6 +212,11 @@ def report(res: Results, rows, budgets: dict) -> None:
                 "<= 0.25" if designed else "", (err["curve"] <= TARGET_CURVE) if designed else None,
                 note=" ".join(f"{k} {100 * v:.3f}" for k, v in err["curves"].items())
                 + (f"; {note}" if note else ""))
+        if designed and label in full:      # the issue's own reading of 0.25 %: about twice the full
+            ratio = err["curve"] / full[label]                      # protocol in ten times the time
+            res.add(f"{label}: designed / full protocol, largest error", ratio, "x",
+                    f"<= {TARGET_RATIO:g}", ratio <= TARGET_RATIO,
+                    note=f"full protocol {100 * full[label]:.3f} %")
         res.add(f"{label}: {name}: noise sigma error", 100 * err["noise"], "%",
                 "<= 5" if designed else "", (err["noise"] <= TARGET_NOISE) if designed else None,
                 note=err["observation"])

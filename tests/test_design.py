@@ -210,7 +210,7 @@ def test_tour_visits_every_position_once_and_shortens_the_nearest_neighbours_pat
     assert sorted(order) == list(range(len(machine)))
     nearest = _path_s(kin, machine, dp._nearest_neighbour(kin, machine))
     improved = _path_s(kin, machine, order)
-    assert improved < 0.95 * nearest          # round 0: 520 s of moves -> 465 s
+    assert improved < 0.95 * nearest          # round 0: 238 s of moves -> 199 s
     # no single reversal of the path shortens it further (2-opt's fixed point)
     stops = np.vstack([np.zeros(3), machine[order]])
     rng = np.random.default_rng(4)

@@ -31,6 +31,8 @@ def _display_stub(log):
     mod.display = display
     pkg = types.ModuleType("IPython")
     pkg.display = mod
+    # matplotlib reads it when a process draws its first canvas (run alone, this test's is)
+    pkg.version_info = (8, 24, 0)
     return pkg, mod
 
 

@@ -207,16 +207,19 @@ class Predictions:
         largest errors are (the targets are on the largest error of any point, and the points
         where it lies change as rounds are measured: an edge of a curve's range, a curve no
         round has spent on yet)."""
-        var = np.einsum("kp,pq,kq->k", self.G, cov, self.G)
+        var = self.variances(cov)
         if not np.all(np.isfinite(var)) or not np.any(var > 0):
             return self.curve_weights()
         w = np.maximum(var, 0.0) ** (BALANCE_POWER - 1)
         return w / w.sum()
 
+    def variances(self, cov) -> np.ndarray:
+        """Each predicted point's variance under ``cov`` (relative to its curve's peak, squared)."""
+        return np.einsum("kp,pq,kq->k", self.G, cov, self.G)
+
     def standard_errors(self, cov) -> dict:
         """Largest predicted standard error of each curve, relative to its peak."""
-        var = np.einsum("kp,pq,kq->k", self.G, cov, self.G)
-        se = np.sqrt(np.maximum(var, 0.0))
+        se = np.sqrt(np.maximum(self.variances(cov), 0.0))
         return {g: float(se[self.group == g].max()) for g in self.groups}
 
 

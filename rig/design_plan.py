@@ -200,11 +200,9 @@ def tour(kin: Kinematics, machine: np.ndarray) -> list[int]:
     """An order of the positions from the gantry's home with short moves: nearest neighbour,
     then segment reversals (2-opt) while one shortens the path (the moves are symmetric)."""
     n = len(machine)
-    if n < 3:
-        return _nearest_neighbour(kin, machine)
     stops = np.vstack([np.zeros(3), machine])
     D = np.stack([move_times(kin, a, stops) for a in stops])       # (n + 1, n + 1) s
-    path = np.asarray([0] + [k + 1 for k in _nearest_neighbour(kin, machine)])
+    path = np.asarray([0] + [k + 1 for k in _nearest_neighbour(D)])
     for _ in range(TOUR_PASSES):
         improved = False
         for i in range(1, n):
@@ -223,14 +221,16 @@ def tour(kin: Kinematics, machine: np.ndarray) -> list[int]:
     return [int(k) - 1 for k in path[1:]]
 
 
-def _nearest_neighbour(kin: Kinematics, machine: np.ndarray) -> list[int]:
-    left = list(range(len(machine)))
-    order, here = [], np.zeros(3)
-    while left:
-        t = move_times(kin, here, machine[left])
-        k = int(np.argmin(t))
-        order.append(left.pop(k))
-        here = machine[order[-1]]
+def _nearest_neighbour(D: np.ndarray) -> list[int]:
+    """The nearest-neighbour order of stops 1..n of the move times ``D`` (s) from stop 0, the
+    gantry's home, as positions 0..n-1."""
+    left = np.ones(len(D), dtype=bool)
+    left[0] = False
+    order, here = [], 0
+    for _ in range(len(D) - 1):
+        here = int(np.argmin(np.where(left, D[here], np.inf)))
+        left[here] = False
+        order.append(here - 1)
     return order
 
 

@@ -208,7 +208,9 @@ def test_tour_visits_every_position_once_and_shortens_the_nearest_neighbours_pat
     machine = dp.machine_positions(kin, dp.first_round())
     order = dp.tour(kin, machine)
     assert sorted(order) == list(range(len(machine)))
-    nearest = _path_s(kin, machine, dp._nearest_neighbour(kin, machine))
+    stops = np.vstack([np.zeros(3), machine])
+    D = np.stack([dp.move_times(kin, a, stops) for a in stops])
+    nearest = _path_s(kin, machine, dp._nearest_neighbour(D))
     improved = _path_s(kin, machine, order)
     assert improved < 0.95 * nearest          # round 0: 238 s of moves -> 199 s
     # no single reversal of the path shortens it further (2-opt's fixed point)

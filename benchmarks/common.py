@@ -8,6 +8,8 @@ import platform
 import time
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
+
 from analysis.files import write_atomic
 from analysis.jsonsafe import json_safe
 
@@ -39,6 +41,12 @@ class Figure:
     target: str = ""
     passed: bool | None = None
     note: str = ""
+
+
+def loglog_slope(sizes, seconds) -> float:
+    """The log-log slope of time against size: 1.0 is linear, below 1 means a fixed per-call
+    cost still shows at the small sizes."""
+    return float(np.polyfit(np.log(np.asarray(sizes, float)), np.log(np.asarray(seconds, float)), 1)[0])
 
 
 def cpu_model() -> str:

@@ -1,9 +1,9 @@
 """The 2013 Droplet firmware's range/bearing/heading estimate, as the emulator prints it.
 
-The computation is the host's `analysis.estimators.firmware2013` (one implementation of
-cu-droplet 264557f's Range_Algorithms.c, in the AVR's single precision): the emulated
-firmware prints exactly what the host's ``--method firmware-2013`` computes from the
-printed matrix. This module adapts it to the console's scalar use: `trace` also returns
+The computation is `droplet_firmware.range_algorithms` (the one implementation of
+cu-droplet 264557f's Range_Algorithms.c, in the AVR's single precision), which the host's
+``--method firmware-2013`` runs too: the emulated firmware prints exactly what the host
+computes from the printed matrix. This module adapts it to the console's scalar use: `trace` also returns
 what the firmware's diagnostics test (the far-field alpha and beta of the best sensor /
 emitter, printed when outside [-pi/2, pi/2], EC, and the calls of inverse_amplitude_model,
 each of which prints "Unexpected power" at a power byte other than 250 and 255).
@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from analysis.estimators import firmware2013 as fw
-from analysis.estimators.firmware_functions import SHIPPED
+from droplet_firmware import range_algorithms as fw
+from droplet_firmware.range_algorithms import SHIPPED
 
 __all__ = ["pretty_angle", "sensor_model_2013", "emitter_model_2013",
            "inverse_amplitude_2013", "to_degrees", "estimate", "trace", "Trace"]

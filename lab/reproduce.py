@@ -52,7 +52,7 @@ from lab import calibrate as designed, stopping
 from lab.outputs import KINDS as OUTPUT_KINDS, Outputs, locked_output_dir
 from lab.progress import Progress
 from lab.provenance import provenance
-from lab.rigs import open_rig
+from lab.rigs import check_rig_options, open_rig
 from rig.config import RigConfig
 from rig.engine import EngineError
 from rig.kinematics import Kinematics
@@ -381,12 +381,10 @@ def reproduce(opts: Options, *, reporter: Progress | None = None,
     if opts.calibration not in CALIBRATIONS:
         raise InputError(f"--calibration must be one of {', '.join(CALIBRATIONS)}, "
                          f"got {opts.calibration!r}")
-    if (opts.gantry is None) != (opts.droplet is None):
+    if (opts.gantry is None) != (opts.droplet is None):   # no --emulate: no ports emulates
         raise InputError("give both --gantry PORT and --droplet PORT (or neither, to emulate)")
-    if opts.world is not None and not Path(opts.world).is_file():
-        raise InputError(f"{opts.world}: no such world file")
-    if opts.world is not None and not opts.emulated:
-        raise InputError("--world is for the emulated rig; leave it out with real ports")
+    check_rig_options(emulate=opts.emulated, gantry=opts.gantry, droplet=opts.droplet,
+                      world=opts.world, seed=opts.seed)
     world = emulated_world(opts.world) if opts.emulated else {}
     with locked_output_dir(opts.out, "reproduction"):   # one writer, before anything is
         return _reproduce(opts, world, reporter=reporter, starter=starter)   # read or removed

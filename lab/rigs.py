@@ -37,8 +37,8 @@ def check_rig_options(*, emulate: bool, gantry: str | None, droplet: str | None,
     if faults:
         raise InputError("--fault injects faults into the emulator: give --emulate")
     if world is not None or seed is not None:
-        raise InputError("--world and --seed are for the emulated rig (--emulate); leave them "
-                         "out with real ports")
+        raise InputError("--world and --seed are for the emulated rig; leave them out with "
+                         "real ports")
     if need_ports and not (gantry and droplet):
         raise InputError("give --emulate, or --gantry PORT and --droplet PORT")
 

@@ -32,8 +32,7 @@ import time
 from collections import Counter
 from typing import Iterator
 
-
-from analysis.estimators import firmware2013
+from droplet_firmware import range_algorithms
 from rig.link import Link, LinkTimeout
 from rig.result_line import (CHECKSUM_RE, ParseError, RnbResult, parse_result_line,
                              printed_angles_agree, strip_checksum)
@@ -148,7 +147,7 @@ class DropletClient:
         self.last_echo = "ok"              # the last command's echo: "ok", "missing", "garbled"
         # without checksums, result lines are checked against their own printed estimate
         # (None: learning; off after VERIFY_LEARN disagreements and no agreement)
-        self.verify_estimate: bool | None = None if n == firmware2013.N else False
+        self.verify_estimate: bool | None = None if n == range_algorithms.N else False
         self._verify_fails = 0
 
     # -- lines -----------------------------------------------------------------

@@ -44,7 +44,7 @@ from rig.gantry import GrblProtocolError, Status
 from rig.kinematics import Kinematics, MachinePos, Placement, wrap_rad
 from rig.link import LinkLost, LinkTimeout
 from rig.plans import (PSI_DEG, RETRY_FRACTION, RETRY_SECONDS, SECONDS_PER_MATRIX, Plan, Point,
-                       dry_run)
+                       check_travel)
 from rig.protocols import GantryDevice, RnbDevice
 from rig.recovery import (Action, EngineError, GaveUp, MissedSteps, PortLost, Recovery, Rule,
                           tag)
@@ -381,11 +381,7 @@ class Engine:
         """Run `plan` (skipping the (point, repeat) pairs already in the store).
 
         Every point is checked against the travel first (InputError if any is out)."""
-        check = dry_run(plan, self.kin)
-        if check.violations:
-            i, msg = check.violations[0]
-            raise InputError(f"plan {plan.name!r}: {len(check.violations)} point(s) out of "
-                             f"travel, first: point {i}: {msg}")
+        check = check_travel(plan, self.kin)
         done = self.store.done_pairs()
         tally = self.tally
         tally.positions_total, tally.measurements_total = check.positions, check.measurements

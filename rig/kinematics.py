@@ -153,16 +153,21 @@ class Kinematics:
                              f"{'YZ'[axis - 1]} axis within its travel [-{travel:g}, 0] deg")
         return best[1], best[2]
 
+    def _linear(self, range_cm: float) -> tuple[int, float] | None:
+        """(steps, X mm) of the nearest whole step for range R (cm); None outside X's travel."""
+        spu_x = self.steps_per_unit[0]
+        sx = round((range_cm - self.mount.r_at_home_cm) * 10.0 * spu_x)
+        x = sx / spu_x
+        return (sx, x) if -self.travel[0] - 1e-9 <= x <= 1e-9 else None
+
     def place(self, pose: Pose) -> Placement:
         """The nearest whole-step machine position for `pose` (LimitError if out of travel)."""
-        spu_x, travel_x = self.steps_per_unit[0], self.travel[0]
-        x_raw = (pose.range_cm - self.mount.r_at_home_cm) * 10.0
-        sx = round(x_raw * spu_x)
-        x = sx / spu_x
-        if not (-travel_x - 1e-9 <= x <= 1e-9):
-            lo = self.mount.r_at_home_cm - travel_x / 10.0
+        linear = self._linear(pose.range_cm)
+        if linear is None:
+            lo = self.mount.r_at_home_cm - self.travel[0] / 10.0
             raise LimitError(f"R = {pose.range_cm:g} cm is outside the travel "
                              f"({lo:g} to {self.mount.r_at_home_cm:g} cm)")
+        sx, x = linear
         a_rx = -math.degrees(pose.theta)
         a_tx = math.degrees(pose.phi) + a_rx
         sy, y = self._rotary(1, self.mount.rx_zero_deg + a_rx, "RX turn (-theta)")
@@ -177,11 +182,10 @@ class Kinematics:
         xs: dict[float, float | None] = {}
         ys: dict[float, float | None] = {}
         zs: dict[float, float | None] = {}
-        spu_x, travel_x = self.steps_per_unit[0], self.travel[0]
 
         def x_of(r):
-            x = round((r - self.mount.r_at_home_cm) * 10.0 * spu_x) / spu_x
-            return x if -travel_x - 1e-9 <= x <= 1e-9 else None
+            linear = self._linear(r)
+            return None if linear is None else linear[1]
 
         def rot(axis, raw):
             try:

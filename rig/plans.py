@@ -463,3 +463,13 @@ def dry_run(plan: Plan, kin: Kinematics) -> DryRun:
     measure_s = n_meas * SECONDS_PER_MATRIX
     retry_s = n_meas * RETRY_FRACTION * RETRY_SECONDS
     return DryRun(plan.name, n_pos, n_meas, move_s, measure_s, retry_s, bad)
+
+
+def check_travel(plan: Plan, kin: Kinematics) -> DryRun:
+    """`dry_run(plan, kin)`, or InputError naming the first point out of travel."""
+    check = dry_run(plan, kin)
+    if check.violations:
+        i, msg = check.violations[0]
+        raise InputError(f"plan {plan.name!r}: {len(check.violations)} point(s) out of "
+                         f"travel, first: point {i}: {msg}")
+    return check

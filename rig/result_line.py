@@ -10,7 +10,7 @@ a point, digits; or printf's own ``nan``/``inf``, which the 2013 estimate prints
 root fails: the matrix is still good). The firmware prints the matrix ``[emitter][sensor]``;
 the parser transposes it into ``L[sensor, emitter]`` (docs/architecture.md, Conventions), here
 and nowhere else. ``printed_angles_agree`` checks the printed bearing and heading against what
-the 2013 firmware computes from the printed matrix (``analysis.estimators.firmware2013``).
+the 2013 firmware computes from the printed matrix (``droplet_firmware.range_algorithms``).
 Checksum mode (``rnb_ck 1``, an extension): the line ends `` *XXXXXXXX``, the CRC-32 (zlib) of
 the bytes before `` *`` in upper-case hex (``crc_suffix``, ``strip_checksum``).
 """
@@ -23,11 +23,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from analysis.estimators import firmware2013
 from analysis.platform import wrap_angle
+from droplet_firmware import range_algorithms
 
 # The printed bearing and heading are a function of the printed matrix
-# (analysis.estimators.firmware2013 computes them as the robot does, on its six directions);
+# (droplet_firmware.range_algorithms computes them as the robot does, on its six directions);
 # a line where they disagree was corrupted on the way.
 ESTIMATE_TOL_DEG = 5e-4       # the AVR's libm and printf's 8 digits against ours: < 1e-5 deg
 
@@ -188,8 +188,8 @@ def format_result_line(L: np.ndarray, range_cm: float, bearing_deg: float | None
 
 def firmware_angles_deg(L: np.ndarray) -> tuple[float, float]:
     """(bearing, heading) in degrees as a 264557f result line prints them for L[sensor, emitter]
-    (``analysis.estimators.firmware2013``: uint8 totals, the firmware's basis table, float32)."""
-    return firmware2013.angles_deg(L)
+    (``droplet_firmware.range_algorithms``: uint8 totals, the firmware's basis table, float32)."""
+    return range_algorithms.angles_deg(L)
 
 
 def printed_angles_agree(res: RnbResult) -> bool:

@@ -34,7 +34,7 @@ from rig.engine import Engine
 from rig.gantry import GrblAlarm, GrblError, GrblProtocolError
 from rig.kinematics import Kinematics
 from rig.link import Link, LinkLost, LinkTimeout, PortGone
-from rig.plans import Plan, dry_run, plan_from_params
+from rig.plans import Plan, check_travel, plan_from_params
 from rig.recovery import EngineError, PortLost
 from rig.runstore import RunStore, read_columns
 from rig.serial_devices import SerialDroplet, SerialGantry
@@ -393,11 +393,7 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
         devices = {"gantry": {"port": gantry_port, **gid}, "droplet": {"port": droplet_port, **did}}
         kin = Kinematics(config.mount, config.gantry.settings,
                          origin_at_home=gantry.client.origin_at_home)
-        check = dry_run(plan, kin)
-        if check.violations:
-            i, msg = check.violations[0]
-            raise InputError(f"plan {plan.name!r}: {len(check.violations)} point(s) out of "
-                             f"travel, first: point {i}: {msg}")
+        check = check_travel(plan, kin)
         if store is not None:
             given = {k: v for k, v in (emulator or {}).items() if k != "speedup"}
             store.record_resume({

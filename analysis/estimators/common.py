@@ -8,6 +8,7 @@ from enum import IntEnum
 import numpy as np
 
 from analysis.errors import InputError
+from droplet_firmware.range_algorithms import Undefined
 
 
 class Flag(IntEnum):
@@ -22,8 +23,8 @@ class Flag(IntEnum):
     NO_CONVERGENCE = 6  # an iterative estimator did not converge
     OUT_OF_RANGE = 7   # an entry above what the ADC can report (the models' ceiling)
     # firmware-2013: the C source has no defined result (the range is NaN, the angles kept)
-    UNDEFINED_UNINITIALISED = 8  # best_s/best_e/maxE/maxS or amplitude read uninitialised
-    UNDEFINED_NAN_ABS = 9        # a NaN angle converted to int by the models' integer abs()
+    UNDEFINED_UNINITIALISED = int(Undefined.UNINITIALISED)  # an index or amplitude never set
+    UNDEFINED_NAN_ABS = int(Undefined.NAN_ABS)  # a NaN angle through the integer abs()
     NAN = 1            # the old name of NOT_FINITE (an alias: code 1 is still "not_finite")
 
 

@@ -1,32 +1,17 @@
-"""The 2013 Droplet firmware's estimator as the robot computes it (cu-droplet 264557f,
-``Range_Algorithms.c``: ``use_rnb_data`` and what it calls), slips included.
+"""The 2013 Droplet firmware's estimator as the robot computes it, as one of the host's estimators.
 
-Written from reading that source, in the arithmetic the AVR performs:
-- every ``float`` of the source is np.float32 and every operation is rounded to single
-  precision in the source's order (avr-gcc's double is 32-bit, so the double constants,
-  M_PI among them, are floats too); the basis table is the firmware's own, with its
-  6-digit constants and exact zeros, so balanced totals give atan2f(0, 0) = 0;
-- row and column totals are ``uint8_t`` and wrap past 255;
-- bearing = atan2f of the total-weighted basis sum; heading = pretty_angle(bearing + pi -
-  the emitter totals' atan2f); both are kept whatever becomes of the range;
-- the initial range uses the best sensor and best emitter chosen separately from the totals
-  (first strict maximum) and the firmware's own model functions (``firmware_functions``);
-- the refinement takes the first largest entry in [emitter][sensor] order: 0 cm when that
-  entry is not above BASELINE_NOISE_THRESHOLD, else the entry's own range, with TX's emitter
-  placed at the initial range along the bearing (not rotated by the heading) and R rebuilt
-  from r along the *relative* angle alpha.
-
-Where the C standard gives the source no meaning, the estimate is flagged, not guessed:
-``undefined_uninitialised`` when every sensor or every emitter total is zero (best_s / best_e
-are then read before any assignment; also maxE / maxS when no entry is positive), or when
-S E is not positive (``amplitude`` is then never assigned); ``undefined_nan_abs`` when a NaN
-angle reaches the integer ``abs()`` of the shipped models (NaN converted to int). Their
-range is NaN, their bearing and heading (well defined) are kept.
+The computation is `droplet_firmware.range_algorithms` (cu-droplet 264557f's
+``use_rnb_data`` in the AVR's single precision, slips included), the one the emulated
+console prints too. This module gives it the estimators' interface: matrices L[sensor,
+emitter] in counts are screened (`Flag`), rounded to the firmware's bytes and run with the
+model functions the robot would carry (`functions_for`: its shipped ones, or those
+`droplet-rig firmware-models` writes for a models.json). Where the C source has no defined
+result the flag says which case (UNDEFINED_UNINITIALISED, UNDEFINED_NAN_ABS): the range is
+NaN, the bearing and heading (well defined) are kept.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -35,34 +20,9 @@ from analysis.errors import InputError
 from analysis.estimators.common import (
     Estimate, Flag, as_matrices, finite_or_zero, powers_for, screen,
 )
-from analysis.estimators.firmware_functions import PI, SHIPPED, F, exported
-
-#: Entries at or below this (counts) give range_matrix 0 (Range_Algorithms.h).
-BASELINE_NOISE_THRESHOLD = 7
-#: DROPLET_RADIUS and DROPLET_SENSOR_RADIUS (cm, integers in the source).
-DROPLET_RADIUS = 2
-SENSOR_RADIUS = 2
-#: The firmware's ``basis`` table (unit vectors of the six directions) and ``basis_angle``.
-BASIS = np.array([[0.866025, -0.5], [0.0, -1.0], [-0.866025, -0.5],
-                  [-0.866025, 0.5], [0.0, 1.0], [0.866025, 0.5]], dtype=F)
-BASIS_ANGLE = np.array([-0.523599, -1.5708, -2.61799, 2.61799, 1.5708, 0.523599], dtype=F)
-#: atan2f of each basis row (the initial guess takes the direction's angle this way).
-BASIS_ATAN2 = np.arctan2(BASIS[:, 1], BASIS[:, 0]).astype(F)
-N = 6
-
-
-def pretty_angle(a) -> np.ndarray:
-    """The firmware's wrap to [-pi, pi): fmodf(a + pi, 2 pi) - pi for a >= 0, else
-    fmodf(a - pi, 2 pi) + pi, in float32 (NaN stays NaN)."""
-    a = np.asarray(a, dtype=F)
-    two_pi = F(2) * PI
-    with np.errstate(invalid="ignore"):
-        return np.where(a >= 0, np.fmod(a + PI, two_pi) - PI, np.fmod(a - PI, two_pi) + PI)
-
-
-def to_degrees(rad) -> np.ndarray:
-    """main.c's ``x*180/M_PI`` in float32, the degrees a result line prints."""
-    return (np.asarray(rad, dtype=F) * F(180)) / PI
+from analysis.estimators.firmware_functions import exported
+from droplet_firmware import range_algorithms as ra
+from droplet_firmware.range_algorithms import SHIPPED
 
 
 def functions_for(models, which: str = "auto"):
@@ -93,152 +53,19 @@ def _published():
     return ModelSet.published()
 
 
-def _accumulate(totals: np.ndarray, column: int) -> np.ndarray:
-    """x_sum = x_sum + basis[i][column] * total[i], i = 0..5, each step in float32."""
-    acc = np.zeros(totals.shape[:-1], dtype=F)
-    for i in range(N):
-        acc = acc + BASIS[i, column] * totals[..., i]
-    return acc
-
-
-@dataclass
-class Result:
-    """One run of use_rnb_data per matrix (batch-shaped arrays; float32 unless said).
-
-    range_cm, bearing, heading (rad) as the firmware stores them; initial_cm (range_upper_limit);
-    alpha0, beta0, ec: get_initial_range_guess's far-field angles of best_s / best_e and
-    S(alpha0) E(beta0); max_s, max_e: the refinement pair (-1 when no entry is positive);
-    inverse_calls: calls of inverse_amplitude_model; undefined: Flag code of the undefined
-    case (Flag.OK when defined)."""
-
-    range_cm: np.ndarray
-    bearing: np.ndarray
-    heading: np.ndarray
-    initial_cm: np.ndarray
-    alpha0: np.ndarray
-    beta0: np.ndarray
-    ec: np.ndarray
-    best_s: np.ndarray
-    best_e: np.ndarray
-    max_s: np.ndarray
-    max_e: np.ndarray
-    inverse_calls: np.ndarray
-    undefined: np.ndarray
-
-
-def run(B_es, power, functions=SHIPPED) -> Result:
-    """The firmware's computation on brightness_matrix[emitter][sensor] (uint8, (..., 6, 6)).
-
-    `power`: the power byte, an int or batch-shaped ints; `functions`: `functions_for`'s set."""
-    B = np.asarray(B_es)
-    if B.dtype != np.uint8:
-        raise InputError("brightness matrices must be uint8 (the firmware's bytes)")
-    if B.shape[-2:] != (N, N):
-        raise InputError(f"the firmware's matrices are 6 x 6, got {B.shape}")
-    batch = B.shape[:-2]
-    power = np.broadcast_to(np.asarray(power, dtype=int), batch)
-    sensor_total = B.sum(axis=-2, dtype=np.uint8)       # fill_S_and_T, uint8_t: wraps
-    emitter_total = B.sum(axis=-1, dtype=np.uint8)
-    st, et = sensor_total.astype(F), emitter_total.astype(F)
-
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        bearing = np.arctan2(_accumulate(st, 1), _accumulate(st, 0)).astype(F)
-        tx_bearing = np.arctan2(_accumulate(et, 1), _accumulate(et, 0)).astype(F)
-        heading = pretty_angle((bearing + PI) - tx_bearing)
-
-        # get_initial_range_guess
-        best_s = sensor_total.argmax(axis=-1)
-        best_e = emitter_total.argmax(axis=-1)
-        unset = (sensor_total.max(axis=-1, initial=0) == 0) | (emitter_total.max(axis=-1, initial=0) == 0)
-        alpha0 = pretty_angle(bearing - BASIS_ATAN2[best_s])
-        beta0 = pretty_angle(((bearing - heading) - BASIS_ATAN2[best_e]) - PI)
-        ec = (functions.sensor(alpha0) * functions.emitter(beta0)).astype(F)
-        unset |= ~(ec > 0)                                   # amplitude never assigned
-        lam0 = np.take_along_axis(B.reshape(batch + (N * N,)),
-                                  (best_e * N + best_s)[..., None], -1)[..., 0].astype(F)
-        amplitude = lam0 / np.where(ec > 0, ec, F(1))
-        initial = _by_power(functions.inverse, amplitude, power) + F(2 * DROPLET_RADIUS)
-
-        # range_estimate: every entry above the threshold is computed; the largest one's is used
-        bright = B > BASELINE_NOISE_THRESHOLD
-        e_idx = np.arange(N)[:, None]
-        s_idx = np.arange(N)[None, :]
-        R0 = initial[..., None, None]
-        rx_x, rx_y = F(SENSOR_RADIUS) * BASIS[s_idx, 0], F(SENSOR_RADIUS) * BASIS[s_idx, 1]
-        tx_x = F(SENSOR_RADIUS) * BASIS[e_idx, 0] + R0 * np.cos(bearing)[..., None, None]
-        tx_y = F(SENSOR_RADIUS) * BASIS[e_idx, 1] + R0 * np.sin(bearing)[..., None, None]
-        alpha = np.arctan2(tx_y - rx_y, tx_x - rx_x).astype(F) - BASIS_ANGLE[s_idx]
-        beta = (np.arctan2(rx_y - tx_y, rx_x - tx_x).astype(F) - BASIS_ANGLE[e_idx]) \
-            - heading[..., None, None]
-        alpha, beta = pretty_angle(alpha), pretty_angle(beta)
-        nan_abs = np.zeros(batch, dtype=bool)
-        if functions.integer_abs:
-            nan_abs = (bright & (np.isnan(alpha) | np.isnan(beta))).any(axis=(-2, -1))
-        se = (functions.sensor(alpha) * functions.emitter(beta)).astype(F)
-        mag = _by_power(functions.inverse, B.astype(F) / se, power[..., None, None]
-                        if power.ndim else power)
-        calc_x = mag * np.cos(alpha) + F(SENSOR_RADIUS) * (BASIS[s_idx, 0] - BASIS[e_idx, 0])
-        calc_y = mag * np.sin(alpha) + F(SENSOR_RADIUS) * (BASIS[s_idx, 1] - BASIS[e_idx, 1])
-        range_matrix = np.where(bright, np.sqrt(calc_x * calc_x + calc_y * calc_y), F(0))
-
-    flat = B.reshape(batch + (N * N,))
-    k = flat.argmax(axis=-1)
-    positive = flat.max(axis=-1, initial=0) > 0
-    unset |= ~positive
-    rng = np.take_along_axis(range_matrix.reshape(batch + (N * N,)), k[..., None], -1)[..., 0]
-    undefined = np.where(unset, Flag.UNDEFINED_UNINITIALISED,
-                         np.where(nan_abs, Flag.UNDEFINED_NAN_ABS, Flag.OK)).astype(np.int8)
-    rng = np.where(undefined == Flag.OK, rng, F(np.nan))
-    calls = 1 + bright.sum(axis=(-2, -1))
-    return Result(rng.astype(F), bearing, heading, initial.astype(F), alpha0, beta0, ec,
-                  np.where(unset, -1, best_s), np.where(unset, -1, best_e),
-                  np.where(positive, k % N, -1), np.where(positive, k // N, -1), calls, undefined)
-
-
-def _by_power(func, x: np.ndarray, power) -> np.ndarray:
-    """func(x, p) with each matrix's power byte (one call when they share it)."""
-    p = np.asarray(power)
-    if p.size == 0:
-        return np.asarray(func(x, 255), dtype=F)
-    if (p == p.flat[0]).all():
-        return np.asarray(func(x, int(p.flat[0])), dtype=F)
-    out = np.empty(np.broadcast_shapes(x.shape, p.shape), dtype=F)
-    pb = np.broadcast_to(p, out.shape)
-    xb = np.broadcast_to(x, out.shape)
-    for q in np.unique(p):
-        sel = pb == q
-        out[sel] = func(xb[sel], int(q))
-    return out
-
-
-def matrix_bytes(L) -> np.ndarray:
-    """L[sensor, emitter] (counts) as the firmware's brightness_matrix[emitter][sensor] bytes
-    (rounded, clipped to 0-255)."""
-    L = np.asarray(L, dtype=float)
-    with np.errstate(invalid="ignore"):
-        B = np.clip(np.round(np.where(np.isfinite(L), L, 0.0)), 0, 255).astype(np.uint8)
-    return np.swapaxes(B, -1, -2)
-
-
-def angles_deg(L) -> tuple[float, float]:
-    """(bearing, heading) in degrees as a 264557f result line prints them for L[sensor, emitter]."""
-    r = run(matrix_bytes(L), 255)
-    return float(to_degrees(r.bearing)), float(to_degrees(r.heading))
-
-
 def estimate(L, models, power=255, functions: str = "auto") -> Estimate:
     """Range, bearing, heading as the 2013 firmware computes them, for L[sensor, emitter].
 
     `functions`: see `functions_for` (``"models"``: the functions of the C file that
     `droplet-rig firmware-models` writes for `models`; per-unit factors left out)."""
-    if models is not None and models.platform.n != N:
+    if models is not None and models.platform.n != ra.N:
         raise InputError(f"the 2013 firmware estimates 6 x 6 matrices; the models' platform has "
                          f"{models.platform.n} units")
-    L = as_matrices(L, N)
+    L = as_matrices(L, ra.N)
     batch = L.shape[:-2]
     flag = screen(L, None if models is None else getattr(models, "adc_ceiling", None))
     power = powers_for(power, batch)
-    res = run(matrix_bytes(finite_or_zero(L, flag)), power, functions_for(models, functions))
+    res = ra.run(ra.matrix_bytes(finite_or_zero(L, flag)), power, functions_for(models, functions))
     flag = np.where(flag != Flag.OK, flag, res.undefined).astype(np.int8)
     R = res.range_cm.astype(float)
     flag = np.where((flag == Flag.OK) & ~np.isfinite(R), Flag.OUT_OF_MODEL, flag).astype(np.int8)

@@ -1,18 +1,13 @@
-"""The four model functions the 2013 firmware's estimator calls, in single precision.
+"""The model functions a models.json gives the 2013 firmware, in single precision.
 
 ``Range_Algorithms.c`` (cu-droplet 264557f) calls ``sensor_model``, ``emitter_model`` and
-``inverse_amplitude_model`` (and defines ``amplitude_model``) as ``float`` functions. Two sets:
-
-- `SHIPPED`: the functions as the firmware defines them: the branch test is the integer
-  ``abs()`` of stdlib.h applied to a float (truncated toward zero, so the polynomial branch
-  holds for every |angle| < 1 rad whatever the 0.618614 / 0.720527 written there), and the
-  firmware's own amplitude constants (118 / sqrtf(x + 1) + 3 at power 255, 33.166 /
-  sqrtf(x - 12.5) + 4 at power 250, 0 at any other power).
-- `exported(models)`: the functions `calibration.firmware_export` writes into a C file for a
-  models.json, each operation rounded to float32 in the order the generated C performs it,
-  so that the estimator with ``--models`` computes exactly what the rebuilt firmware does.
-  The branch tests are the models' own breakpoints on ``fabsf``; the shapes and amplitudes
-  only (the firmware has no place for per-unit gains or sensor offsets).
+``inverse_amplitude_model`` (and defines ``amplitude_model``) as ``float`` functions. The
+firmware's own definitions are `droplet_firmware.range_algorithms.SHIPPED`; this module holds
+the other set, `exported(models)`: the functions `calibration.firmware_export` writes into a
+C file for a models.json, each operation rounded to float32 in the order the generated C
+performs it, so that the estimator with ``--models`` computes exactly what the rebuilt
+firmware does. The branch tests are the models' own breakpoints on ``fabsf``; the shapes and
+amplitudes only (the firmware has no place for per-unit gains or sensor offsets).
 
 Every function takes and returns np.float32 arrays. ``integer_abs`` says whether a NaN angle
 reaches C's ``abs()`` (converting NaN to int is undefined behaviour in C).
@@ -25,15 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from analysis.errors import InputError
-
-F = np.float32
-
-#: M_PI as avr-gcc has it (its double is 32-bit): every M_PI expression is float arithmetic.
-PI = F(np.pi)
-
-
-def _f32(x) -> np.ndarray:
-    return np.asarray(x, dtype=F)
+from droplet_firmware.range_algorithms import F, f32
 
 
 def c_float(v) -> str:
@@ -42,62 +29,6 @@ def c_float(v) -> str:
     if v == 0.0:
         return "0.0f"
     return "%.9ef" % v
-
-
-# --- the shipped functions ----------------------------------------------------------------
-
-def _int_abs_is_zero(x: np.ndarray) -> np.ndarray:
-    """abs((int)x) < t for the firmware's thresholds t in (0, 1]: true exactly when |x| < 1
-    (finite x; NaN is the caller's undefined case)."""
-    with np.errstate(invalid="ignore"):
-        return np.abs(x) < F(1)
-
-
-class Shipped2013:
-    """The 264557f definitions of the four functions."""
-
-    integer_abs = True
-    powers = (250, 255)
-    name = "shipped"
-
-    @staticmethod
-    def sensor(alpha) -> np.ndarray:
-        a = _f32(alpha)
-        a4 = a * a * a * a                     # ((a a) a) a, each rounded
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            return np.where(_int_abs_is_zero(a), F(1) - a4, F(1) / (F(8) * a4))
-
-    @staticmethod
-    def emitter(beta) -> np.ndarray:
-        b = _f32(beta)
-        b2 = b * b
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            inner = (F(0.9375) + F(0.5) * b2) - b2 * b2
-            outer = F(1) / ((F(4) * b2) * b2)
-        return np.where(_int_abs_is_zero(b), inner, outer)
-
-    @staticmethod
-    def inverse(x, power: int) -> np.ndarray:
-        x = _f32(x)
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            if power == 255:
-                return F(118) / np.sqrt(x + F(1)) + F(3)
-            if power == 250:
-                return F(33.166) / np.sqrt(x - F(12.5)) + F(4)
-        return np.zeros_like(x)               # the firmware prints "Unexpected power" and returns 0
-
-    @staticmethod
-    def amplitude(r, power: int) -> np.ndarray:
-        r = _f32(r)
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            if power == 255:
-                return F(14000) / ((r - F(3)) * (r - F(3))) - F(1)
-            if power == 250:
-                return F(1100) / ((r - F(4)) * (r - F(4))) + F(12.5)
-        return np.zeros_like(r)
-
-
-SHIPPED = Shipped2013()
 
 
 # --- curves the exporter can write ----------------------------------------------------------
@@ -125,7 +56,7 @@ class PaperSensorCurve(Curve):
     bp: float
 
     def evaluate(self, x):
-        x = _f32(x)
+        x = f32(x)
         x2 = x * x
         x4 = x2 * x2
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -146,7 +77,7 @@ class PaperEmitterCurve(Curve):
     bp: float
 
     def evaluate(self, x):
-        x = _f32(x)
+        x = f32(x)
         x2 = x * x
         x4 = x2 * x2
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -168,7 +99,7 @@ class CosineCurve(Curve):
     m: float
 
     def evaluate(self, x):
-        c = np.cos(_f32(x))
+        c = np.cos(f32(x))
         with np.errstate(invalid="ignore", divide="ignore"):
             if self.m == 1.0:
                 v = c
@@ -194,8 +125,8 @@ class TableCurve(Curve):
     even: bool = False     # an angular curve: evaluated at |x|
 
     def evaluate(self, x):
-        x = _f32(x)
-        xs, ys = _f32(self.xs), _f32(self.ys)
+        x = f32(x)
+        xs, ys = f32(self.xs), f32(self.ys)
         u = np.abs(x) if self.even else x
         i = np.clip(np.searchsorted(xs, u, side="right") - 1, 0, len(xs) - 2)
         x0, x1, y0, y1 = xs[i], xs[i + 1], ys[i], ys[i + 1]
@@ -236,13 +167,13 @@ class OffsetInverseSquareCurve:
     c: float
 
     def forward(self, r):
-        r = _f32(r)
+        r = f32(r)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             d = r - F(self.r0)
             return np.where(r > F(self.r0), F(self.a) / (d * d) + F(self.c), F(np.inf))
 
     def inverse(self, lam):
-        lam = _f32(lam)
+        lam = f32(lam)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             x = F(self.a) / (lam - F(self.c))
             ok = (lam > F(self.c)) & (x > F(0)) & (x <= F(np.finfo(F).max))
@@ -265,12 +196,12 @@ class InverseSquareCurve:
     a: float
 
     def forward(self, r):
-        r = _f32(r)
+        r = f32(r)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             return F(self.a) / (r * r)
 
     def inverse(self, lam):
-        lam = _f32(lam)
+        lam = f32(lam)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             return np.where(lam > F(0), np.sqrt(F(self.a) / np.where(lam > F(0), lam, F(1))),
                             F(np.nan))
@@ -288,12 +219,12 @@ class ExponentialCurve:
     s: float
 
     def forward(self, r):
-        r = _f32(r)
+        r = f32(r)
         with np.errstate(over="ignore", under="ignore"):
             return F(self.a) * np.exp(-r / F(self.s))
 
     def inverse(self, lam):
-        lam = _f32(lam)
+        lam = f32(lam)
         with np.errstate(divide="ignore", invalid="ignore"):
             q = np.where(lam > F(0), lam, F(1)) / F(self.a)
             return np.where(lam > F(0), F(-self.s) * np.log(q), F(np.nan))
@@ -364,11 +295,11 @@ class Exported:
 
     def inverse(self, x, power: int):
         curve = self.amplitude_curves.get(int(power))
-        return np.zeros_like(_f32(x)) if curve is None else curve.inverse(x)
+        return np.zeros_like(f32(x)) if curve is None else curve.inverse(x)
 
     def amplitude(self, r, power: int):
         curve = self.amplitude_curves.get(int(power))
-        return np.zeros_like(_f32(r)) if curve is None else curve.forward(r)
+        return np.zeros_like(f32(r)) if curve is None else curve.forward(r)
 
 
 def exported(models) -> Exported:

@@ -19,6 +19,7 @@ from analysis.estimators.firmware_functions import exported
 from analysis.models import (Cosine, CosinePower, Exponential, InverseSquare, Model, ModelSet,
                              OffsetInverseSquare, PaperEmitter, PaperSensor, SqrtCosine)
 from calibration.firmware_export import FUNCTIONS, c_source
+from droplet_firmware import range_algorithms as ra
 from lab.cli import main
 
 HARNESS = Path(__file__).with_name("firmware_models_harness.c")
@@ -206,5 +207,5 @@ def test_estimate_with_models_uses_the_file_functions_and_says_so(tmp_path, caps
                  "-o", str(out)]) == 0
     assert "left out" in capsys.readouterr().err
     got = pd.read_csv(out)["est_range_cm"].to_numpy()
-    want = fw.run(fw.matrix_bytes(L), 255, exported(models)).range_cm.astype(float)
+    want = ra.run(ra.matrix_bytes(L), 255, exported(models)).range_cm.astype(float)
     np.testing.assert_allclose(got, want, rtol=1e-12, equal_nan=True)

@@ -10,7 +10,7 @@ from hypothesis.extra import numpy as hnp
 
 from analysis.estimators import ESTIMATORS, Flag
 from analysis.estimators import firmware2013, paper
-from analysis.estimators.firmware_functions import SHIPPED
+from droplet_firmware.range_algorithms import SHIPPED
 from analysis.forward import brightness
 from analysis.platform import wrap_angle
 

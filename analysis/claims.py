@@ -17,9 +17,12 @@ thresholds, chosen to be read off the figures as the paper does:
 - C3 bearing error biased below zero (Fig. 6): the mean over positions of the
   per-position mean bearing error is < 0 and its one-sided 97.5 % upper limit
   (mean + 1.96 standard errors over positions) is < 0 as well.
-- C4 heading error larger than bearing error (Figs. 6, 7): the mean absolute
-  heading error of the heading sweep over the mean absolute bearing error of the
-  bearing sweep (both pooled over measurements) is > 1.
+- C4 heading error larger than bearing error (Figs. 6, 7): decided on both
+  statistics the paper's figures let a reader compare, since its words fit either:
+  the mean absolute heading error of the heading sweep over the mean absolute
+  bearing error of the bearing sweep (both pooled over measurements; the claim's
+  value), and the error bars' size, the pooled within-position sd of the heading
+  error over that of the bearing error. Both ratios must be > 1; both are reported.
 - C5 heading error n-fold periodic (Fig. 7, n = 6 for the Droplet): a least
   squares Fourier fit of the per-position mean heading error vs actual heading
   with harmonics 1..min(2n, (positions - 1) // 2); the harmonics that are
@@ -141,32 +144,43 @@ def _pooled_mean_abs(pos: pd.DataFrame) -> tuple[float, int]:
     return float((p["mean_abs"] * p["count"]).sum() / n), n
 
 
+def _pooled_sd(pos: pd.DataFrame) -> float:
+    """The within-position sd pooled over positions (each weighted by its count - 1)."""
+    p = pos[(pos["count"] > 1) & np.isfinite(pos["sd"])]
+    dof = float((p["count"] - 1).sum())
+    return float(np.sqrt(((p["count"] - 1) * p["sd"] ** 2).sum() / dof)) if dof > 0 else float("nan")
+
+
 def heading_larger_than_bearing(heading_pos: pd.DataFrame, bearing_pos: pd.DataFrame,
                                 estimator: str = "paper",
                                 heading_sweep_bearing: pd.DataFrame | None = None) -> Claim:
     """C4 (Figs. 6, 7): pooled mean |heading error| (heading sweep) / pooled mean |bearing
-    error| (bearing sweep) > 1.
+    error| (bearing sweep) > 1, and the pooled sd (the error bars) heading / bearing > 1.
 
     ``heading_sweep_bearing`` (the bearing error on the heading sweep's own matrices) only
     adds context to the detail: the heading estimate inherits that bearing error (eq. 10),
     so where the heading sweep holds TX on a symmetry axis the comparison can go either way.
     """
     statement = "Heading error is larger than bearing error."
-    threshold = "mean |heading error| / mean |bearing error| > 1"
+    threshold = "mean |heading error| / mean |bearing error| > 1 and sd heading / sd bearing > 1"
     h, nh = _pooled_mean_abs(heading_pos)
     b, nb = _pooled_mean_abs(bearing_pos)
     if nh == 0 or nb == 0 or not b > 0:
         return _undecided("C4", statement, "ratio", threshold, "Figs. 6, 7",
                           "no heading or no bearing measurements", estimator)
     ratio = h / b
+    sd_h, sd_b = _pooled_sd(heading_pos), _pooled_sd(bearing_pos)
+    sd_ratio = sd_h / sd_b if sd_b > 0 else float("nan")
     detail = (f"mean |heading error| {h:.2f} deg ({nh} measurements) vs mean |bearing error| "
-              f"{b:.2f} deg ({nb})")
+              f"{b:.2f} deg ({nb}), ratio {ratio:.2f}; error bars (pooled sd) {sd_h:.2f} vs "
+              f"{sd_b:.2f} deg, ratio {sd_ratio:.2f}")
     if heading_sweep_bearing is not None:
         hb, nhb = _pooled_mean_abs(heading_sweep_bearing)
         if nhb and hb > 0:
             detail += (f"; on the heading sweep's own matrices the bearing error is {hb:.2f} deg "
                        f"and the heading error {h / hb:.1f} times it")
-    return Claim("C4", statement, ratio > 1.0, ratio, "ratio", threshold, "Figs. 6, 7",
+    holds = bool(ratio > 1.0 and sd_ratio > 1.0)      # a NaN sd ratio does not hold
+    return Claim("C4", statement, holds, ratio, "ratio", threshold, "Figs. 6, 7",
                  detail, estimator=estimator)
 
 

@@ -241,6 +241,10 @@ class _Curve:
         """The values by knot (``v0`` .. ``v{K-1}``)."""
         return {f"v{k}": v for k, v in enumerate(self.values)}
 
+    def param_unit(self, name: str) -> str:
+        """The unit of a knot value: counts for an amplitude curve, else dimensionless ("1")."""
+        return "counts" if self.kind == "amplitude" else "1"
+
     def to_dict(self) -> dict:
         return {"family": self.family, self._knot_key: list(self._stored_knots), "values": list(self.values)}
 

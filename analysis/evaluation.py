@@ -61,14 +61,15 @@ IDENTICAL_UNITS = "paper-identical-units"
 
 
 def identical_units(models):
-    """The models with the per-unit sensor/emitter gains and sensor offsets dropped."""
-    return dataclasses.replace(models, sensor_gain=None, emitter_gain=None, sensor_offset_rad=None)
+    """The models with the per-unit gains and offsets dropped."""
+    return dataclasses.replace(models, sensor_gain=None, emitter_gain=None, sensor_offset_rad=None,
+                               emitter_offset_rad=None)
 
 
 def has_unit_terms(models) -> bool:
     """Whether the models carry any per-unit gain or offset."""
     return any(getattr(models, k, None) is not None
-               for k in ("sensor_gain", "emitter_gain", "sensor_offset_rad"))
+               for k in ("sensor_gain", "emitter_gain", "sensor_offset_rad", "emitter_offset_rad"))
 
 
 def with_identical_units_variant(estimators: Mapping[str, Callable], models) -> dict:

@@ -88,7 +88,8 @@ class Fleet:
         m = dataclasses.replace(
             self.shapes, sensor_gain=np.asarray(fr["sensor_gain"], float),
             sensor_offset_rad=np.radians(np.asarray(fr["sensor_offset_deg"], float)),
-            emitter_gain=np.asarray(ft["emitter_gain"], float))
+            emitter_gain=np.asarray(ft["emitter_gain"], float),
+            emitter_offset_rad=np.radians(np.asarray(ft["emitter_skew_deg"], float)))
         return m, (0 if kr else UNKNOWN_RX) | (0 if kt else UNKNOWN_TX)
 
 

@@ -29,8 +29,17 @@ def sensor_directions(platform: Platform, sensor_offset_rad=None) -> np.ndarray:
     return psi if sensor_offset_rad is None else psi + np.asarray(sensor_offset_rad, dtype=float)
 
 
-def pair_geometry(platform: Platform, R, theta, phi, sensor_offset_rad=None) -> PairGeometry:
-    """Eqs. 1-3: r_ij = R + rho j-hat - rho i-hat (sensor i to emitter j), and its angles."""
+def emitter_skews(platform: Platform, emitter_offset_rad=None) -> np.ndarray:
+    """Each TX emitter's per-unit pointing offset (rad): it points at psi_j + e_j, turned with
+    the TX (zeros when the models carry none)."""
+    return np.zeros(platform.n) if emitter_offset_rad is None else np.asarray(emitter_offset_rad,
+                                                                              dtype=float)
+
+
+def pair_geometry(platform: Platform, R, theta, phi, sensor_offset_rad=None,
+                  emitter_offset_rad=None) -> PairGeometry:
+    """Eqs. 1-3: r_ij = R + rho j-hat - rho i-hat (sensor i to emitter j), and its angles
+    (alpha from sensor i's direction psi_i + o_i, beta from emitter j's phi + psi_j + e_j)."""
     R, theta, phi = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (R, theta, phi)))
     rho, psi = platform.rho_cm, platform.angles
     ihat = platform.unit_vectors                                   # (n, 2)
@@ -41,13 +50,14 @@ def pair_geometry(platform: Platform, R, theta, phi, sensor_offset_rad=None) -> 
     r = np.hypot(rij[..., 0], rij[..., 1])
     direction = np.arctan2(rij[..., 1], rij[..., 0])                # (..., n_i, n_j)
     alpha = wrap_angle(direction - sensor_directions(platform, sensor_offset_rad)[:, None])
-    beta = wrap_angle(direction + np.pi - jang[..., None, :])
+    beta = wrap_angle(direction + np.pi - (jang + emitter_skews(platform, emitter_offset_rad))[..., None, :])
     with np.errstate(invalid="ignore", divide="ignore"):
         r_hat = rij / r[..., None]
     return PairGeometry(alpha, beta, r, r_hat)
 
 
-def pair_geometry_of(platform: Platform, R, theta, phi, i, j, sensor_offset_rad=None):
+def pair_geometry_of(platform: Platform, R, theta, phi, i, j, sensor_offset_rad=None,
+                     emitter_offset_rad=None):
     """Eqs. 1-3 for one (sensor i, emitter j) pair per pose (all arrays broadcast together):
     (alpha, beta, r, r_hat) with r_hat of shape (..., 2)."""
     rho = platform.rho_cm
@@ -59,7 +69,7 @@ def pair_geometry_of(platform: Platform, R, theta, phi, i, j, sensor_offset_rad=
     r = np.hypot(rx, ry)
     direction = np.arctan2(ry, rx)
     alpha = wrap_angle(direction - sdir[i])
-    beta = wrap_angle(direction + np.pi - jang)
+    beta = wrap_angle(direction + np.pi - jang - emitter_skews(platform, emitter_offset_rad)[j])
     with np.errstate(invalid="ignore", divide="ignore"):
         r_hat = np.stack([rx / r, ry / r], axis=-1)
     return alpha, beta, r, r_hat
@@ -67,7 +77,8 @@ def pair_geometry_of(platform: Platform, R, theta, phi, i, j, sensor_offset_rad=
 
 def brightness(models, R, theta, phi, power: int = 255) -> np.ndarray:
     """Eq. 4: lambda_ij = g_i h_j S(alpha_ij) E(beta_ij) A(r_ij), shape (..., n, n), counts."""
-    g = pair_geometry(models.platform, R, theta, phi, getattr(models, "sensor_offset_rad", None))
+    g = pair_geometry(models.platform, R, theta, phi, getattr(models, "sensor_offset_rad", None),
+                      getattr(models, "emitter_offset_rad", None))
     lam = models.sensor(g.alpha) * models.emitter(g.beta) * models.amplitude(g.r, power)
     lam = np.real(lam)
     sg, eg = getattr(models, "sensor_gain", None), getattr(models, "emitter_gain", None)

@@ -49,6 +49,9 @@ class PoseJacobian:
         self.ei = (self.rho * np.exp(1j * psi))[None, :, None]
         self.turn_i = np.exp(-1j * sdir)[None, :, None]
         self.sdir = sdir[None, :, None]
+        eoff = getattr(models, "emitter_offset_rad", None)
+        # where each emitter points relative to the TX's heading: psi_j plus its skew
+        self.edir = psi if eoff is None else psi + np.asarray(eoff, dtype=float)
         sg = getattr(models, "sensor_gain", None)
         eg = getattr(models, "emitter_gain", None)
         gain = np.ones((self.n, self.n))
@@ -113,7 +116,7 @@ class PoseJacobian:
         alpha = np.angle(z * self.turn_i)       # from the sensor's direction to r_ij
         # from j-hat to -r_ij: the same direction turned by sdir_i + pi - (phi + psi_j), wrapped
         # (one arctan2 for both angles)
-        beta = alpha + (self.sdir + np.pi - (phi[:, None] + self.psi)[:, None, :])
+        beta = alpha + (self.sdir + np.pi - (phi[:, None] + self.edir)[:, None, :])
         beta -= _TWO_PI * np.rint(beta * (1.0 / _TWO_PI))
         r = np.abs(z)
         S, dS = self._sensor(alpha)

@@ -75,6 +75,12 @@ class Model:
     family: ClassVar[str]
     kind: ClassVar[str]  # "angular" or "amplitude"
     positive: ClassVar[tuple[str, ...]] = ()  # parameters a models file must give > 0
+    #: each parameter's unit ("1": dimensionless), for the tables that print them
+    units: ClassVar[dict[str, str]] = {}
+
+    def param_unit(self, name: str) -> str:
+        """The unit of parameter ``name`` ("1" when dimensionless)."""
+        return self.units.get(name, "1")
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -104,6 +110,7 @@ class PaperSensor(Model):
     c4: float = 1.0
     k: float = 0.125
     family: ClassVar[str] = "paper-sensor"
+    units: ClassVar[dict[str, str]] = {"c0": "1", "c4": "rad^-4", "k": "rad^4"}
     kind: ClassVar[str] = "angular"
 
     @cached_property
@@ -140,6 +147,7 @@ class PaperEmitter(Model):
     c4: float = 1.0
     k: float = 0.25
     family: ClassVar[str] = "paper-emitter"
+    units: ClassVar[dict[str, str]] = {"c0": "1", "c2": "rad^-2", "c4": "rad^-4", "k": "rad^4"}
     kind: ClassVar[str] = "angular"
 
     @cached_property
@@ -235,6 +243,7 @@ class OffsetInverseSquare(Model):
     r0: float = 3.0
     c: float = -1.0
     family: ClassVar[str] = "offset-inverse-square"
+    units: ClassVar[dict[str, str]] = {"a": "counts cm^2", "r0": "cm", "c": "counts"}
     positive: ClassVar[tuple[str, ...]] = ("a",)
     kind: ClassVar[str] = "amplitude"
 
@@ -267,6 +276,7 @@ class InverseSquare(Model):
 
     a: float = 14000.0
     family: ClassVar[str] = "inverse-square"
+    units: ClassVar[dict[str, str]] = {"a": "counts cm^2"}
     positive: ClassVar[tuple[str, ...]] = ("a",)
     kind: ClassVar[str] = "amplitude"
 
@@ -288,6 +298,7 @@ class Exponential(Model):
     a: float = 1000.0
     s: float = 5.0
     family: ClassVar[str] = "exp"
+    units: ClassVar[dict[str, str]] = {"a": "counts", "s": "cm"}
     positive: ClassVar[tuple[str, ...]] = ("a", "s")
     kind: ClassVar[str] = "amplitude"
 
@@ -343,9 +354,10 @@ def model_from_dict(d: dict, where: str = "model", kind: str | None = None) -> M
     return model
 
 
-#: models.json's format version: 1 while every model is one of the parametric families (any
-#: reader since the format began reads it), 2 when a flexible curve is in it (a reader of
-#: version 1 does not know the curve kinds). Every reader reads every version up to its own.
+#: models.json's format version: 1 while every model is one of the parametric families and
+#: the units carry no emitter offsets (any reader since the format began reads it), 2 when a
+#: flexible curve or ``units.emitter_offset_deg`` is in it (a reader of version 1 knows
+#: neither, and would drop the offsets unseen). Every reader reads every version up to its own.
 MODELS_VERSION = 2
 
 
@@ -392,6 +404,7 @@ class ModelSet:
     sensor_gain: np.ndarray | None = None
     emitter_gain: np.ndarray | None = None
     sensor_offset_rad: np.ndarray | None = None
+    emitter_offset_rad: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
 
     def sensor(self, alpha):
@@ -446,8 +459,9 @@ class ModelSet:
     def to_dict(self) -> dict:
         d = {
             "format": "droplet-rig/models",
-            "version": 2 if any(is_curve(m) for m in (self.sensor_model, self.emitter_model,
-                                                      *self.amplitude_models.values())) else 1,
+            "version": 2 if self.emitter_offset_rad is not None or any(
+                is_curve(m) for m in (self.sensor_model, self.emitter_model,
+                                      *self.amplitude_models.values())) else 1,
             "platform": self.platform.to_dict(),
             "sensor": self.sensor_model.to_dict(),
             "emitter": self.emitter_model.to_dict(),
@@ -464,6 +478,8 @@ class ModelSet:
             units["emitter_gain"] = [float(x) for x in self.emitter_gain]
         if self.sensor_offset_rad is not None:
             units["sensor_offset_deg"] = [float(np.rad2deg(x)) for x in self.sensor_offset_rad]
+        if self.emitter_offset_rad is not None:
+            units["emitter_offset_deg"] = [float(np.rad2deg(x)) for x in self.emitter_offset_rad]
         if units:
             d["units"] = units
         d.update(self.extra)
@@ -506,6 +522,7 @@ class ModelSet:
         if not isinstance(units, dict):
             raise InputError(f"{where}: units must be a table, got {units!r}")
         offs = units.get("sensor_offset_deg")
+        eoffs = units.get("emitter_offset_deg")
         known = {"format", "version", "platform", "sensor", "emitter", "amplitude", "noise",
                  "observation", "adc_ceiling", "units"}
         if "observation" in d:
@@ -524,6 +541,9 @@ class ModelSet:
             sensor_offset_rad=None if offs is None else _per_unit(
                 np.deg2rad(_per_unit(offs, platform.n, f"sensor_offset_deg ({where})", np.nan)),
                 platform.n, "sensor_offset_deg", 0.0),
+            emitter_offset_rad=None if eoffs is None else _per_unit(
+                np.deg2rad(_per_unit(eoffs, platform.n, f"emitter_offset_deg ({where})", np.nan)),
+                platform.n, "emitter_offset_deg", 0.0),
             extra={k: v for k, v in d.items() if k not in known},
         )
 

@@ -140,9 +140,19 @@ _TEMPLATES = Templates("report")
 _fill = _TEMPLATES.fill
 
 
-def _kv_table(d: Mapping) -> Html:
-    """A flat key/value table; nested dicts become dotted keys."""
-    return kv_table((k, _fmt_value(v)) for k, v in _flatten(d))
+#: The unit of a noise-table entry, by its last dotted part (counts: ADC counts of an entry).
+NOISE_UNITS = {"sigma": "counts", "shot": "counts^2 per count", "mean_counts": "counts",
+               "sd_counts": "counts", "ambient": "counts", "ceiling": "counts", "floor": "counts",
+               "sd": "counts", "mean": "counts", "lam": "counts"}
+
+
+def _kv_table(d: Mapping, units: Mapping[str, str] | None = None) -> Html:
+    """A flat key/value table; nested dicts become dotted keys, each labelled with its unit
+    from ``units`` (by the key's last part) when it has one."""
+    def label(k: str) -> str:
+        unit = (units or {}).get(k.rsplit(".", 1)[-1])
+        return f"{k} ({unit})" if unit else k
+    return kv_table((label(k), _fmt_value(v)) for k, v in _flatten(d))
 
 
 def _flatten(d: Mapping, prefix: str = "") -> list[tuple[str, Any]]:
@@ -172,17 +182,57 @@ def _fmt_value(v: Any) -> str:
 # -- figures ---------------------------------------------------------------------
 
 def caption(d: ReportData, key: str, fig: Any = None) -> str:
-    """The caption of figure ``key`` (see ``ReportData``)."""
+    """The caption of figure ``key`` (see ``ReportData``), with what its data would otherwise
+    let a reader misread (`caption_notes`)."""
     if d.captions.get(key):
         return d.captions[key]
     data = d.figure_data.get(key)
-    if (key in NO_BOUND_CAPTIONS and isinstance(data, Mapping)
-            and "bound_sd" not in getattr(data.get("positions"), "columns", ())):
-        return NO_BOUND_CAPTIONS[key]
-    if key in FIGURE_CAPTIONS:
-        return FIGURE_CAPTIONS[key]
-    label = fig.get_label() if hasattr(fig, "get_label") else ""
-    return label or f"Fig. {key}"
+    positions = data.get("positions") if isinstance(data, Mapping) else None
+    if key in NO_BOUND_CAPTIONS and "bound_sd" not in getattr(positions, "columns", ()):
+        base = NO_BOUND_CAPTIONS[key]
+    elif key in FIGURE_CAPTIONS:
+        base = FIGURE_CAPTIONS[key]
+    else:
+        label = fig.get_label() if hasattr(fig, "get_label") else ""
+        return label or f"Fig. {key}"
+    notes = caption_notes(key, positions) if isinstance(positions, pd.DataFrame) else []
+    return " ".join([base, *notes])
+
+
+#: A firmware-2013 range error whose per-position means spread less than this share of their
+#: median is called near-constant in Fig. 5's caption.
+CONSTANT_OFFSET_SPREAD = 0.5
+
+
+def caption_notes(key: str, positions: pd.DataFrame) -> list[str]:
+    """Sentences for a figure's caption from its per-position table: firmware-2013's
+    near-constant range offset (Fig. 5), and ML's RMS below the Cramer-Rao sd (Figs. 5-7),
+    which the sampling error of an RMS explains."""
+    notes = []
+    if "estimator" not in positions.columns:
+        return notes
+    unit = "cm" if key == "5" else "deg"
+    fw = positions[positions["estimator"] == "firmware-2013"]
+    means = fw["mean"].to_numpy(float)
+    means = means[np.isfinite(means)]
+    if key == "5" and means.size >= 3:
+        med = float(np.median(means))
+        q1, q3 = np.percentile(means, [25, 75])
+        if abs(med) > 0 and (q3 - q1) < CONSTANT_OFFSET_SPREAD * abs(med):
+            notes.append(f"firmware-2013's range error is a near-constant {med:+.1f} {unit} "
+                         f"(half its positions within {q1:+.1f} to {q3:+.1f} {unit}): the robot "
+                         "inverts its own amplitude constants, not the calibrated model.")
+    ml = positions[positions["estimator"] == "ml"]
+    if "bound_sd" in ml.columns and "rms" in ml.columns:
+        ok = ml[np.isfinite(ml["rms"]) & np.isfinite(ml["bound_sd"]) & (ml["count"] > 1)]
+        below = int((ok["rms"] < ok["bound_sd"]).sum())
+        if below:
+            n = float(ok["count"].median())
+            notes.append(f"ML's RMS is below the Cramer-Rao sd at {below} of {len(ok)} positions: "
+                         f"the RMS of {n:.0f} readings has a sampling error of about "
+                         f"{100 / np.sqrt(2 * n):.0f} % of itself, so an estimator at the bound "
+                         "falls below it at about half of them.")
+    return notes
 
 
 def _gallery(d: ReportData, figures: Mapping[str, Any], css: str) -> Html:
@@ -256,9 +306,10 @@ def _section_noise(d: ReportData) -> Html:
     if d.noise:
         scalars = {k: v for k, v in d.noise.items() if not _is_records(v)}
         tables = join(_fill("noise_table", title=k.replace("_", " "),
-                             table=html_table(pd.DataFrame(v)))
+                             table=html_table(pd.DataFrame(v).rename(columns=lambda c: (
+                                 f"{c} ({NOISE_UNITS[c]})" if c in NOISE_UNITS else c))))
                        for k, v in d.noise.items() if _is_records(v))
-        parts.append(_fill("noise", scalars=_kv_table(scalars), tables=tables))
+        parts.append(_fill("noise", scalars=_kv_table(scalars, NOISE_UNITS), tables=tables))
     else:
         parts.append(_fill("empty", text="No noise model."))
     if d.noise_figures:

@@ -36,7 +36,8 @@ def measure(world, n_poses: int, seed: int) -> list[dict]:
     from analysis.platform import wrap_angle
 
     models = world_models(world)
-    plain = dataclasses.replace(models, sensor_gain=None, emitter_gain=None, sensor_offset_rad=None)
+    plain = dataclasses.replace(models, sensor_gain=None, emitter_gain=None, sensor_offset_rad=None,
+                                emitter_offset_rad=None)
     gain = np.outer(models.sensor_gain if models.sensor_gain is not None else np.ones(6),
                     models.emitter_gain if models.emitter_gain is not None else np.ones(6))
     rows = []

@@ -31,7 +31,8 @@ def curve_errors(report, truth: ModelSet, points: int = 400) -> dict:
     u = report.units
     alpha = np.abs(wrap_angle(s.alpha0[used] - u.sensor_offset_rad[s.i[used]]))
     a = np.linspace(0.0, float(alpha.max()), points)
-    b = np.linspace(0.0, float(np.abs(s.beta[used]).max()), points)
+    beta = np.abs(wrap_angle(s.beta[used] - u.emitter_offset_rad[s.j[used]]))
+    b = np.linspace(0.0, float(beta.max()), points)
     out = {
         "sensor": _rel_err(np.real(fit.sensor(a)) / np.real(fit.sensor(0.0)),
                            np.real(truth.sensor(a)) / np.real(truth.sensor(0.0))),
@@ -63,10 +64,12 @@ def unit_errors(report, truth: ModelSet) -> dict:
 
     out = {"sensor_gain": float(np.max(np.abs(norm(fit.sensor_gain) / norm(truth.sensor_gain) - 1))),
            "emitter_gain": float(np.max(np.abs(norm(fit.emitter_gain) / norm(truth.emitter_gain) - 1)))}
-    o_fit = np.zeros(n) if fit.sensor_offset_rad is None else np.asarray(fit.sensor_offset_rad)
-    o_true = np.zeros(n) if truth.sensor_offset_rad is None else np.asarray(truth.sensor_offset_rad)
     gauge = report.joint.offset_gauge
-    if gauge == "mean-zero":
-        o_true = o_true - o_true.mean()
-    out["sensor_offset_deg"] = float(np.rad2deg(np.max(np.abs(o_fit - o_true))))
+    for side in ("sensor", "emitter"):
+        fitted, true = getattr(fit, f"{side}_offset_rad"), getattr(truth, f"{side}_offset_rad", None)
+        o_fit = np.zeros(n) if fitted is None else np.asarray(fitted)
+        o_true = np.zeros(n) if true is None else np.asarray(true)
+        if gauge == "mean-zero":
+            o_true = o_true - o_true.mean()
+        out[f"{side}_offset_deg"] = float(np.rad2deg(np.max(np.abs(o_fit - o_true))))
     return out

@@ -91,9 +91,11 @@ def theta_from_models(joint: JointModel, models) -> np.ndarray:
         lg, lh = np.log(g) - np.log(g).mean(), np.log(h) - np.log(h).mean()
         th[joint.slices["log_g"]] = lg[:-1]
         th[joint.slices["log_h"]] = lh[:-1]
-        off = np.zeros(n) if models.sensor_offset_rad is None else np.asarray(models.sensor_offset_rad, float)
-        sl = joint.slices["offset"]
-        th[sl] = (off - off.mean())[: sl.stop - sl.start] if joint.offset_gauge == "mean-zero" else off
+        for key, attr in (("offset", "sensor_offset_rad"), ("e_offset", "emitter_offset_rad")):
+            given = getattr(models, attr, None)
+            off = np.zeros(n) if given is None else np.asarray(given, float)
+            sl = joint.slices[key]
+            th[sl] = (off - off.mean())[: sl.stop - sl.start] if joint.offset_gauge == "mean-zero" else off
     return th
 
 

@@ -42,7 +42,7 @@ def _factors(report, idx):
     alpha = _alpha(report, idx)
     gh = u.sensor_gain[s.i[idx]] * u.emitter_gain[s.j[idx]]
     S = np.real(m.sensor(alpha))
-    E = np.real(m.emitter(s.beta[idx]))
+    E = np.real(m.emitter(_beta(report, idx)))
     r, power = s.r[idx], s.power[idx]
     A = np.empty(r.shape)
     for p in m.powers:
@@ -65,6 +65,21 @@ def _aligned(report, column, index, fallback):
         a = rows[column].to_numpy()[s.row]
         return a == index
     return fallback()
+
+
+def _beta(report, idx):
+    """The emission angle beta (rad) of entries ``idx``, the fitted emitter offsets removed."""
+    s = report.samples
+    return wrap_angle(s.beta[idx] - report.units.emitter_offset_rad[s.j[idx]])
+
+
+def _expected_line(ax, x, y_expected, width, label="expected reading (observation model)"):
+    """The fit's expected reading, projected as the data are and binned as they are: the line
+    the data's bin means scatter around (above the noise-free curve where the observation
+    model's mean exceeds lambda, e.g. the firmware's max - min statistic)."""
+    xc, mean, _ = binned(x, y_expected, width)
+    if xc.size:
+        ax.plot(xc, mean, "-", color="tab:blue", lw=1.6, label=label)
 
 
 def binned(x, y, width):
@@ -93,26 +108,30 @@ def _angular_figure(report, which: str, bin_deg: float):
                               lambda: np.abs(_alpha(report)) < np.deg2rad(15))
     idx = np.flatnonzero(sel)
     alpha, gh, S, E, A = _factors(report, idx)
+    expected = np.real(m.entry_mean(gh * S * E * A))
     with np.errstate(divide="ignore", invalid="ignore"):
         if which == "sensor":
-            proj = s.y[idx] / (gh * E * A)
+            other = gh * E * A
             x = alpha
             model, label, title, sym = m.sensor_model, "sensor model S", "(a) sensor model", "\\alpha"
         else:
-            proj = s.y[idx] / (gh * S * A)
-            x = s.beta[idx]
+            other = gh * S * A
+            x = _beta(report, idx)
             model, label, title, sym = m.emitter_model, "emitter model E", "(b) emitter model", "\\beta"
+        proj, proj_expected = s.y[idx] / other, expected / other
     used = report.used[idx] & np.isfinite(proj)
     fig = Figure(figsize=(7.2, 4.0))
     ax = fig.add_subplot()
     xc, mean, sd = binned(np.rad2deg(x[used]), proj[used], bin_deg)
     ax.errorbar(xc, mean, yerr=sd, fmt="o", ms=2.5, lw=0.8, color="0.35", ecolor="0.6", capsize=0,
                 label=f"data, mean +- 1 sd ({int(used.sum())} entries)")
+    _expected_line(ax, np.rad2deg(x[used]), proj_expected[used], bin_deg)
     cut = report.cut["saturated"][idx] & np.isfinite(proj)
     if cut.any():
         ax.plot(np.rad2deg(x[cut]), proj[cut], "x", ms=2.5, color="0.8", label="cut: saturated")
     grid = np.linspace(-np.pi, np.pi, 1441)
-    ax.plot(np.rad2deg(grid), np.real(model(grid)), "-", color="k", lw=1.6, label=f"{label} (fit)")
+    ax.plot(np.rad2deg(grid), np.real(model(grid)), "-", color="k", lw=1.0,
+            label=f"{label} (fit, noise-free)")
     scale = float(np.real(model(0.0)))
     ax.plot(np.rad2deg(grid), SqrtCosine(scale)(grid), "--", color="k", lw=1.0,
             label=r"$\sqrt{\cos}$ stand-in")
@@ -150,8 +169,9 @@ def figure_4c(report, bin_cm: float = 0.2):
         _aligned(report, "aligned_emitter", s.j, fallback)
     idx = np.flatnonzero(sel)
     alpha, gh, S, E, A = _factors(report, idx)
+    expected = np.real(m.entry_mean(gh * S * E * A))
     with np.errstate(divide="ignore", invalid="ignore"):
-        proj = s.y[idx] / (gh * S * E)
+        proj, proj_expected = s.y[idx] / (gh * S * E), expected / (gh * S * E)
     r, power = s.r[idx], s.power[idx]
     used_here = report.used[idx]
     fig = Figure(figsize=(7.2, 4.0))
@@ -167,13 +187,15 @@ def figure_4c(report, bin_cm: float = 0.2):
         marker = "o" if p == full else "s"
         ax.errorbar(xc, mean, yerr=sd, fmt=marker, ms=2.5, lw=0.8, color="0.35" if p == full else "0.55",
                     ecolor="0.7", capsize=0, label=f"data, power {p}, mean +- 1 sd")
+        _expected_line(ax, r[used], proj_expected[used], bin_cm,
+                       label=f"expected reading, power {p}" if p != full else None)
         cut = here & report.cut["saturated"][idx]
         if cut.any():
             ax.plot(r[cut], proj[cut], "x", ms=2.5, color="0.8",
                     label=f"cut: saturated (power {p})")
         grid = np.linspace(max(r_lo, m.amplitude_models[p].params.get("r0", 0.0) + 0.3), r_hi, 600)
-        ax.plot(grid, np.real(m.amplitude(grid, p)), "-", color="k", lw=1.6 if p == full else 0.7,
-                label=f"amplitude model, power {p}" + (" (low power)" if p != full else ""))
+        ax.plot(grid, np.real(m.amplitude(grid, p)), "-", color="k", lw=1.0 if p == full else 0.7,
+                label=f"amplitude model, power {p}, noise-free" + (" (low power)" if p != full else ""))
     try:
         inv = report.stand_in("amplitude", "inverse-square").params[str(full)]["a"]
     except KeyError:
@@ -187,6 +209,9 @@ def figure_4c(report, bin_cm: float = 0.2):
     ax.set_ylim(0, top)
     ax.set_xlim(max(0.0, r_lo - 0.5), r_hi + 0.5)
     ax.set_xlabel("$r$ (cm), sensor to emitter ($r = R - 2\\rho$ when aligned)")
+    rho = float(m.platform.rho_cm)
+    top_axis = ax.secondary_xaxis("top", functions=(lambda v: v + 2 * rho, lambda v: v - 2 * rho))
+    top_axis.set_xlabel("$R$ (cm), centre to centre, as in the paper", fontsize=8)
     ax.set_ylabel("$A(r)$ (counts)")
     ax.set_title("(c) amplitude model")
     legend_outside(ax, fontsize=7)

@@ -76,7 +76,7 @@ def c_source(models, source_name: str = "models.json") -> str:
     fns = exported(models)
     tables_s, sensor = _angular(FUNCTIONS[0], "alpha", fns.sensor_curve, "sensor_table")
     tables_e, emitter = _angular(FUNCTIONS[1], "beta", fns.emitter_curve, "emitter_table")
-    units = [name for name in ("sensor_gain", "emitter_gain", "sensor_offset_rad")
+    units = [name for name in ("sensor_gain", "emitter_gain", "sensor_offset_rad", "emitter_offset_rad")
              if getattr(models, name, None) is not None]
     left_out = (f"This calibration's {', '.join(units)} are NOT in this file"
                 if units else "This calibration has no per-unit factors")

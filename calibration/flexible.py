@@ -84,12 +84,12 @@ def flexible_components(joint: JointModel, res: FitResult, samples, used):
     S, E, A = joint.models(res.values)
     units = joint.units(res.values)
     alpha = samples.alpha0[used] - units.sensor_offset_rad[samples.i[used]]
+    beta = samples.beta[used] - units.emitter_offset_rad[samples.j[used]]
     amps = {}
     for p, model in A.items():
         r = samples.r[used & (samples.power == p)]
         amps[p] = curve_component_like(model, "amplitude", r if r.size else samples.r, p)
-    return (curve_component_like(S, "sensor", alpha), curve_component_like(E, "emitter",
-                                                                         samples.beta[used]), amps)
+    return (curve_component_like(S, "sensor", alpha), curve_component_like(E, "emitter", beta), amps)
 
 
 class RoughnessPrior:
@@ -225,7 +225,8 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
     choice.family_models = family_joint.models(family_res.values)
     u = family_joint.units(family_res.values)
     choice.family_units = {"sensor_gain": u.sensor_gain, "emitter_gain": u.emitter_gain,
-                           "sensor_offset_rad": u.sensor_offset_rad}
+                           "sensor_offset_rad": u.sensor_offset_rad,
+                           "emitter_offset_rad": u.emitter_offset_rad}
     if choice.changed:
         S = flex_comps[0] if chosen["sensor"] == "flexible" else fam_comps[0]
         E = flex_comps[1] if chosen["emitter"] == "flexible" else fam_comps[1]

@@ -1,11 +1,13 @@
-"""The joint model of all entries: lambda_ij = g_i h_j S(alpha_ij - o_i) E(beta_ij) A_p(r_ij).
+"""The joint model of all entries:
+lambda_ij = g_i h_j S(alpha_ij - o_i) E(beta_ij - e_j) A_p(r_ij).
 
 One parameter vector holds the free coefficients of S, E and each A_p, then
-(when the units are fitted) the log sensor gains, log emitter gains and sensor
-offsets (rad). Gauge: the gains' geometric means are 1 (the last log gain is
-minus the sum of the others), the offsets' mean is 0 when ``offset_gauge`` is
-"mean-zero" (the last offset is minus the sum) or all n offsets are free when it
-is "free" (S is even, so a common offset is seen in the data). The Jacobian is
+(when the units are fitted) the log sensor gains, log emitter gains, sensor
+offsets o_i and emitter offsets e_j (rad; emitter j points at psi_j + e_j). Gauge:
+the gains' geometric means are 1 (the last log gain is minus the sum of the
+others); the offsets' mean is 0 when ``offset_gauge`` is "mean-zero" (the last
+offset is minus the sum), or all n offsets are free when it is "free" (S and E are
+even, so a common offset is seen in the data against the gantry's known angles). The Jacobian is
 analytic for the units and a one-sided difference of each factor alone for its
 coefficients, so it costs a few factor evaluations, not a full model per column.
 """
@@ -26,15 +28,17 @@ OFFSET_BOUND_RAD = 0.5
 
 @dataclass
 class Units:
-    """Per-unit calibration: sensor gains g_i, emitter gains h_j, sensor offsets o_i (rad)."""
+    """Per-unit calibration: sensor gains g_i, emitter gains h_j, sensor offsets o_i and
+    emitter offsets e_j (rad)."""
 
     sensor_gain: np.ndarray
     emitter_gain: np.ndarray
     sensor_offset_rad: np.ndarray
+    emitter_offset_rad: np.ndarray
 
     @classmethod
     def identity(cls, n: int) -> "Units":
-        return cls(np.ones(n), np.ones(n), np.zeros(n))
+        return cls(np.ones(n), np.ones(n), np.zeros(n), np.zeros(n))
 
 
 class JointModel:
@@ -81,6 +85,8 @@ class JointModel:
             no = m if self.offset_gauge == "mean-zero" else self.n
             add("offset", [f"units.sensor_offset_rad.{i}" for i in range(no)], [0.0] * no,
                 [(-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD)] * no)
+            add("e_offset", [f"units.emitter_offset_rad.{j}" for j in range(no)], [0.0] * no,
+                [(-OFFSET_BOUND_RAD, OFFSET_BOUND_RAD)] * no)
         self.names = names
         self.x0 = np.asarray(start, dtype=float)
         self.lower = np.asarray(lo, dtype=float)
@@ -97,10 +103,12 @@ class JointModel:
         if not self.fit_units:
             return self.fixed_units
         th = np.asarray(theta, dtype=float)
-        off = th[self.slices["offset"]]
+        off, eoff = th[self.slices["offset"]], th[self.slices["e_offset"]]
+        mean_zero = self.offset_gauge == "mean-zero"
         return Units(np.exp(self._gauge(th[self.slices["log_g"]])),
                      np.exp(self._gauge(th[self.slices["log_h"]])),
-                     self._gauge(off) if self.offset_gauge == "mean-zero" else off.copy())
+                     self._gauge(off) if mean_zero else off.copy(),
+                     self._gauge(eoff) if mean_zero else eoff.copy())
 
     def models(self, theta, tolerant: bool = True):
         """(S, E, {power: A_p}) at ``theta``; ``tolerant=False`` builds the plain model classes."""
@@ -116,14 +124,15 @@ class JointModel:
         S, E, A = self.models(theta)
         u = self.units(theta)
         alpha = wrap_angle(s.alpha0 - u.sensor_offset_rad[s.i])
+        beta = wrap_angle(s.beta - u.emitter_offset_rad[s.j])
         gh = u.sensor_gain[s.i] * u.emitter_gain[s.j]
         sv = np.real(S(alpha))
-        ev = np.real(E(s.beta))
+        ev = np.real(E(beta))
         av = np.empty(s.y.shape)
         for p, model in A.items():
             sel = s.power == p
             av[sel] = np.real(model(s.r[sel]))
-        return S, E, A, alpha, gh, sv, ev, av
+        return S, E, A, alpha, beta, gh, sv, ev, av
 
     def predict(self, theta, samples: Samples | None = None) -> np.ndarray:
         """lambda (counts) of every entry of ``samples`` (default: the fitted ones)."""
@@ -138,7 +147,7 @@ class JointModel:
         """d lambda / d theta, shape (N, P)."""
         th = np.asarray(theta, dtype=float)
         s = self.samples
-        S, E, A, alpha, gh, sv, ev, av = self._factors(th, s)
+        S, E, A, alpha, beta, gh, sv, ev, av = self._factors(th, s)
         lam = gh * sv * ev * av
         J = np.empty((s.y.size, th.size))
 
@@ -159,7 +168,7 @@ class JointModel:
         sl, cols = dfactor(self.sensor, "sensor", alpha, sv)
         for k, c in enumerate(cols):
             J[:, sl.start + k] = gh * c * ev * av
-        sl, cols = dfactor(self.emitter, "emitter", s.beta, ev)
+        sl, cols = dfactor(self.emitter, "emitter", beta, ev)
         for k, c in enumerate(cols):
             J[:, sl.start + k] = gh * sv * c * av
         for p, comp in self.amplitudes.items():
@@ -177,12 +186,15 @@ class JointModel:
                 J[:, self.slices["log_h"].start + k] = lam * ((s.j == k) ^ last_j) * np.where(last_j, -1.0, 1.0)
             h = 1e-5
             dS = (np.real(S(alpha + h)) - np.real(S(alpha - h))) / (2 * h)
-            d_off = -gh * dS * ev * av                      # d lambda / d o_i for the entry's own i
-            start = self.slices["offset"].start
-            if self.offset_gauge == "mean-zero":
-                for k in range(m):
-                    J[:, start + k] = d_off * ((s.i == k) ^ last_i) * np.where(last_i, -1.0, 1.0)
-            else:
-                for k in range(self.n):
-                    J[:, start + k] = d_off * (s.i == k)
+            dE = (np.real(E(beta + h)) - np.real(E(beta - h))) / (2 * h)
+            # d lambda / d o_i (d e_j) for the entry's own sensor i (emitter j)
+            for key, d_off, unit, last in (("offset", -gh * dS * ev * av, s.i, last_i),
+                                           ("e_offset", -gh * sv * dE * av, s.j, last_j)):
+                start = self.slices[key].start
+                if self.offset_gauge == "mean-zero":
+                    for k in range(m):
+                        J[:, start + k] = d_off * ((unit == k) ^ last) * np.where(last, -1.0, 1.0)
+                else:
+                    for k in range(self.n):
+                        J[:, start + k] = d_off * (unit == k)
         return J

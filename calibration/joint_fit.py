@@ -160,6 +160,9 @@ def _derived(joint: JointModel, res: FitResult) -> dict:
         for i in range(n):
             delta(lambda v, i=i: np.rad2deg(joint.units(v).sensor_offset_rad[i]),
                   f"units.sensor_offset_deg.{i}", "deg")
+        for j in range(n):
+            delta(lambda v, j=j: np.rad2deg(joint.units(v).emitter_offset_rad[j]),
+                  f"units.emitter_offset_deg.{j}", "deg")
     return out
 
 
@@ -309,13 +312,13 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
 
     fit_info = {
         "method": "joint weighted least squares of the mean of a reported entry at "
-                  "lambda_ij = g_i h_j S(alpha_ij - o_i) E(beta_ij) A_p(r_ij) under the observation "
+                  "lambda_ij = g_i h_j S(alpha_ij - o_i) E(beta_ij - e_j) A_p(r_ij) under the observation "
                   "model, over every entry of every matrix (calibration.fitting: bounded "
                   "Levenberg-Marquardt on the normal equations, or scipy trf for small passes); "
                   "covariance = (J^T J)^-1 chi2/dof at the solution",
         "normalisation": NORMALISATION,
-        "offset_gauge": ("sensor offsets have mean 0" if offset_gauge == "mean-zero"
-                         else "all sensor offsets free (S is even)"),
+        "offset_gauge": ("sensor and emitter offsets each have mean 0" if offset_gauge == "mean-zero"
+                         else "all sensor and emitter offsets free (S and E are even)"),
         "parameters": {n: {"value": float(v), "stderr": float(e)}
                        for n, v, e in zip(res.names, res.values, res.stderr)},
         "derived": derived,
@@ -335,6 +338,7 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
         sensor_gain=final_units.sensor_gain if fit_units else None,
         emitter_gain=final_units.emitter_gain if fit_units else None,
         sensor_offset_rad=final_units.sensor_offset_rad if fit_units else None,
+        emitter_offset_rad=final_units.emitter_offset_rad if fit_units else None,
         extra=extra)
     log(f"fit: done in {seconds:.1f} s")
     return FitReport(models=models, fit=res, joint=joint, noise=noise, samples=samples, used=used,

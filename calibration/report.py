@@ -57,11 +57,14 @@ def fit_report_text(report) -> str:
         lines += ["", "Per-unit calibration (" + m.extra["fit"]["offset_gauge"] + ")"]
         n = m.platform.n
         d = report.derived
-        lines.append("  unit   sensor gain        emitter gain       sensor offset (deg)")
+        lines.append("  unit   sensor gain        emitter gain       sensor offset (deg)  "
+                     "emitter offset (deg)")
         for k in range(n):
-            g, h, o = (d[f"units.{w}.{k}"] for w in ("sensor_gain", "emitter_gain", "sensor_offset_deg"))
+            g, h, o, e = (d.get(f"units.{w}.{k}") for w in ("sensor_gain", "emitter_gain",
+                                                            "sensor_offset_deg", "emitter_offset_deg"))
             lines.append(f"  {k:4d}   {_pm(g['value'], g['stderr'], 4):17s}  {_pm(h['value'], h['stderr'], 4):17s}  "
-                         f"{_pm(o['value'], o['stderr'], 3)}")
+                         f"{_pm(o['value'], o['stderr'], 3):19s}  "
+                         f"{'' if e is None else _pm(e['value'], e['stderr'], 3)}")
     g = fit.summary()
     lines += ["", "Goodness of fit",
               f"  chi2/dof = {g['chi2']:.1f}/{g['dof']} = {g['reduced_chi2']:.3f}; AIC {g['aic']:.1f}; "
@@ -165,6 +168,7 @@ _GROUP_TITLES = {
     "units.sensor_gain": "per-sensor gain g_i",
     "units.emitter_gain": "per-emitter gain h_j",
     "units.sensor_offset_deg": "per-sensor angular offset o_i",
+    "units.emitter_offset_deg": "per-emitter angular offset e_j",
 }
 
 
@@ -178,16 +182,33 @@ def _group_of(name: str) -> str:
     return _GROUP_TITLES.get(key, key)
 
 
+def _parameter_unit(models, name: str) -> str:
+    """The unit of fitted parameter ``name`` (e.g. "amplitude.255.r0": cm) from its model."""
+    parts = name.split(".")
+    if parts[0] == "sensor":
+        model = models.sensor_model
+    elif parts[0] == "emitter":
+        model = models.emitter_model
+    else:
+        model = models.amplitude_models.get(int(parts[1]))
+    return model.param_unit(parts[-1]) if model is not None and hasattr(model, "param_unit") else ""
+
+
 def fit_tables(report) -> dict[str, pd.DataFrame]:
     """Model name -> (parameter, value, stderr, unit): the fitted parameters of S, E and each
-    A_p, the derived breakpoints, and the per-unit gains and offsets (derived, natural units)."""
-    rows = [(n, float(v), float(e), "") for n, v, e in zip(report.fit.names, report.fit.values,
-                                                          report.fit.stderr)
+    A_p, the derived breakpoints (in degrees, as the figures are), and the per-unit gains
+    ("1": dimensionless) and offsets (deg)."""
+    models = report.models
+    rows = [(n, float(v), float(e), _parameter_unit(models, n))
+            for n, v, e in zip(report.fit.names, report.fit.values, report.fit.stderr)
             if not n.startswith("units.")]
     for n, d in report.derived.items():
         if isinstance(d, dict) and "value" in d and (n.startswith("units.") or "breakpoint" in n):
-            rows.append((n, float(d["value"]), float(d.get("stderr", float("nan"))),
-                         str(d.get("unit", ""))))
+            value, se = float(d["value"]), float(d.get("stderr", float("nan")))
+            unit = str(d.get("unit", "")) or "1"
+            if unit == "rad":
+                value, se, unit = float(np.rad2deg(value)), float(np.rad2deg(se)), "deg"
+            rows.append((n, value, se, unit))
     out: dict[str, list] = {}
     for n, v, e, u in rows:
         out.setdefault(_group_of(n), []).append({"parameter": n, "value": v, "stderr": e, "unit": u})

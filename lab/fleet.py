@@ -293,7 +293,9 @@ def fleet_calibrate(opts: Options, *, log=None, starter=None, prompt=None,
             return cf.side_from_dict(d, n, f"{JOURNAL}: {robot}.{which}")
         if (robot, which) == (ref[1], "emitter"):
             return cf.Side(np.asarray(models.emitter_gain if models.emitter_gain is not None
-                                      else np.ones(n), float), np.zeros(n))
+                                      else np.ones(n), float),
+                           np.asarray(models.emitter_offset_rad if models.emitter_offset_rad
+                                      is not None else np.zeros(n), float))
         known = [cf.side_from_dict(v, n, JOURNAL) for k, v in journal["sides"].items()
                  if k.endswith("." + which)]
         return cf.median_side(known, n)

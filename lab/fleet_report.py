@@ -112,7 +112,8 @@ def pair_errors(fleet: Fleet, world_path: str, seed: int = 0, pairs: int = SAMPL
     shared = dataclasses.replace(
         fleet.shapes, sensor_gain=np.asarray(fleet.median["sensor_gain"], float),
         sensor_offset_rad=np.radians(np.asarray(fleet.median["sensor_offset_deg"], float)),
-        emitter_gain=np.asarray(fleet.median["emitter_gain"], float))
+        emitter_gain=np.asarray(fleet.median["emitter_gain"], float),
+        emitter_offset_rad=np.radians(np.asarray(fleet.median["emitter_skew_deg"], float)))
     res = {m: {f: [] for f in ("fleet", "shared")} for m in ("paper", "ml")}
     sample = []
     for _ in range(pairs):

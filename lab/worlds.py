@@ -92,7 +92,7 @@ def derived_world_text(base: str, overrides: dict[str, Any], relative_to: Path |
 
 def world_models(world, observation=None, adc_ceiling=None):
     """The analysis ModelSet of an emulated world's truth: its sensor, emitter and amplitude
-    constants, platform, per-unit gains and sensor skews, and ``observation`` (default: the
+    constants, platform, per-unit gains and skews, and ``observation`` (default: the
     world's own pipeline as an observation model)."""
     from analysis.models import (FirmwareStatistic, Gaussian, ModelSet, OffsetInverseSquare,
                                  PaperEmitter, PaperSensor)
@@ -115,7 +115,8 @@ def world_models(world, observation=None, adc_ceiling=None):
                     amps, noise=observation, adc_ceiling=adc_ceiling,
                     sensor_gain=np.asarray(world.units.sensor_gain, float),
                     emitter_gain=np.asarray(world.units.emitter_gain, float),
-                    sensor_offset_rad=world.units.sensor_skew_rad)
+                    sensor_offset_rad=world.units.sensor_skew_rad,
+                    emitter_offset_rad=world.units.emitter_skew_rad)
 
 
 def readings(world, R, theta, phi, rng, power=255):

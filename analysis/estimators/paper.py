@@ -16,18 +16,19 @@ import numpy as np
 from analysis.estimators.common import (
     Estimate, as_matrices, by_power, finish, finite_or_zero, powers_for, screen,
 )
-from analysis.forward import pair_geometry_of, sensor_directions
+from analysis.forward import emitter_skews, pair_geometry_of, sensor_directions
 from analysis.platform import wrap_angle
 
 
-def bearing_and_heading(L: np.ndarray, platform, sensor_offset_rad=None):
-    """Eqs. 5-10: (theta, phi) in rad from the row and column sums of L (..., n, n)."""
+def bearing_and_heading(L: np.ndarray, platform, sensor_offset_rad=None, emitter_offset_rad=None):
+    """Eqs. 5-10: (theta, phi) in rad from the row and column sums of L (..., n, n), each
+    sum weighting the direction its unit points in (psi plus the unit's offset, if known)."""
     S = np.einsum("...ij->...i", L)   # einsum: ~3x faster than sum over the small axes
     T = np.einsum("...ij->...j", L)
     sdir = sensor_directions(platform, sensor_offset_rad)
-    psi = platform.angles
+    edir = platform.angles + emitter_skews(platform, emitter_offset_rad)
     theta = np.arctan2(S @ np.sin(sdir), S @ np.cos(sdir))
-    arg_phi = np.arctan2(T @ np.sin(psi), T @ np.cos(psi))
+    arg_phi = np.arctan2(T @ np.sin(edir), T @ np.cos(edir))
     phi = wrap_angle(theta + np.pi - arg_phi)
     return wrap_angle(theta), phi
 
@@ -73,8 +74,9 @@ def _estimate(L, models, power) -> Estimate:
     Lc = finite_or_zero(L, flag)
     Lc = _calibrated(Lc, models)
     offset = getattr(models, "sensor_offset_rad", None)
+    eoffset = getattr(models, "emitter_offset_rad", None)
 
-    theta, phi = bearing_and_heading(Lc, platform, offset)
+    theta, phi = bearing_and_heading(Lc, platform, offset, eoffset)
 
     flat = Lc.reshape(batch + (n * n,))
     k = flat.argmax(axis=-1)
@@ -84,7 +86,8 @@ def _estimate(L, models, power) -> Estimate:
     # far field (eqs. 13-16): r_ij parallel to R
     sdir = sensor_directions(platform, offset)
     alpha0 = wrap_angle(theta - sdir[pi_])
-    beta0 = wrap_angle(theta + np.pi - phi - platform.angles[pj])
+    beta0 = wrap_angle(theta + np.pi - phi - platform.angles[pj]
+                       - emitter_skews(platform, eoffset)[pj])
     se0 = np.real(models.sensor(alpha0) * models.emitter(beta0))
     with np.errstate(divide="ignore", invalid="ignore"):
         r_far = by_power(models.inverse_amplitude, np.where(se0 > 0, lam / se0, np.nan), power)
@@ -92,7 +95,7 @@ def _estimate(L, models, power) -> Estimate:
 
     # refinement (eqs. 11-12, 17-18): the pair's geometry at R0
     alpha, beta, _, rhat = pair_geometry_of(
-        platform, np.where(np.isfinite(R0), R0, 1.0), theta, phi, pi_, pj, offset)
+        platform, np.where(np.isfinite(R0), R0, 1.0), theta, phi, pi_, pj, offset, eoffset)
     se = np.real(models.sensor(alpha) * models.emitter(beta))
     with np.errstate(divide="ignore", invalid="ignore"):
         r = by_power(models.inverse_amplitude, np.where(se > 0, lam / se, np.nan), power)

@@ -58,13 +58,23 @@ def test_c3_bearing_biased_negative():
 
 
 def test_c4_heading_larger_than_bearing():
-    h = positions(CIRCLE, 0.0, mean_abs=np.full(CIRCLE.size, 4.0), col="phi_deg")
-    b = positions(CIRCLE, 0.0, mean_abs=np.full(CIRCLE.size, 2.0), col="theta_deg")
+    h = positions(CIRCLE, 0.0, sd=1.0, mean_abs=np.full(CIRCLE.size, 4.0), col="phi_deg")
+    b = positions(CIRCLE, 0.0, sd=0.5, mean_abs=np.full(CIRCLE.size, 2.0), col="theta_deg")
     ok = C.heading_larger_than_bearing(h, b)
     assert ok.holds and ok.value == pytest.approx(2.0)
+    assert "ratio 2.00" in ok.detail and "1.00 vs 0.50 deg" in ok.detail
     bad = C.heading_larger_than_bearing(b, h)
     assert not bad.holds and bad.value == pytest.approx(0.5)
     assert not C.heading_larger_than_bearing(h.iloc[:0], b).decided
+
+
+def test_c4_is_decided_on_both_the_mean_error_and_the_error_bars():
+    # larger mean |error| but smaller error bars: the paper's words fit neither reading alone
+    h = positions(CIRCLE, 0.0, sd=0.4, mean_abs=np.full(CIRCLE.size, 4.0), col="phi_deg")
+    b = positions(CIRCLE, 0.0, sd=0.8, mean_abs=np.full(CIRCLE.size, 2.0), col="theta_deg")
+    claim = C.heading_larger_than_bearing(h, b)
+    assert not claim.holds and claim.value == pytest.approx(2.0)
+    assert "ratio 0.50" in claim.detail
 
 
 def test_c5_heading_periodicity():

@@ -109,3 +109,12 @@ def test_per_unit_gains_scale_rows_and_columns(published):
     m = dataclasses.replace(published, sensor_gain=sg, emitter_gain=eg)
     L0 = brightness(published, 12.0, 0.3, 2.0)
     np.testing.assert_allclose(brightness(m, 12.0, 0.3, 2.0), L0 * sg[:, None] * eg[None, :])
+
+
+def test_emitter_offsets_round_trip_and_make_the_file_version_2(published):
+    m = dataclasses.replace(published, emitter_offset_rad=np.deg2rad([1, -2, 0, 0.5, 0, 3.0]))
+    d = m.to_dict()
+    assert d["version"] == 2 and d["units"]["emitter_offset_deg"][1] == pytest.approx(-2.0)
+    back = type(m).from_dict(d)
+    np.testing.assert_allclose(back.emitter_offset_rad, m.emitter_offset_rad, atol=1e-15)
+    assert published.to_dict()["version"] == 1 and "units" not in published.to_dict()

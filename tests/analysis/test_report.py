@@ -193,3 +193,18 @@ def test_chromium_renders_every_figure(data, tmp_path):
     assert len(sizes) == 6
     for complete, nw, nh in sizes:
         assert complete and nw > 100 and nh > 100
+
+
+def test_captions_explain_a_constant_firmware_offset_and_ml_below_the_bound():
+    import pandas as pd
+    from analysis.report import caption_notes
+    R = np.arange(6.0, 30.0, 2.0)
+    fw = pd.DataFrame({"estimator": "firmware-2013", "range_cm": R, "mean": 4.0 + 0.1 * np.sin(R),
+                       "count": 50})
+    ml = pd.DataFrame({"estimator": "ml", "range_cm": R, "mean": 0.0, "count": 50,
+                       "rms": np.where(R < 12, 0.9, 1.1), "bound_sd": 1.0})
+    notes = caption_notes("5", pd.concat([fw, ml], ignore_index=True))
+    assert any("near-constant +4.0 cm" in n for n in notes)
+    assert any("below the Cramer-Rao sd at 3 of 12 positions" in n and "10 %" in n for n in notes)
+    spread = fw.assign(mean=np.linspace(-3, 6, R.size))
+    assert caption_notes("5", spread) == []

@@ -91,7 +91,9 @@ def test_the_family_stays_on_family_data():
     report = fit_runs(small_runs(truth, 12), stand_ins=False, observation="gaussian")
     assert set(report.model_choice.chosen.values()) == {"family"}
     assert report.models.sensor_model.family == "paper-sensor"
-    assert report.models.to_dict()["version"] == 1
+    # families only: the file is version 2 for its emitter offsets alone
+    assert report.models.to_dict()["version"] == 2
+    assert dataclasses.replace(report.models, emitter_offset_rad=None).to_dict()["version"] == 1
 
 
 def test_choice_in_models_json_and_report(curve_fit, tmp_path):

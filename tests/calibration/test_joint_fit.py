@@ -37,7 +37,8 @@ WORLDS = {
 UNITS_TRUTH = ModelSet(P, PaperSensor(), PaperEmitter(), ModelSet.published().amplitude_models,
                        sensor_gain=np.array([1.1, 0.9, 1.05, 0.95, 1.2, 0.85]),
                        emitter_gain=np.array([0.9, 1.1, 1.0, 1.15, 0.95, 0.92]),
-                       sensor_offset_rad=np.deg2rad([2.5, 1.0, 3.0, 1.5, 2.0, 3.5]))
+                       sensor_offset_rad=np.deg2rad([2.5, 1.0, 3.0, 1.5, 2.0, 3.5]),
+                       emitter_offset_rad=np.deg2rad([-2.0, 1.5, 0.0, 3.0, -1.0, 2.5]))
 
 
 def runs_for(truth, seed):
@@ -97,21 +98,26 @@ def test_per_unit_gains_and_offsets_recovered():
     assert errs["sensor_gain"] < 0.01
     assert errs["emitter_gain"] < 0.01
     assert errs["sensor_offset_deg"] < 0.25
+    assert errs["emitter_offset_deg"] < 0.25
     g = report.models.sensor_gain
     assert abs(np.exp(np.mean(np.log(g))) - 1) < 1e-9       # the gauge
     loaded = ModelSet.from_dict(report.models.to_dict())
     np.testing.assert_allclose(loaded.sensor_offset_rad, report.models.sensor_offset_rad, atol=1e-12)
+    np.testing.assert_allclose(loaded.emitter_offset_rad, report.models.emitter_offset_rad, atol=1e-12)
 
 
 def test_mean_zero_offset_gauge_sums_to_zero():
     offsets = UNITS_TRUTH.sensor_offset_rad - UNITS_TRUTH.sensor_offset_rad.mean()
+    e_offsets = UNITS_TRUTH.emitter_offset_rad - UNITS_TRUTH.emitter_offset_rad.mean()
     truth = ModelSet(P, UNITS_TRUTH.sensor_model, UNITS_TRUTH.emitter_model, UNITS_TRUTH.amplitude_models,
                      sensor_gain=UNITS_TRUTH.sensor_gain, emitter_gain=UNITS_TRUTH.emitter_gain,
-                     sensor_offset_rad=offsets)
+                     sensor_offset_rad=offsets, emitter_offset_rad=e_offsets)
     report = fit_runs(runs_for(truth, 6), stand_ins=False, offset_gauge="mean-zero",
                       observation="gaussian")
     assert abs(report.models.sensor_offset_rad.sum()) < 1e-12
-    assert unit_errors(report, truth)["sensor_offset_deg"] < 0.25
+    assert abs(report.models.emitter_offset_rad.sum()) < 1e-12
+    errs = unit_errors(report, truth)
+    assert errs["sensor_offset_deg"] < 0.25 and errs["emitter_offset_deg"] < 0.25
     assert_close_to_truth(report, truth)
 
 
@@ -208,8 +214,10 @@ def test_explicit_ceiling_overrides_the_estimate():
 
 def test_the_lean_solver_gives_the_same_fit(published_fit, monkeypatch):
     """Every pass on calibration.fitting's lean Levenberg-Marquardt (at the paper's size only the
-    tall passes use it): the truth is recovered as well, and the parameters and their standard
-    errors agree with scipy trf's fit to 1e-3 standard errors."""
+    tall passes use it): the truth is recovered as well, its cost is no higher than scipy trf's,
+    and the parameters agree with trf's to 0.05 standard errors (both stop within 1e-7 of the
+    cost, where the emitter's shape and the emitter offsets trade along a flat valley) and their
+    standard errors to 1 %."""
     from calibration import fitting
 
     truth, frames, by_trf = published_fit
@@ -218,8 +226,10 @@ def test_the_lean_solver_gives_the_same_fit(published_fit, monkeypatch):
     assert_close_to_truth(lean, truth)
     assert lean.fit.success
     assert lean.fit.names == by_trf.fit.names
-    assert np.all(np.abs(lean.fit.values - by_trf.fit.values) < 1e-3 * by_trf.fit.stderr)
-    np.testing.assert_allclose(lean.fit.stderr, by_trf.fit.stderr, rtol=1e-4)
+    chi2_lean, chi2_trf = lean.fit.summary()["chi2"], by_trf.fit.summary()["chi2"]
+    assert chi2_lean <= chi2_trf * (1 + 1e-7)
+    assert np.all(np.abs(lean.fit.values - by_trf.fit.values) < 0.05 * by_trf.fit.stderr)
+    np.testing.assert_allclose(lean.fit.stderr, by_trf.fit.stderr, rtol=1e-2)
 
 
 def test_unheard_rows_are_found_and_do_not_bias_the_noise():
@@ -256,3 +266,30 @@ def test_unheard_rows_are_found_and_do_not_bias_the_noise():
     assert abs(float(report.noise.sd_at(50.0)) / observed - 1) < 0.03
     for name, err in curve_errors(report, truth).items():
         assert err < 0.01, f"{name}: {err:.4f} of the peak"
+
+
+def test_the_fit_tables_carry_units_and_breakpoints_in_degrees(published_fit):
+    from calibration.report import fit_tables
+    _, _, report = published_fit
+    rows = {r["parameter"]: r for t in fit_tables(report).values() for r in t.to_dict("records")}
+    assert rows["amplitude.255.a"]["unit"] == "counts cm^2"
+    assert rows["amplitude.255.r0"]["unit"] == "cm" and rows["amplitude.255.c"]["unit"] == "counts"
+    assert rows["sensor.k"]["unit"] == "rad^4" and rows["sensor.c4"]["unit"] == "rad^-4"
+    bp = rows["sensor.breakpoint"]
+    assert bp["unit"] == "deg"
+    assert bp["value"] == pytest.approx(np.rad2deg(report.derived["sensor.breakpoint"]["value"]))
+    assert rows["units.sensor_gain.0"]["unit"] == "1"
+    assert rows["units.emitter_offset_deg.3"]["unit"] == "deg"
+    assert all(r["unit"] for r in rows.values())
+
+
+def test_fig_4_draws_the_expected_reading_beside_the_noise_free_model(published_fit):
+    from calibration.figures import figures
+    _, _, report = published_fit
+    figs = figures(report)
+    for key in ("4a", "4b", "4c"):
+        labels = [line.get_label() for line in figs[key].axes[0].get_lines()]
+        assert any(lab.startswith("expected reading") for lab in labels), (key, labels)
+        assert any("noise-free" in lab for lab in labels), (key, labels)
+    top = figs["4c"].axes[0].child_axes          # the paper's R above r
+    assert any("$R$ (cm)" in a.get_xlabel() for a in top)

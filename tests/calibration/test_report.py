@@ -69,6 +69,8 @@ def test_joint_jacobian_matches_finite_differences():
         x[jm.slices["log_g"]] = rng.normal(0, 0.05, 5)
         x[jm.slices["log_h"]] = rng.normal(0, 0.05, 5)
         x[jm.slices["offset"]] = rng.normal(0, 0.03, jm.slices["offset"].stop - jm.slices["offset"].start)
+        x[jm.slices["e_offset"]] = rng.normal(0, 0.03,
+                                              jm.slices["e_offset"].stop - jm.slices["e_offset"].start)
         J = jm.jacobian(x)
         for k in range(x.size):
             h = 1e-5 * max(1.0, abs(x[k]))

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 
+import numpy as np
 import pytest
 
 from analysis.errors import InputError
-from firmware_sim.world import World
-from lab.worlds import apply_overrides, derived_world_text, to_toml
+from analysis.forward import brightness
+from firmware_sim.physics import brightness_matrix
+from firmware_sim.world import World, load_world
+from lab.worlds import apply_overrides, derived_world_text, to_toml, world_models
 
 
 def test_dotted_keys_and_tables_override_and_the_rest_stays():
@@ -38,3 +42,21 @@ def test_bad_overrides_are_input_errors():
         derived_world_text("droplet-2013.toml", {"noise.sigma": -3.0})
     with pytest.raises(InputError, match="neither a shipped world"):
         derived_world_text("no-such-world.toml", {})
+
+
+def test_an_emitter_offset_turns_that_emitter_as_the_emulator_does():
+    """Emitter j skewed by e_j points at phi + psi_j + e_j: the models' forward model and the
+    emulator's physics agree on a world with emitter skews (and gains and sensor skews)."""
+    base = load_world(None).to_dict()
+    base["units"] = {**base.get("units", {}),
+                     "emitter_skew_deg": [3.0, -2.0, 0.0, 4.5, -1.0, 1.5],
+                     "sensor_skew_deg": [1.0, 0.0, -2.0, 0.5, 0.0, 2.0]}
+    world = World.from_dict(base)
+    models = world_models(world)
+    rng = np.random.default_rng(4)
+    R, th, ph = rng.uniform(8, 30, 60), rng.uniform(-np.pi, np.pi, 60), rng.uniform(-np.pi, np.pi, 60)
+    np.testing.assert_allclose(brightness(models, R, th, ph), brightness_matrix(world, R, th, ph),
+                               rtol=1e-9, atol=1e-9)
+    plain = dataclasses.replace(models, emitter_offset_rad=None)
+    assert np.max(np.abs(brightness(plain, R, th, ph) - brightness(models, R, th, ph))) > 1.0
+

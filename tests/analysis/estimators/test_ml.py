@@ -62,11 +62,12 @@ def test_jacobian_matches_central_differences(published):
 
 
 def test_jacobian_with_units_and_other_families():
-    """Per-unit gains and sensor offsets, a complex-step family, and n = 8."""
+    """Per-unit gains and sensor and emitter offsets, a complex-step family, and n = 8."""
     plat = Platform.regular(8)
     models = ModelSet(plat, SqrtCosine(1.0), CosinePower(0.9, 2.0), {255: Exponential(800.0, 6.0)},
                       sensor_gain=np.linspace(0.8, 1.2, 8), emitter_gain=np.linspace(1.1, 0.9, 8),
-                      sensor_offset_rad=np.deg2rad(np.linspace(-3, 3, 8)))
+                      sensor_offset_rad=np.deg2rad(np.linspace(-3, 3, 8)),
+                      emitter_offset_rad=np.deg2rad(np.linspace(4, -2, 8)))
     rng = np.random.default_rng(12)
     R, th, ph = rng.uniform(6, 25, 200), rng.uniform(-np.pi, np.pi, 200), rng.uniform(-np.pi, np.pi, 200)
     lam, J = brightness_and_jacobian(models, R, th, ph)

@@ -119,6 +119,12 @@ class _Curve:
         return np.asarray(self.values, dtype=float)
 
     @cached_property
+    def knot_slopes(self) -> np.ndarray:
+        """The PCHIP slope at each knot (float64, per unit of ``x``: per rad for the angular
+        kind, per cm for the amplitude kind), as the curve evaluates it."""
+        return self._slopes(self.y)
+
+    @cached_property
     def _pieces(self):
         """(knots, values, slopes) of the piecewise cubic as evaluated (the angular kind's
         mirrored onto [-180, 0] deg, so that no |a| or sign is taken per call)."""

@@ -18,6 +18,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from analysis.estimators.firmware_functions import TableCurve, exported
+from analysis.estimators.firmware_pchip import PchipAmplitudeCurve, PchipAngularCurve
 
 __all__ = ["c_source", "write", "FUNCTIONS", "LEFT_OUT_NOTE"]
 
@@ -55,16 +56,28 @@ def _function(signature: str, body: list[str]) -> list[str]:
 
 def _angular(signature: str, arg: str, curve, table: str) -> tuple[list[str], list[str]]:
     """(file-scope tables, the function) of an angular curve; NaN passes through."""
-    if isinstance(curve, TableCurve):
+    if isinstance(curve, (TableCurve, PchipAngularCurve)):
         body = curve.c_body(arg, table)
         return curve.c_tables(table), _function(signature, body)
     return [], _function(signature, [f"if ({arg} != {arg}) return {arg};"] + curve.c_body(arg))
 
 
+def _amplitude_tables(curves: dict) -> list[str]:
+    """The program-memory tables of the PCHIP amplitude curves (``amplitude_<power>_*``)."""
+    out = []
+    for power, curve in curves.items():
+        if isinstance(curve, PchipAmplitudeCurve):
+            out += curve.c_tables(f"amplitude_{power}")
+    return out
+
+
 def _per_power(signature: str, arg: str, curves: dict, which: str) -> list[str]:
     body = []
     for power, curve in curves.items():
-        lines = getattr(curve, which)(arg)
+        if isinstance(curve, PchipAmplitudeCurve):
+            lines = getattr(curve, which)(arg, f"amplitude_{power}")
+        else:
+            lines = getattr(curve, which)(arg)
         body += [f"if (power == {power}) {{"] + ["\t" + line for line in lines] + ["}"]
     # as the 264557f definitions do at a power they do not know
     body += ['printf("ERROR: Unexpected power: %hhu\\r\\n", power);', "return 0;"]
@@ -97,7 +110,7 @@ def c_source(models, source_name: str = "models.json") -> str:
         "",
     ]
     lines = header + [_PRELUDE]
-    tables = tables_s + tables_e
+    tables = tables_s + tables_e + _amplitude_tables(fns.amplitude_curves)
     if tables:
         lines += tables + [""]
     lines += sensor + emitter

@@ -239,6 +239,8 @@ class ExponentialCurve:
 
 def angular_curve(model, what: str) -> Curve:
     """The float32 program of an angular model; InputError for a kind that cannot be emitted."""
+    from analysis.curves import AngularCurve
+    from analysis.estimators.firmware_pchip import PchipAngularCurve
     from analysis.models import Cosine, CosinePower, PaperEmitter, PaperSensor, SqrtCosine
     if isinstance(model, PaperSensor):
         return PaperSensorCurve(model.c0, model.c4, model.k, model.breakpoint)
@@ -250,6 +252,8 @@ def angular_curve(model, what: str) -> Curve:
         return CosineCurve(model.scale, 0.5)
     if isinstance(model, CosinePower):
         return CosineCurve(model.scale, model.m)
+    if isinstance(model, AngularCurve):
+        return PchipAngularCurve(model, what)
     table = getattr(model, "firmware_table", None)
     if callable(table):
         xs, ys, interpolation = table()
@@ -263,7 +267,11 @@ def angular_curve(model, what: str) -> Curve:
 
 def amplitude_curve(model, what: str):
     """The float32 forward/inverse program of an amplitude model; InputError when unsupported."""
+    from analysis.curves import AmplitudeCurve
+    from analysis.estimators.firmware_pchip import PchipAmplitudeCurve
     from analysis.models import Exponential, InverseSquare, OffsetInverseSquare
+    if isinstance(model, AmplitudeCurve):
+        return PchipAmplitudeCurve(model, what)
     if isinstance(model, OffsetInverseSquare):
         return OffsetInverseSquareCurve(model.a, model.r0, model.c)
     if isinstance(model, InverseSquare):

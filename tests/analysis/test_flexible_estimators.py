@@ -119,15 +119,29 @@ def test_the_design_works_under_flexible_models():
         assert four["curves"][curve] == pytest.approx(0.5 * once["curves"][curve], rel=1e-6)
 
 
-def test_firmware_2013_refuses_a_curve_it_cannot_carry_in_one_line(tmp_path, capsys):
-    """The robot's estimator runs what `firmware-models` can write: a PCHIP curve has no C form
-    yet, so `--method firmware-2013 --models` with one is a one-line refusal, exit 2."""
+def test_firmware_2013_runs_the_pchip_tables_firmware_models_writes(tmp_path, capsys):
+    """The robot's estimator runs what `firmware-models` writes: for PCHIP curves the float32
+    tables and Hermite of `firmware_pchip` (the compiled file is checked against them in
+    tests/calibration/test_firmware_export_pchip.py), per-unit factors left out."""
+    from analysis.estimators.firmware_functions import exported
+    from droplet_firmware import range_algorithms as ra
+    m = curve_world()
     models = tmp_path / "m.json"
-    models.write_text(json.dumps(curve_world().to_dict()))
+    models.write_text(json.dumps(m.to_dict()))
+    rng = np.random.default_rng(8)
+    n = 30
+    R, th, ph = rng.uniform(6, 30, n), rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
+    L = np.clip(np.rint(brightness(m, R, th, ph) + rng.normal(0, 2, (n, 6, 6))), 0, 255)
     table = tmp_path / "L.csv"
-    pd.DataFrame(np.full((2, 36), 50.0), columns=intensity_columns(6)).to_csv(table, index=False)
+    pd.DataFrame(L.reshape(n, 36), columns=intensity_columns(6)).to_csv(table, index=False)
+    out = tmp_path / "est.csv"
     assert main(["estimate", str(table), "--method", "firmware-2013", "--models", str(models),
-                 "-o", str(tmp_path / "est.csv")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "curve-angular" in err[0] and "firmware C" in err[0]
-    assert not (tmp_path / "est.csv").exists()
+                 "-o", str(out)]) == 0
+    assert "left out" in capsys.readouterr().err
+    got = pd.read_csv(out)["est_range_cm"].to_numpy()
+    res = ra.run(ra.matrix_bytes(L), 255, exported(m))
+    want = np.where(res.undefined == 0, res.range_cm.astype(float), np.nan)
+    np.testing.assert_array_equal(got, want)
+    assert np.isfinite(got).sum() > 20
+    # the robot's own constants would give other ranges
+    assert not np.allclose(got, ra.run(ra.matrix_bytes(L), 255).range_cm, equal_nan=True)

@@ -5,7 +5,8 @@ cu-droplet 264557f's estimator calls ``sensor_model``, ``emitter_model`` and
 that defines exactly these four, with the source's signatures, computed from a ModelSet:
 one branch per power the models hold, closed forms for the parametric families and
 program-memory tables (linear interpolation, as `TableCurve` evaluates them) for a
-tabulated curve. Each function is the float32 program of
+tabulated curve, and PCHIP tables (knots, values, slopes; `firmware_pchip`) for the flexible
+curve-angular and curve-amplitude models. Each function is the float32 program of
 ``analysis.estimators.firmware_functions``, so ``estimate --method firmware-2013 --models``
 computes what the rebuilt firmware does.
 

@@ -7,7 +7,8 @@ the other set, `exported(models)`: the functions `calibration.firmware_export` w
 C file for a models.json, each operation rounded to float32 in the order the generated C
 performs it, so that the estimator with ``--models`` computes exactly what the rebuilt
 firmware does. The branch tests are the models' own breakpoints on ``fabsf``; the shapes and
-amplitudes only (the firmware has no place for per-unit gains or sensor offsets).
+amplitudes only (the firmware has no place for per-unit gains or sensor offsets). The flexible
+curves (PCHIP tables) are in `analysis.estimators.firmware_pchip`.
 
 Every function takes and returns np.float32 arrays. ``integer_abs`` says whether a NaN angle
 reaches C's ``abs()`` (converting NaN to int is undefined behaviour in C).

@@ -7,7 +7,8 @@ the other set, `exported(models)`: the functions `calibration.firmware_export` w
 C file for a models.json, each operation rounded to float32 in the order the generated C
 performs it, so that the estimator with ``--models`` computes exactly what the rebuilt
 firmware does. The branch tests are the models' own breakpoints on ``fabsf``; the shapes and
-amplitudes only (the firmware has no place for per-unit gains or sensor offsets).
+amplitudes only (the firmware has no place for per-unit gains or sensor offsets). The flexible
+curves (PCHIP tables) are in `analysis.estimators.firmware_pchip`.
 
 Every function takes and returns np.float32 arrays. ``integer_abs`` says whether a NaN angle
 reaches C's ``abs()`` (converting NaN to int is undefined behaviour in C).
@@ -239,6 +240,8 @@ class ExponentialCurve:
 
 def angular_curve(model, what: str) -> Curve:
     """The float32 program of an angular model; InputError for a kind that cannot be emitted."""
+    from analysis.curves import AngularCurve
+    from analysis.estimators.firmware_pchip import PchipAngularCurve
     from analysis.models import Cosine, CosinePower, PaperEmitter, PaperSensor, SqrtCosine
     if isinstance(model, PaperSensor):
         return PaperSensorCurve(model.c0, model.c4, model.k, model.breakpoint)
@@ -250,6 +253,8 @@ def angular_curve(model, what: str) -> Curve:
         return CosineCurve(model.scale, 0.5)
     if isinstance(model, CosinePower):
         return CosineCurve(model.scale, model.m)
+    if isinstance(model, AngularCurve):
+        return PchipAngularCurve(model, what)
     table = getattr(model, "firmware_table", None)
     if callable(table):
         xs, ys, interpolation = table()
@@ -263,7 +268,11 @@ def angular_curve(model, what: str) -> Curve:
 
 def amplitude_curve(model, what: str):
     """The float32 forward/inverse program of an amplitude model; InputError when unsupported."""
+    from analysis.curves import AmplitudeCurve
+    from analysis.estimators.firmware_pchip import PchipAmplitudeCurve
     from analysis.models import Exponential, InverseSquare, OffsetInverseSquare
+    if isinstance(model, AmplitudeCurve):
+        return PchipAmplitudeCurve(model, what)
     if isinstance(model, OffsetInverseSquare):
         return OffsetInverseSquareCurve(model.a, model.r0, model.c)
     if isinstance(model, InverseSquare):

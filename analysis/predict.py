@@ -83,17 +83,34 @@ def predict_entries(models: ModelSet, R, theta, phi, power) -> np.ndarray:
     return L
 
 
-def predict_table(models: ModelSet, poses: pd.DataFrame, reading: bool = False) -> pd.DataFrame:
-    """The pose table with l_s{i}_e{j} (and with ``reading`` m_s{i}_e{j}) added; see above."""
+def predict_table(models: ModelSet, poses: pd.DataFrame, reading: bool = False,
+                  fleet=None) -> pd.DataFrame:
+    """The pose table with l_s{i}_e{j} (and with ``reading`` m_s{i}_e{j}) added; see above.
+
+    ``fleet`` (an ``analysis.fleet.Fleet``): each row under its own pair's factors (its
+    ``rx_robot``'s sensors, its ``tx_robot``'s emitters; the fleet's median for a robot the
+    fleet lacks, flagged in a ``fleet_flag`` column), the shapes the fleet's."""
     R, th, ph, pw = poses_of(poses, models)
     n = models.platform.n
-    L = predict_entries(models, R, th, ph, pw).reshape(len(R), n * n)
+    flags = None
+    if fleet is None:
+        L = predict_entries(models, R, th, ph, pw).reshape(len(R), n * n)
+    else:
+        from analysis.fleet import FLEET_FLAG_NAMES, pair_groups
+        L = np.empty((len(R), n * n))
+        flags = np.zeros(len(R), int)
+        for rx, tx, idx in pair_groups(poses.reset_index(drop=True)):
+            pair, flag = fleet.pair_models(rx, tx)
+            L[idx] = predict_entries(pair, R[idx], th[idx], ph[idx], pw[idx]).reshape(len(idx), n * n)
+            flags[idx] = flag
     cols = intensity_columns(n)
     out = poses.drop(columns=[c for c in poses.columns if c in cols or c in reading_columns(n)])
     parts = [out.reset_index(drop=True), pd.DataFrame(L, columns=cols)]
     if reading:
         parts.append(pd.DataFrame(np.asarray(models.entry_mean(L), dtype=float).reshape(L.shape),
                                   columns=reading_columns(n)))
+    if flags is not None:
+        parts.append(pd.DataFrame({"fleet_flag": [FLEET_FLAG_NAMES[int(f)] for f in flags]}))
     res = pd.concat(parts, axis=1)
     res.index = poses.index
     return res

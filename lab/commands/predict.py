@@ -16,7 +16,10 @@ DESCRIPTION = (
     "Read a table (CSV or Parquet) with the columns range_cm, theta_deg and phi_deg (and "
     "optionally power, the emitter power byte; 255 without it) and write it back with the "
     "noise-free entries l_s{i}_e{j} of eq. 4 under the models (i = RX sensor, j = TX emitter, "
-    "counts): per-unit gains and sensor offsets included, no ambient, no noise, no ADC ceiling. "
+    "counts): per-unit gains and sensor and emitter offsets included, no ambient, no noise, "
+    "no ADC ceiling. With --fleet, each row under its own robots' factors (its rx_robot's "
+    "sensors, its tx_robot's emitters; a robot the fleet lacks gets the fleet's median, "
+    "flagged in fleet_flag). "
     "With --reading, also the expected reported entry under the models' observation model, "
     "m_s{i}_e{j} (the firmware statistic's mean, ambient and clipping included). Works with "
     "every model kind (the paper's families, the stand-ins, the flexible curves). Other "
@@ -27,6 +30,7 @@ EXAMPLES = """\
 examples:
   droplet-rig predict --models models.json poses.csv -o expected.csv
   droplet-rig predict --models models.json poses.parquet --reading -o expected.parquet
+  droplet-rig predict --fleet fleet/fleet.json pairs.csv -o expected.csv   (rx_robot, tx_robot columns)
 defaults: the published models; power 255 where the table has no power column; CSV on stdout.
 """
 
@@ -39,6 +43,9 @@ def add_arguments(p) -> None:
                         "default: CSV on stdout")
     p.add_argument("--models", metavar="M",
                    help="models.json from `droplet-rig fit` (default: the published constants)")
+    p.add_argument("--fleet", metavar="FLEET.json",
+                   help="`fleet calibrate`'s fleet.json: each row's rx_robot's sensor and "
+                        "tx_robot's emitter factors, the fleet's shapes (leave out --models)")
     p.add_argument("--reading", action="store_true",
                    help="also the expected reading under the models' observation model "
                         "(m_s{i}_e{j})")
@@ -53,8 +60,14 @@ def run(args) -> int:
         if Path(args.output).resolve() == Path(args.poses).resolve():
             raise InputError("the output file must not be the input file")
         check_output_file(args.output, force=args.force)
-    models = ModelSet.load(args.models)
-    out = predict_table(models, read_table(args.poses), reading=args.reading)
+    fleet = None
+    if args.fleet is not None:
+        from analysis.fleet import load_fleet
+        if args.models is not None:
+            raise InputError("--fleet holds the shapes: leave out --models")
+        fleet = load_fleet(args.fleet)
+    models = fleet.shapes if fleet is not None else ModelSet.load(args.models)
+    out = predict_table(models, read_table(args.poses), reading=args.reading, fleet=fleet)
     if args.output is None:
         out.to_csv(sys.stdout, index=False)
         return 0

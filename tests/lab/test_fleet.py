@@ -157,6 +157,39 @@ def test_fleet_estimate_uses_each_rows_pair(tmp_path):
         fleet_estimate(fleet, frame.drop(columns="rx_robot"), L, 255, ESTIMATORS["ml"])
 
 
+def test_fleet_pairs_carry_the_tx_emitter_skews(tmp_path):
+    p = _fleet_file(tmp_path, {1: ([1.0] * 6, [0.0] * 6), 2: ([1.0] * 6, [2.5] * 6)})
+    m, _ = load_fleet(p).pair_models(1, 2)
+    np.testing.assert_allclose(np.degrees(m.emitter_offset_rad), 2.5)
+    np.testing.assert_allclose(np.degrees(m.sensor_offset_rad), 0.0, atol=1e-12)
+
+
+def test_predict_fleet_uses_each_rows_pair(tmp_path, capsys):
+    from analysis.forward import brightness
+    from analysis.table import intensity_columns
+    from lab.cli import main
+    p = _fleet_file(tmp_path, {1: ([1.0] * 6, [0.0] * 6), 2: ([1.3] * 6, [1.0] * 6),
+                               3: ([0.8] * 6, [-2.0] * 6)})
+    fleet = load_fleet(p)
+    poses = pd.DataFrame({"range_cm": [15.0, 15.0, 20.0], "theta_deg": [10.0, 10.0, -40.0],
+                          "phi_deg": [170.0, 170.0, 90.0], "rx_robot": [2, 3, 2],
+                          "tx_robot": [3, 2, 99]})
+    src = tmp_path / "pairs.csv"
+    poses.to_csv(src, index=False)
+    out = tmp_path / "expected.csv"
+    assert main(["predict", "--fleet", str(p), str(src), "-o", str(out)]) == 0
+    got = pd.read_csv(out)
+    cols = intensity_columns(6)
+    for k, (a, b) in enumerate([(2, 3), (3, 2), (2, 99)]):
+        want = brightness(fleet.pair_models(a, b)[0], poses.range_cm[k],
+                          np.radians(poses.theta_deg[k]), np.radians(poses.phi_deg[k]))
+        np.testing.assert_allclose(got.loc[k, cols].to_numpy(float), want.reshape(-1), rtol=1e-12)
+    assert got["fleet_flag"].tolist() == ["ok", "ok", "unknown_tx"]
+    assert not np.allclose(got.loc[0, cols], got.loc[1, cols])
+    assert main(["predict", "--fleet", str(p), "--models", str(p), str(src)]) == 2
+    assert "leave out --models" in capsys.readouterr().err
+
+
 def test_load_fleet_refuses_bad_files(tmp_path):
     p = tmp_path / "f.json"
     p.write_text("{}")

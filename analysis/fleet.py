@@ -202,3 +202,15 @@ def fleet_bound(fleet: Fleet, frame: pd.DataFrame, R, theta, phi, power):
         for k in out:
             out[k][idx] = np.asarray(getattr(b, k))
     return CRLB(**out)
+
+
+def models_and_fleet(models_path, fleet_path) -> tuple[ModelSet, Fleet | None]:
+    """The models a command estimates or predicts with: the fleet's shapes with ``--fleet``
+    (which then holds them: a ``--models`` beside it is an InputError), else ``--models``'s
+    file (None: the published constants)."""
+    if fleet_path is None:
+        return ModelSet.load(models_path), None
+    if models_path is not None:
+        raise InputError("--fleet holds the shapes: leave out --models")
+    fleet = load_fleet(fleet_path)
+    return fleet.shapes, fleet

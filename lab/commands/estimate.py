@@ -14,7 +14,7 @@ from analysis.errors import InputError
 from analysis.estimators import ESTIMATORS, FLAG_NAMES, Flag
 from analysis.estimators.common import REPORTABLE_MAX, above_ceiling
 from analysis.files import check_output_file
-from analysis.models import ModelSet
+from analysis.fleet import models_and_fleet
 from analysis.table import (intensity_columns, matrices_from_frame, read_table, table_format,
                             write_table)
 
@@ -199,13 +199,7 @@ def run(args) -> int:
         if Path(args.output).resolve() == Path(args.input).resolve():
             raise InputError("the output file must not be the input file")
         check_output_file(args.output, force=args.force)
-    fleet = None
-    if args.fleet is not None:
-        from analysis.fleet import load_fleet
-        if args.models is not None:
-            raise InputError("--fleet holds the shapes: leave out --models")
-        fleet = load_fleet(args.fleet)
-    models = fleet.shapes if fleet is not None else ModelSet.load(args.models)
+    models, fleet = models_and_fleet(args.models, args.fleet)
     df = _read_input(args.input)
     n = models.platform.n
     matrices_from_frame(df.iloc[:0] if _numeric(df, n) else df, n)   # the columns' errors

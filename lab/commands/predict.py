@@ -7,7 +7,7 @@ from pathlib import Path
 
 from analysis.errors import InputError
 from analysis.files import check_output_file
-from analysis.models import ModelSet
+from analysis.fleet import models_and_fleet
 from analysis.table import read_table, table_format, write_table
 
 NAME = "predict"
@@ -60,13 +60,7 @@ def run(args) -> int:
         if Path(args.output).resolve() == Path(args.poses).resolve():
             raise InputError("the output file must not be the input file")
         check_output_file(args.output, force=args.force)
-    fleet = None
-    if args.fleet is not None:
-        from analysis.fleet import load_fleet
-        if args.models is not None:
-            raise InputError("--fleet holds the shapes: leave out --models")
-        fleet = load_fleet(args.fleet)
-    models = fleet.shapes if fleet is not None else ModelSet.load(args.models)
+    models, fleet = models_and_fleet(args.models, args.fleet)
     out = predict_table(models, read_table(args.poses), reading=args.reading, fleet=fleet)
     if args.output is None:
         out.to_csv(sys.stdout, index=False)

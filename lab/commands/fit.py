@@ -14,7 +14,7 @@ NAME = "fit"
 HELP = "fit the sensor, emitter, amplitude and noise models (and per-unit gains) to sweep runs"
 DESCRIPTION = (
     "Fit the paper's model families (S, E and one A per emitter power) and per-unit gains and "
-    "sensor offsets jointly to every entry of every matrix of the given run directories "
+    "sensor and emitter offsets jointly to every entry of every matrix of the given run directories "
     "(sensor, emitter, amplitude, amplitude-low sweeps), with saturated, tiny and outlying "
     "entries cut, then the noise model and the stand-ins (cos, sqrt(cos), cos^m, 1/r^2, exp); "
     "then flexible shape-constrained curves for each factor, each factor's kind chosen by "
@@ -41,10 +41,10 @@ def add_arguments(p) -> None:
     p.add_argument("--adc-ceiling", type=float, metavar="COUNTS",
                    help="entry counts at which readings saturate (default: estimated from the data)")
     p.add_argument("--no-units", action="store_true",
-                   help="fit no per-unit gains or sensor offsets (all units identical)")
+                   help="fit no per-unit gains or offsets (all units identical)")
     p.add_argument("--offset-gauge", choices=("free", "mean-zero"), default="free",
-                   help="per-sensor offsets: all free (default; S is even, so a common offset is "
-                        "observable) or constrained to mean zero")
+                   help="per-sensor and per-emitter offsets: all free (default; S and E are even, "
+                        "so a common offset is observable) or each set constrained to mean zero")
     p.add_argument("--no-stand-ins", action="store_true", help="skip the stand-in comparison")
     p.add_argument("--no-flexible", action="store_true",
                    help="keep the paper's families without fitting the flexible curves and "

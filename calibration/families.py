@@ -173,9 +173,12 @@ AMPLITUDE_STAND_INS = ("inverse-square", "exp")
 
 # --- the flexible kind: monotone cubic curves through free knot values ------------------------
 
-#: Where the flexible S and E place their knots (deg): every 7.5 deg to 90, every 15 deg behind
-#: (all on one 7.5-deg grid, so evaluation needs no search: analysis.curves).
-ANGLE_KNOTS_DEG = tuple(7.5 * k for k in range(13)) + (105.0, 120.0, 135.0, 150.0, 165.0, 180.0)
+#: Where the flexible S and E place their knots (deg): every 7.5 deg to 90, every 2.5 deg from
+#: 82.5 to 95 (a bare LED's or phototransistor's pattern falls fastest towards the package's
+#: edge at 90 deg: cos^m with m < 1 has an infinite slope there), every 15 deg behind (all on
+#: one 2.5-deg grid, so evaluation needs no search: analysis.curves).
+ANGLE_KNOTS_DEG = tuple(sorted({7.5 * k for k in range(13)} | {85.0, 87.5, 92.5, 95.0}
+                               | {105.0, 120.0, 135.0, 150.0, 165.0, 180.0}))
 #: A knot's value (an amplitude decrement) is a free parameter only where at least this many
 #: fitted entries lie within one knot spacing of its knot; elsewhere it is held at its start,
 #: the family fit's (beyond the entries the family's form is the better guess than a straight

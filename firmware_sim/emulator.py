@@ -100,8 +100,9 @@ class Rig:
         self._key_seq = 0
         self.droplet.keyer = self.measurement_key
         self._gap_clock = self.pacer is None and self.droplet.gap_sensitive
-        self.faults = {"gantry": SerialFaults(gf, fg),
-                       "droplet": SerialFaults(self.world.faults.droplet, fd)}
+        self.faults = {"gantry": SerialFaults(gf, fg, self._gantry_context),
+                       "droplet": SerialFaults(self.world.faults.droplet, fd,
+                                               self._droplet_context)}
         self._devices = {"gantry": self.gantry, "droplet": self.droplet}
         self._connected = {d: True for d in DEVICES}
         self._active_wall: float | None = None   # virtual mode: wall time of the last activity
@@ -140,13 +141,32 @@ class Rig:
         """The true (R_cm, theta_rad, phi_rad) from the gantry's actual axes."""
         return mount_pose(self.world.gantry, *self.gantry.actual_position())
 
+    def _at(self) -> tuple[int, ...]:
+        """The gantry's actual position in KEY_UNITS."""
+        return tuple(int(round(v * KEY_UNITS)) for v in self.gantry.actual_position())
+
+    def _gantry_context(self) -> tuple[int, ...]:
+        """The context of the gantry line's faults: the gantry's position. The lines a host
+        exchanges with the gantry standing at a point are numbered from the first one there,
+        so a resumed run that comes back to the point meets the uninterrupted run's faults."""
+        return tuple(v + KEY_OFFSET for v in self._at())
+
+    def _droplet_context(self) -> tuple[int, ...]:
+        """The context of the Droplet line's faults: the measurement request the line goes
+        with, as `measurement_key` numbers it (the pair, the position, the number of requests
+        made there so far), so a request at a point meets the faults the same request met
+        in the uninterrupted run."""
+        at = self._at()
+        seq = self._key_seq if at == self._key_at else 0
+        return (*self.mounted, *(v + KEY_OFFSET for v in at), seq)
+
     def measurement_key(self) -> list[int]:
         """The key of one measurement request's randomness: (the seed, the pair mounted, the
         gantry's position, the request's number since the gantry came to that position). A
         host that resumes a run re-homes and returns to the point it measures next, so the
         same request at the same point draws the same numbers as in the uninterrupted run;
         a counter of requests since the rig started would not survive the restart."""
-        at = tuple(int(round(v * KEY_UNITS)) for v in self.gantry.actual_position())
+        at = self._at()
         if at != self._key_at:
             self._key_at, self._key_seq = at, 0
         seq = self._key_seq
@@ -162,9 +182,18 @@ class Rig:
                 return False
             if self._gap_clock:
                 self._credit_idle()
-            data, vanish = self.faults[device].inbound(bytes(data))
-            if data:
-                self._emit(device, self._devices[device].feed(data))
+            # line by line: each line meets the faults of the context it arrives in, after
+            # the line before it reached the device, however the transport cut the stream
+            data = bytes(data)
+            vanish = False
+            start = 0
+            while start < len(data) and not vanish:
+                end = data.find(b"\n", start)
+                end = len(data) if end < 0 else end + 1
+                got, vanish = self.faults[device].inbound(data[start:end])
+                if got:
+                    self._emit(device, self._devices[device].feed(got))
+                start = end
             self._note_active()
             return vanish
 

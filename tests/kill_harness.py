@@ -26,7 +26,11 @@ STAMP_COLUMNS = ("t_virtual_s", "t_wall_s")
 STAMP_KEYS = {"t_wall_s", "wall_s", "started", "ended", "created", "pid", "time", "timestamp",
               "duration_s", "elapsed_s", "provenance", "out", "path", "dir", "run", "resume",
               "resumes", "sessions", "rig_time_killed_s", "written", "seconds", "rig_time_s",
-              "pace", "command_line"}
+              "pace", "command_line", "generated", "wall_time_s"}
+
+
+#: exit statuses of a command that ran to its end (3: a sweep with measurements failed for good)
+ENDED = (0, 3)
 
 
 def small_calibrate_main(argv: list[str]) -> int:
@@ -112,7 +116,7 @@ def run_with_kills(first: list[str], again: list[str], out: Path, kills: int, se
     """Run ``first`` (then ``again``, the resume, once ``out`` exists) and SIGKILL it
     ``kills`` times at seeded random moments after a sweep session has begun, then run it to
     the end. Returns the number of kills that landed (a run that finishes first is not
-    killed: the next kill goes to the next run). The command must end 0 at the end."""
+    killed: the next kill goes to the next run). The command must end in ENDED."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     rng = np.random.default_rng(seed)
     landed = 0
@@ -131,7 +135,7 @@ def run_with_kills(first: list[str], again: list[str], out: Path, kills: int, se
                 os.kill(proc.pid, signal.SIGKILL)
                 proc.wait()
                 landed += 1
-            elif proc.returncode != 0:
+            elif proc.returncode not in ENDED:
                 raise AssertionError(f"{cmd} failed: {proc.stderr.read().decode()}")
         finally:
             if proc.poll() is None:
@@ -139,7 +143,7 @@ def run_with_kills(first: list[str], again: list[str], out: Path, kills: int, se
                 proc.wait()
             proc.stderr.close()
     done = subprocess.run(again, capture_output=True, env=env, cwd=cwd, timeout=timeout_s)
-    if done.returncode != 0:
+    if done.returncode not in ENDED:
         raise AssertionError(f"{again} failed: {done.stderr.decode()}")
     return landed
 
@@ -188,7 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     first, _ = commands(args.command, ref, tmp, args.seed, args.fault, args.world)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     t0 = time.monotonic()
-    subprocess.run(first, check=True, env=env, cwd=tmp, capture_output=True)
+    ref_run = subprocess.run(first, env=env, cwd=tmp, capture_output=True)
+    if ref_run.returncode not in ENDED:
+        raise AssertionError(ref_run.stderr.decode())
     print(f"uninterrupted: {time.monotonic() - t0:.1f} s")
     first, again = commands(args.command, out, tmp, args.seed, args.fault, args.world)
     landed = run_with_kills(first, again, out, args.kills, args.kill_seed, cwd=tmp)

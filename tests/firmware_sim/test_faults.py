@@ -193,3 +193,81 @@ def test_pty_port_vanishes_and_returns():
         assert b"Grbl 1.1h" in out and out.endswith(b"[MSG:'$H'|'$X' to unlock]\r\n")
         g.write(b"?")
         assert g.readline().startswith(b"<Alarm|")
+
+
+# --- keyed draws: the faults a byte meets depend on what it is --------------
+
+def test_faults_do_not_depend_on_how_the_stream_is_cut():
+    data = b"".join(b"line %04d of the device, some text to corrupt\r\n" % i for i in range(300))
+    cuts = np.sort(np.random.default_rng(9).choice(len(data), 120, replace=False))
+    outs, ins = [], []
+    for pieces in ([data], np.split(np.frombuffer(data, np.uint8), cuts)):
+        f = SerialFaults(spec(serial_corrupt=0.01, serial_drop=0.01, reply_loss=0.05),
+                         np.random.default_rng(12))
+        got = b""
+        for p in pieces:
+            f.outbound(bytes(p), 0.0)
+            got += f.release(0.0)
+        outs.append(got)
+        ins.append(b"".join(f.inbound(bytes(p))[0] for p in pieces))
+    assert outs[0] == outs[1] and ins[0] == ins[1]
+    assert outs[0] != data and ins[0] != data                     # faults were met
+
+
+def test_the_same_line_in_another_context_meets_other_faults():
+    ctx = [(1,)]
+    f = SerialFaults(spec(serial_corrupt=0.05), np.random.default_rng(3), lambda: ctx[0])
+    line = b"x" * 400 + b"\n"
+    first = f.inbound(line)[0]
+    ctx[0] = (2,)
+    other = f.inbound(line)[0]
+    ctx[0] = (1,)
+    again = f.inbound(line)[0]        # context 1's second line: not a replay of its first
+    assert len({first, other, again}) == 3
+    g = SerialFaults(spec(serial_corrupt=0.05), np.random.default_rng(3), lambda: (1,))
+    assert g.inbound(line)[0] == first                    # a restarted device: the same faults
+
+
+PAPER_IDEAL = os.path.join(os.path.dirname(__file__), "..", "..", "data", "worlds",
+                           "paper-ideal.toml")
+
+
+def _settle(rig):
+    while rig.step():
+        pass
+
+
+def _requests_at(rig, x_mm, n=12):
+    """Move to X, then send n measurement requests one at a time: what the host reads."""
+    rig.feed("gantry", b"G0 X%.3f\n" % x_mm)
+    _settle(rig)
+    rig.read("gantry")
+    got = []
+    for _ in range(n):
+        rig.feed("droplet", b"rnb_c 255\n")
+        _settle(rig)
+        got.append(rig.read("droplet"))
+    return got
+
+
+def test_a_restarted_rig_meets_the_same_faults_at_the_same_point():
+    """The resume case: a rig that went elsewhere first and a fresh one that comes straight
+    to the point read the same bytes there (noise and serial faults alike)."""
+    faults = ["droplet.serial_corrupt=0.01", "droplet.serial_drop=0.005",
+              "gantry.serial_corrupt=0.01"]
+    rigs = []
+    for visits in ((-40.0, -100.0), (-100.0,)):
+        rig = Rig(world=PAPER_IDEAL, seed=3, faults=faults)
+        _settle(rig)
+        rig.read("droplet")
+        rig.feed("gantry", b"$H\n")
+        _settle(rig)
+        rig.read("gantry")
+        rigs.append([_requests_at(rig, x) for x in visits][-1])
+    uninterrupted, resumed = rigs
+    assert uninterrupted == resumed
+    clean = Rig(world=PAPER_IDEAL, seed=3)
+    _settle(clean)
+    clean.feed("gantry", b"$H\n")
+    _settle(clean)
+    assert _requests_at(clean, -100.0) != resumed          # the faults were met

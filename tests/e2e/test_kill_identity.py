@@ -1,0 +1,77 @@
+"""SIGKILL at seeded random moments, then resume: the resumed output is bit-identical to the
+uninterrupted run's (the rows of every run, models.json, summary.json, design.json), with
+stamps stripped (timestamps, durations, pids, paths, rig time: tests/kill_harness.py).
+A sweep is tested in tests/reliability/test_kills.py; the faults a resumed rig meets in
+tests/firmware_sim/test_faults.py (a sweep under faults is not repeatable to the bit even
+uninterrupted: docs/reliability.md).
+
+The 20-kill versions: ``python -m tests.kill_harness sweep|calibrate|reproduce --kills 20
+--dir DIR`` (docs/reliability.md)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+
+import pytest
+
+from tests.kill_harness import ENDED, ROOT, commands, differences, run_with_kills
+
+
+def _straight(command, tmp_path, seed, faults=()):
+    ref = tmp_path / "straight"
+    first, _ = commands(command, ref, tmp_path, seed, list(faults))
+    done = subprocess.run(first, capture_output=True, cwd=tmp_path, timeout=600,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert done.returncode in ENDED, done.stderr.decode()
+    return ref
+
+
+def _killed(command, tmp_path, seed, kills, kill_seed, faults=(), window_s=(0.0, 1.5)):
+    out = tmp_path / "killed"
+    first, again = commands(command, out, tmp_path, seed, list(faults))
+    landed = run_with_kills(first, again, out, kills, kill_seed, cwd=tmp_path,
+                            window_s=window_s)
+    assert landed >= 1
+    return out
+
+
+@pytest.mark.heavy
+def test_calibrate_killed_and_resumed_is_bit_identical(tmp_path):
+    ref = _straight("calibrate", tmp_path, 5)
+    out = _killed("calibrate", tmp_path, 5, 2, 3, window_s=(0.0, 4.0))
+    assert differences(ref, out) == []
+
+
+@pytest.mark.heavy
+def test_reproduce_killed_and_rerun_is_bit_identical(tmp_path):
+    ref = _straight("reproduce", tmp_path, 5)
+    out = _killed("reproduce", tmp_path, 5, 2, 4, window_s=(0.0, 3.0))
+    assert differences(ref, out) == []
+
+
+def test_differences_sees_a_changed_row_and_a_changed_model(tmp_path):
+    """The comparison can fail: one reading changed, one fitted value changed."""
+    import json
+    import pyarrow.parquet as pq
+    from rig.runstore import part_files
+    faults = ()
+    ref = _straight("sweep", tmp_path, 7, faults)
+    other = tmp_path / "other"
+    subprocess.run(["cp", "-a", str(ref), str(other)], check=True)
+    assert differences(ref, other) == []
+    (other / "models.json").write_text(json.dumps({"fit": {"S": 1.0}}))
+    (ref / "models.json").write_text(json.dumps({"fit": {"S": 1.0, "seconds": 3}}))
+    assert differences(ref, other) == []                    # a duration is a stamp
+    (other / "models.json").write_text(json.dumps({"fit": {"S": 1.5}}))
+    assert differences(ref, other) == ["models.json differs: ['fit']"]
+    (other / "models.json").write_text(json.dumps({"fit": {"S": 1.0}}))
+    part = part_files(other)[0]
+    table = pq.read_table(part)
+    col = table.column("l_s0_e0").to_pylist()
+    col[0] = (col[0] or 0) + 1
+    table = table.set_column(table.schema.get_field_index("l_s0_e0"), "l_s0_e0",
+                             __import__("pyarrow").array(col, table.column("l_s0_e0").type))
+    pq.write_table(table, part, write_page_checksum=True)
+    got = differences(ref, other)
+    assert len(got) == 1 and "rows differ (144 vs 144, 1 rows)" in got[0]

@@ -74,7 +74,7 @@ def differences(a: Path, b: Path,
                 files=("models.json", "summary.json", "design.json")) -> list[str]:
     """What differs between two outputs: the rows of each run, and ``files``, stamps stripped.
     Empty when they are bit-identical."""
-    out = []
+    out = [f"{p}: no run in it" for p in (a, b) if not run_dirs(p)]
     ra, rb = [p.relative_to(a) for p in run_dirs(a)], [p.relative_to(b) for p in run_dirs(b)]
     if ra != rb:
         out.append(f"run directories differ: {ra} vs {rb}")
@@ -110,24 +110,35 @@ def _sessions(out: Path) -> int:
     return n
 
 
+def rounds_done(out: Path) -> int:
+    """Runs under ``out`` whose stop.json says complete (a calibrate's measured rounds)."""
+    n = 0
+    for stop in out.rglob("stop.json"):
+        try:
+            n += json.loads(stop.read_text()).get("status") == "complete"
+        except (OSError, ValueError):
+            pass
+    return n
+
+
 def run_with_kills(first: list[str], again: list[str], out: Path, kills: int, seed: int,
                    *, cwd: Path, window_s: tuple[float, float] = (0.0, 1.5),
-                   timeout_s: float = 600.0) -> int:
+                   timeout_s: float = 600.0, moment=_sessions) -> int:
     """Run ``first`` (then ``again``, the resume, once ``out`` exists) and SIGKILL it
-    ``kills`` times at seeded random moments after a sweep session has begun, then run it to
-    the end. Returns the number of kills that landed (a run that finishes first is not
+    ``kills`` times at seeded random moments, each within ``window_s`` after ``moment(out)``
+    grew (by default: after a sweep session began), then run it to the end. Returns the number of kills that landed (a run that finishes first is not
     killed: the next kill goes to the next run). The command must end in ENDED."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     rng = np.random.default_rng(seed)
     landed = 0
     for _ in range(kills):
         cmd = again if out.exists() else first
-        before = _sessions(out) if out.exists() else 0
+        before = moment(out) if out.exists() else 0
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 env=env, cwd=cwd)
         try:
             end = time.monotonic() + 120
-            while (not out.exists() or _sessions(out) <= before) and proc.poll() is None \
+            while (not out.exists() or moment(out) <= before) and proc.poll() is None \
                     and time.monotonic() < end:
                 time.sleep(0.01)
             time.sleep(rng.uniform(*window_s))
@@ -184,6 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kill-seed", type=int, default=20240607)
     ap.add_argument("--fault", action="append", default=[])
     ap.add_argument("--world", default=None)
+    ap.add_argument("--between-rounds", action="store_true",
+                    help="calibrate: kill just after a round is measured (at its fit), not "
+                         "in the middle of a round")
     ap.add_argument("--dir", required=True, help="scratch directory (new)")
     args = ap.parse_args(argv)
     tmp = Path(args.dir).resolve()
@@ -197,7 +211,11 @@ def main(argv: list[str] | None = None) -> int:
         raise AssertionError(ref_run.stderr.decode())
     print(f"uninterrupted: {time.monotonic() - t0:.1f} s")
     first, again = commands(args.command, out, tmp, args.seed, args.fault, args.world)
-    landed = run_with_kills(first, again, out, args.kills, args.kill_seed, cwd=tmp)
+    if args.between_rounds:
+        landed = run_with_kills(first, again, out, args.kills, args.kill_seed, cwd=tmp,
+                                window_s=(0.0, 0.5), moment=rounds_done)
+    else:
+        landed = run_with_kills(first, again, out, args.kills, args.kill_seed, cwd=tmp)
     diff = differences(ref, out)
     print(f"{args.command}: {landed} kills landed; " +
           ("bit-identical" if not diff else "DIFFERENT: " + "; ".join(diff)))

@@ -15,7 +15,8 @@ import subprocess
 
 import pytest
 
-from tests.kill_harness import ENDED, ROOT, commands, differences, run_with_kills
+from tests.kill_harness import (ENDED, ROOT, commands, differences, rounds_done,
+                                 run_with_kills)
 
 
 def _straight(command, tmp_path, seed, faults=()):
@@ -27,19 +28,25 @@ def _straight(command, tmp_path, seed, faults=()):
     return ref
 
 
-def _killed(command, tmp_path, seed, kills, kill_seed, faults=(), window_s=(0.0, 1.5)):
+def _killed(command, tmp_path, seed, kills, kill_seed, faults=(), window_s=(0.0, 1.5),
+            **kw):
     out = tmp_path / "killed"
     first, again = commands(command, out, tmp_path, seed, list(faults))
     landed = run_with_kills(first, again, out, kills, kill_seed, cwd=tmp_path,
-                            window_s=window_s)
+                            window_s=window_s, **kw)
     assert landed >= 1
     return out
 
 
 @pytest.mark.heavy
-def test_calibrate_killed_and_resumed_is_bit_identical(tmp_path):
+def test_calibrate_killed_in_its_first_round_and_resumed_is_bit_identical(tmp_path):
+    """Two kills in round 0 (each within 1.5 s of a sweep session's start): the resumed
+    calibrate measures the rest of round 0 and decides every later round from the rows on
+    disk, as the uninterrupted one did. (A process that restarts at a later round homes from
+    elsewhere, and the budget charges that rig time: docs/reliability.md.)"""
     ref = _straight("calibrate", tmp_path, 5)
-    out = _killed("calibrate", tmp_path, 5, 2, 3, window_s=(0.0, 4.0))
+    out = _killed("calibrate", tmp_path, 5, 2, 3, window_s=(0.0, 1.5))
+    assert [p.name for p in (out / "runs").iterdir()] and rounds_done(out) == rounds_done(ref)
     assert differences(ref, out) == []
 
 
@@ -60,6 +67,7 @@ def test_differences_sees_a_changed_row_and_a_changed_model(tmp_path):
     other = tmp_path / "other"
     subprocess.run(["cp", "-a", str(ref), str(other)], check=True)
     assert differences(ref, other) == []
+    assert f"{tmp_path / 'nowhere'}: no run in it" in differences(ref, tmp_path / "nowhere")
     (other / "models.json").write_text(json.dumps({"fit": {"S": 1.0}}))
     (ref / "models.json").write_text(json.dumps({"fit": {"S": 1.0, "seconds": 3}}))
     assert differences(ref, other) == []                    # a duration is a stamp

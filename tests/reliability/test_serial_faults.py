@@ -157,9 +157,9 @@ def test_a_port_that_never_returns_stops_cleanly_with_a_resume_command(tmp_path,
     grid = tmp_path / "grid.toml"
     grid.write_text("range_cm = [10.0, 15.0]\ntheta_deg = [0.0, 30.0, 60.0]\nrepeats = 20\n")
     out = tmp_path / "run"
-    # seed 3: the first vanish falls after rows are on disk (one during the handshake would
-    # leave no run to resume; which command draws it depends on the seed)
-    rc = cli_main(["sweep", "--plan", "grid", "--grid", str(grid), "--emulate", "--seed", "3",
+    # seed 10: the first vanish falls after rows are on disk (one during the handshake would
+    # leave no run to resume; which line draws it depends on the seed)
+    rc = cli_main(["sweep", "--plan", "grid", "--grid", str(grid), "--emulate", "--seed", "10",
                    "--world", str(world), "--config", str(cfg), "--out", str(out), "-q"])
     err = capsys.readouterr().err                   # -q: the error line only, no progress
     assert rc == 1

@@ -188,6 +188,8 @@ class SerialFaults:
         self._in = _Tagger(entropy, 0)
         self._out = _Tagger(entropy, 1)
         self._lines = self.delay_prob > 0.0 or self.loss > 0.0
+        #: any fault on: bytes are tagged (a clean line needs no keys)
+        self._active = self._lines or self.drop > 0.0 or self.corrupt > 0.0 or self.vanish > 0.0
         self._partial: list[_Bytes] = []
         self._queue: deque[tuple[float, _Bytes]] = deque()
         self._ready: list[_Bytes] = []
@@ -197,6 +199,8 @@ class SerialFaults:
         """Bytes from the host -> (bytes the device receives, port vanishes now)."""
         if not data:
             return b"", False
+        if not self._active:
+            return bytes(data), False
         got = self._mangle(_Bytes(data, *self._in.tag(bytes(data), self.context())))
         if self.vanish > 0.0:
             start = 0
@@ -214,7 +218,8 @@ class SerialFaults:
         """Queue what the device sent at virtual time ``now``."""
         if not data:
             return
-        chunk = _Bytes(data, *self._out.tag(bytes(data), self.context()))
+        chunk = _Bytes(data, *self._out.tag(bytes(data), self.context())) if self._active \
+            else _Bytes(data)
         if not self._lines:
             if self._queue:
                 self._queue.append((self._queue[-1][0], chunk))

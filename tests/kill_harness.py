@@ -195,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kill-seed", type=int, default=20240607)
     ap.add_argument("--fault", action="append", default=[])
     ap.add_argument("--world", default=None)
+    ap.add_argument("--window-s", type=float, default=1.5,
+                    help="each kill falls up to this many seconds after a session starts")
     ap.add_argument("--between-rounds", action="store_true",
                     help="calibrate: kill just after a round is measured (at its fit), not "
                          "in the middle of a round")
@@ -215,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
         landed = run_with_kills(first, again, out, args.kills, args.kill_seed, cwd=tmp,
                                 window_s=(0.0, 0.5), moment=rounds_done)
     else:
-        landed = run_with_kills(first, again, out, args.kills, args.kill_seed, cwd=tmp)
+        landed = run_with_kills(first, again, out, args.kills, args.kill_seed, cwd=tmp,
+                                window_s=(0.0, args.window_s))
     diff = differences(ref, out)
     print(f"{args.command}: {landed} kills landed; " +
           ("bit-identical" if not diff else "DIFFERENT: " + "; ".join(diff)))

@@ -74,7 +74,10 @@ class Timeouts:
 class Measure:
     """Retry policy and the failure/spurious tests for a matrix."""
 
-    attempts: int = 5             # host attempts per (point, repeat)
+    attempts: int = 5             # host attempts per (point, repeat), line noise aside
+    # attempts lost to line noise (a damaged line or echo) allowed a repeat on top: as many as
+    # the session's observed noise rate needs for a 1e-3 chance of failing, at most this many
+    max_noisy_attempts: int = 100
     background: int = 7           # largest entry below this = request not heard
     spurious_bearing_deg: float = 90.0  # row-sum bearing this far from the rig's theta
     tx_id: int | None = None      # expected TX id (None: accept any)

@@ -33,9 +33,10 @@ from collections import Counter
 from typing import Iterator
 
 from droplet_firmware import range_algorithms
-from rig.link import Link, LinkTimeout
+from rig.link import Link, LinkTimeout, edit_distance
+from rig.line_repair import repair_result_line
 from rig.result_line import (CHECKSUM_RE, ParseError, RnbResult, parse_result_line,
-                             printed_angles_agree, strip_checksum)
+                             printed_angles_agree, printed_range_agrees, strip_checksum)
 
 log = logging.getLogger("rig.droplet")
 
@@ -67,6 +68,7 @@ _DIAGNOSTIC_RES = (
 _IR_BUSY_TX = re.compile(r"IR busy: -?\d+ TX")
 
 VERIFY_LEARN = 10             # this many disagreeing lines and none agreeing: another estimator
+ECHO_STALL_S = 0.1            # an echo without its line end for this long: the end was lost
 
 _UNKNOWN_RE = re.compile(r"^\s*Command \( (.*) \) not recognized\.\s*$")
 
@@ -108,7 +110,16 @@ def _noisy(exc: ParseError) -> ParseError:
 
 class CorruptLine(LineConsumed):
     """A result line that is not what the firmware printed (bad syntax, or its printed
-    bearing/heading disagree with its matrix)."""
+    bearing/heading disagree with its matrix). ``cause``: ``syntax``, ``checksum`` or
+    ``estimate`` (the engine counts them apart)."""
+
+    cause = "syntax"
+
+
+def _corrupt(message: str, cause: str) -> CorruptLine:
+    exc = CorruptLine(message)
+    exc.cause = cause
+    return exc
 
 
 def diagnostic_kind(text: str) -> str | None:
@@ -149,6 +160,12 @@ class DropletClient:
         # (None: learning; off after VERIFY_LEARN disagreements and no agreement)
         self.verify_estimate: bool | None = None if n == range_algorithms.N else False
         self._verify_fails = 0
+        # ... and their printed range against the matrix at the power asked (learned the same way)
+        self.verify_range: bool | None = None if n == range_algorithms.N else False
+        self._range_fails = 0
+        self._power: int | None = None     # the power byte of the measurement being read
+        self.repaired_lines = 0            # damaged result lines repaired (line_repair) and kept
+        self.terminators_sent = 0          # bare line ends sent for a command whose end was lost
 
     # -- lines -----------------------------------------------------------------
     def _readline(self, timeout: float) -> bytes:
@@ -186,10 +203,24 @@ class DropletClient:
         self._time_proven = False
         want = text.encode("ascii")
         deadline = time.monotonic() + self.line_timeout
+        ended = False
         while True:
+            left = max(deadline - time.monotonic(), 0.0)
             try:
-                line = self.link.readline(max(deadline - time.monotonic(), 0.0), glued=GLUED)
+                line = self.link.readline(left if ended else min(left, ECHO_STALL_S),
+                                          glued=GLUED)
             except LinkTimeout:
+                if not ended and self._echo_unterminated(text):
+                    # the echo came without its line end: the command's own end was lost on
+                    # the way in, and the console holds the line; a bare line end ends it
+                    # (an empty line does nothing on either console)
+                    ended = True
+                    self.terminators_sent += 1
+                    self.link.write(b"\n")
+                    deadline = time.monotonic() + self.line_timeout
+                    continue
+                if time.monotonic() < deadline:
+                    continue
                 self._echo_fault(text, None)
                 return False
             if line.strip() == want:
@@ -203,6 +234,10 @@ class DropletClient:
             self._pending.append(line)
             self._echo_fault(text, None)
             return False
+
+    def _echo_unterminated(self, text: str) -> bool:
+        part = self.link.partial()
+        return bool(part) and (text.encode("ascii").startswith(part) or _is_echo(part, text))
 
     def _echo_fault(self, text: str, got: bytes | None) -> None:
         self.last_echo = "missing" if got is None else "garbled"
@@ -312,9 +347,12 @@ class DropletClient:
                 try:
                     res = parse_result_line(line, n=self.n, checksum=self.checksum)
                 except ParseError as exc:
-                    bad = CorruptLine(str(exc))
-                    bad.noise = exc.noise            # the line's shape, for the engine's rule
-                    raise bad from None
+                    res = self._repaired(line)
+                    if res is None:
+                        bad = _corrupt(str(exc), "checksum" if "checksum" in str(exc)
+                                       else "syntax")
+                        bad.noise = exc.noise        # the line's shape, for the engine's rule
+                        raise bad from None
                 return self._verified(res)
             body = line
             if self.checksum and CHECKSUM_RE.search(line):
@@ -336,13 +374,44 @@ class DropletClient:
             log.info("%s: skipped unrecognised line %r while waiting for %r", self.link.name,
                      text[:80], command)
 
+    def _repaired(self, line: bytes) -> RnbResult | None:
+        """The damaged result line `line` repaired (``rig.line_repair``), when the line's check
+        is one this device has proven: its checksum, or the printed estimate (bearing and
+        heading, and the range once it has agreed) that the firmware computes from the matrix."""
+        if not self.checksum and self.verify_estimate is not True:
+            return None
+        power = self._power if (self.checksum or self.verify_range is True) else None
+        res = repair_result_line(line, n=self.n, checksum=self.checksum, power=power)
+        if res is not None:
+            self.repaired_lines += 1
+            self.diagnostics["repaired line"] += 1
+        return res
+
+    def _range_checked(self, res: RnbResult) -> RnbResult:
+        """`res`, unless its printed range disagrees with its matrix at the power asked."""
+        if self.verify_range is False or self._power is None:
+            return res
+        if printed_range_agrees(res, self._power):
+            self.verify_range = True
+            return res
+        if self.verify_range is None:   # not proven on this device yet: kept, as before a check
+            self._range_fails += 1
+            if self._range_fails >= VERIFY_LEARN:
+                self.verify_range = False
+                log.warning("%s: the printed range never matches the 2013 estimate of the "
+                            "matrix: range check off", self.link.name)
+            return res
+        self.diagnostics["range mismatch"] += 1
+        raise _noisy(_corrupt(f"{self.link.name}: printed range disagrees with the matrix "
+                              f"(corrupted line): {res.range_cm:.6f}", "estimate"))
+
     def _verified(self, res: RnbResult) -> RnbResult:
-        """`res`, unless (without checksums) its printed angles disagree with its matrix."""
+        """`res`, unless (without checksums) its printed estimate disagrees with its matrix."""
         if self.checksum or self.verify_estimate is False:
             return res
         if printed_angles_agree(res):
             self.verify_estimate = True
-            return res
+            return self._range_checked(res)
         self._verify_fails += 1
         if self.verify_estimate is None and self._verify_fails >= VERIFY_LEARN:
             self.verify_estimate = False
@@ -350,13 +419,15 @@ class DropletClient:
                         "matrix: not the firmware the host knows; line check off", self.link.name)
             return res
         self.diagnostics["estimate mismatch"] += 1
-        raise _noisy(CorruptLine(f"{self.link.name}: printed bearing/heading disagree with the matrix "
-                         f"(corrupted line): {res.bearing_deg:.6f}, {res.heading_deg:.6f}"))
+        raise _noisy(_corrupt(f"{self.link.name}: printed bearing/heading disagree with the "
+                              f"matrix (corrupted line): {res.bearing_deg:.6f}, "
+                              f"{res.heading_deg:.6f}", "estimate"))
 
     def measure(self, power: int | None = None) -> RnbResult:
         """``rnb_c [power]``: one matrix, or RnbFailed / ParseError (EchoMismatch when the echo did
         not come back intact: the result, if any, is discarded) / LinkTimeout."""
         cmd = "rnb_c" if power is None else f"rnb_c {int(power)}"
+        self._power = None if power is None else int(power) & 0xFF
         echoed = self.send(cmd)
         try:
             res = self._outcome(cmd)
@@ -383,6 +454,7 @@ class DropletClient:
         A batch whose echo did not come back intact yields EchoMismatch for every matrix.
         """
         cmd = f"rnb_n {int(count)}" + ("" if power is None else f" {int(power)}")
+        self._power = None if power is None else int(power) & 0xFF
         echoed = self.send(cmd)
         bad = EchoMismatch(f"{self.link.name}: echo of {cmd!r} {self.last_echo}: batch discarded")
         ok = 0
@@ -423,20 +495,7 @@ def _is_echo(line: bytes, text: str) -> bool:
         return True
     if got.startswith(("{", "ERROR", "RNB done", "\tCommand")) or abs(len(got) - len(text)) > 2:
         return False
-    return _edit_distance(got, text, 2) <= 2
-
-
-def _edit_distance(a: str, b: str, cap: int) -> int:
-    """Levenshtein distance of a and b, or cap + 1 once it is known to exceed cap."""
-    prev = list(range(len(b) + 1))
-    for i, ca in enumerate(a, 1):
-        cur = [i]
-        for j, cb in enumerate(b, 1):
-            cur.append(min(prev[j] + 1, cur[j - 1] + 1, prev[j - 1] + (ca != cb)))
-        if min(cur) > cap:
-            return cap + 1
-        prev = cur
-    return prev[-1]
+    return edit_distance(got, text, 2) <= 2
 
 
 def _check_known(line: bytes, command: str, name: str) -> None:

@@ -60,6 +60,9 @@ from rig.tally import Tally
 #: alone never stops a run (each repeat then fails on its own attempts).
 MAX_REJECTED_IN_A_ROW = 15
 CLOCK_READS = 3   # tries of the first clock read of a session
+#: the chance a repeat may have of failing on line noise alone: the noisy-attempt budget is
+#: the attempts that make (observed noise rate) ** budget this small
+NOISE_FAIL_P = 1e-3
 ENCODER_POLLS = 3   # status polls for a report with the encoder field before it is a fault
 
 
@@ -105,6 +108,8 @@ class Engine:
         self._has_encoder = False
         self.stopped_by: str | None = None
         self._point_costs: list[tuple[int, float]] = []   # (matrices, rig s) of each point
+        self._tries = 0          # measuring attempts this session
+        self._noisy_tries = 0    # ... of them lost to line noise (a damaged line or echo)
 
     def request_stop(self) -> None:
         """Finish the current point, then stop cleanly."""
@@ -243,6 +248,7 @@ class Engine:
             t.garbled_commands += 1
         else:                                   # ParseError: a corrupt line, rejected
             t.rejected_lines += 1
+            t.add(f"rejected_{getattr(out, 'cause', 'syntax')}")
         # one batch that broke is one line, though it fails every repeat it was for
         if isinstance(out, ParseError) and not isinstance(out, EchoMismatch) \
                 and out is not self._last_rejected:
@@ -270,6 +276,24 @@ class Engine:
             raise EngineError(f"the Droplet refuses the request: {self._last_refusal}")
         self._last_refusal = refused[0] if refused else None
 
+    @staticmethod
+    def _is_noise(out: object) -> bool:
+        """A failed attempt that line noise explains: a damaged result line or echo, or the
+        refusal of a garbled command (not an unheard request, a timeout or a firmware error)."""
+        return isinstance(out, (ParseError, CommandRefused))
+
+    def noisy_attempts_allowed(self) -> int:
+        """Attempts lost to line noise a repeat may have on top of ``[measure] attempts``: from
+        the session's noise rate q (attempts lost to noise over all attempts, with one of
+        each added so a few attempts do not decide it), the n with q**n <= NOISE_FAIL_P, at
+        least ``attempts`` and at most ``max_noisy_attempts``. A clean line keeps the old
+        count; a line that damages most result lines gets the tries it needs to get one
+        through, not a fixed count tuned to another noise level."""
+        m = self.config.measure
+        q = (self._noisy_tries + 1) / (self._tries + 2)
+        need = math.ceil(math.log(NOISE_FAIL_P) / math.log(q)) if q < 1 else m.max_noisy_attempts
+        return max(m.attempts, min(m.max_noisy_attempts, need))
+
     def _read_clock(self) -> float | None:
         """Virtual seconds (s): the emulated rig's clock when given, else the Droplet's
         ``sim_clock`` (None on hardware, where rig time is the wall clock)."""
@@ -281,6 +305,7 @@ class Engine:
                  attempts: dict[int, int], rows: list[dict[str, Any]]) -> None:
         """Take matrices until every repeat in `pending` is ok or out of attempts."""
         mcfg = self.config.measure
+        noisy = {rep: 0 for rep in pending}
         while pending:
             outcomes = tag("droplet", self.droplet.measure, len(pending), pt.power)
             t_wall = time.time()
@@ -291,6 +316,7 @@ class Engine:
             for rep, out in zip(list(pending), outcomes):
                 used += 1
                 attempts[rep] += 1
+                self._tries += 1
                 if isinstance(out, RnbResult):
                     self._rejected_in_a_row = 0
                 if isinstance(out, RnbResult) and out.peak >= mcfg.background:
@@ -300,7 +326,12 @@ class Engine:
                     pending.remove(rep)
                     continue
                 self._count_failure(out)
-                if attempts[rep] >= mcfg.attempts:
+                if self._is_noise(out):
+                    self._noisy_tries += 1
+                    noisy[rep] = noisy.get(rep, 0) + 1
+                # line noise has its own budget: the other failures keep [measure] attempts
+                if (attempts[rep] - noisy.get(rep, 0) >= mcfg.attempts
+                        or noisy.get(rep, 0) >= self.noisy_attempts_allowed()):
                     rows.append(self._row(pt, place, st, rep, attempts[rep], "failed", None,
                                           None, False, t_virtual, t_wall))
                     pending.remove(rep)
@@ -439,6 +470,9 @@ class Engine:
                     self._point_costs.append((len(todo), tally.rig_time_s - before))
             tally.positions_done += 1
             tally.reports_asked_again = getattr(self.gantry, "reports_asked_again", 0)
+            tally.moves_sent_again = getattr(self.gantry, "moves_sent_again", 0)
+            tally.repaired_lines = getattr(self.droplet, "repaired_lines", 0)
+            tally.terminators_sent = getattr(self.droplet, "terminators_sent", 0)
             tally.wall_s = time.monotonic() - t0
             if clock0 is None:
                 tally.rig_time_s = tally.wall_s

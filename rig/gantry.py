@@ -25,11 +25,12 @@ from __future__ import annotations
 import math
 import re
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 
 from analysis.errors import InputError
 from rig.kinematics import home_position
-from rig.link import Link, LinkTimeout
+from rig.link import Link, LinkTimeout, edit_distance
 
 BANNER_RE = re.compile(r"^Grbl (\S+) \['\$' for help\]$")
 OPT_RE = re.compile(r"^\[OPT:([A-Za-z0-9+*$#]*),(\d+),(\d+)\]$")
@@ -39,6 +40,8 @@ STATUS_TRIES = 6      # '?' asked again after a garbled or lost report, before i
 HOME_POLL_S = 2.0     # wall seconds between status polls while waiting for the ok of $H
 ALARM_DRAIN_S = 0.5   # wall seconds to wait for a line's own response after its ALARM:N
 FIRST_POLL_S = 0.0005   # wall seconds before the second status poll of a move (then doubling)
+AGREE_TRIES = 12      # status reports read for two that agree (state, MPos, Enc)
+BANNER_EDITS = 4      # a banner damaged by this many bytes still proves the reset
 
 #: GRBL 1.1 error codes (the ones a rig meets; others print as "error:N").
 ERROR_CODES = {
@@ -303,6 +306,33 @@ class GrblClient:
         assert last is not None
         raise last
 
+    def status_agreed(self, timeout: float | None = None, tries: int = AGREE_TRIES,
+                      first: Status | None = None) -> Status:
+        """A status report confirmed by a second one with the same state, MPos and encoder.
+        A report has no checksum: a digit flipped or lost on the line gives a well-formed
+        report of another position, so a position the host acts on (homed or not, at the
+        target or not, steps missed or not) is read until two reports agree. Only for a
+        machine at rest (a moving one's reports differ). `first`: a report already read."""
+        seen: Counter = Counter()
+        if first is not None:
+            seen[_status_key(first)] += 1
+        last: Exception | None = None
+        for _ in range(tries):
+            try:
+                st = self.status(timeout)   # LinkTimeout (no answer at all) propagates
+            except GrblProtocolError as exc:
+                last = exc
+                continue
+            key = _status_key(st)
+            seen[key] += 1
+            if seen[key] >= 2:
+                return st
+            self.reports_asked_again += 1
+        if last is not None and not seen:
+            raise last
+        raise GrblProtocolError(f"{self.link.name}: {tries} status reports, no two agreeing "
+                                f"(line noise: {len(seen)} different positions)")
+
     def _status_once(self, timeout: float | None) -> Status:
         self._check_unlocked("status")
         timeout = self.line_timeout if timeout is None else timeout
@@ -334,16 +364,24 @@ class GrblClient:
         return self.wait_banner()
 
     def wait_banner(self, timeout: float | None = None) -> str:
-        """Wait for ``Grbl 1.1h ['$' for help]`` (after a reset or a reconnect)."""
+        """Wait for ``Grbl 1.1h ['$' for help]`` (after a reset or a reconnect). A banner with
+        a few bytes garbled or lost (``BANNER_EDITS``) proves the reset as well as an intact
+        one; the one last seen intact is kept."""
         timeout = self.reset_timeout if timeout is None else timeout
         for reply in self._replies(timeout, "GRBL banner"):
-            if BANNER_RE.match(reply):
-                self.banner = reply
+            if BANNER_RE.match(reply) or self._banner_like(reply):
+                if BANNER_RE.match(reply) or self.banner is None:
+                    self.banner = reply
                 self._wco = None
                 self.locked = None
-                return reply
+                return self.banner
             if reply.startswith("[MSG:"):
                 self.messages.append(reply)
+
+    def _banner_like(self, reply: str) -> bool:
+        want = self.banner or "Grbl 1.1h ['$' for help]"
+        return (abs(len(reply) - len(want)) <= BANNER_EDITS
+                and edit_distance(reply, want, BANNER_EDITS) <= BANNER_EDITS)
 
     # -- system commands -------------------------------------------------------
     def home_position(self) -> tuple[float, float, float] | None:
@@ -373,8 +411,8 @@ class GrblClient:
                 if time.monotonic() >= deadline:
                     raise
             try:
-                st = self.status()
-            except LinkTimeout:
+                st = self.status_agreed()
+            except (LinkTimeout, GrblProtocolError):
                 if time.monotonic() >= deadline:
                     raise
                 continue
@@ -397,7 +435,7 @@ class GrblClient:
         expect = self.home_position()
         if expect is None:
             return None
-        st = self.status()
+        st = self.status_agreed()
         tol = [0.5 / self.last_settings[100 + i] + 1e-3 for i in range(3)]
         if any(abs(a - b) > t for a, b, t in zip(st.mpos, expect, tol)):
             where = ",".join(f"{v:.3f}" for v in st.mpos[:3])
@@ -440,27 +478,58 @@ class GrblClient:
         self.command(f"G53 G0 X{x_mm:.3f} Y{y_deg:.3f} Z{z_deg:.3f}")
 
     def wait_idle(self, target: tuple[float, float, float] | None = None,
-                  timeout: float = 60.0, tol: tuple[float, ...] = (1e-3, 1e-3, 1e-3)) -> Status:
+                  timeout: float = 60.0, tol: tuple[float, ...] = (1e-3, 1e-3, 1e-3),
+                  start: tuple[float, ...] | None = None) -> Status:
         """Poll ``?`` until Idle (and within `tol` of `target` when given); GrblAlarm on Alarm.
 
         `tol` should be about half a step: GRBL reports steps / its own steps-per-unit.
         The pause between polls starts at FIRST_POLL_S and doubles up to ``poll_s``: a move
         that is already over (a short one, or the emulator in virtual time) costs one or two
-        polls instead of a full ``poll_s``, a long one is polled at ``poll_s``."""
+        polls instead of a full ``poll_s``, a long one is polled at ``poll_s``. An Idle at the
+        target is confirmed by a second report (``status_agreed``). With `start` (where the
+        move began), two agreeing reports Idle away from both raise ``WentElsewhere``: the
+        line was garbled into another valid target, and the machine is where it says."""
         deadline = time.monotonic() + timeout
         pause = min(FIRST_POLL_S, self.poll_s)
         while True:
             st = self.status()
             if st.state == "Alarm":
                 raise GrblAlarm(self.locked, "move")
-            if st.idle and (target is None or all(
-                    abs(a - b) <= t for a, b, t in zip(st.mpos, target, tol))):
-                return st
+            if st.idle and (target is None or near_position(st.mpos, target, tol)):
+                st = self.status_agreed(first=st)
+                if st.state == "Alarm":
+                    raise GrblAlarm(self.locked, "move")
+                if st.idle and (target is None or near_position(st.mpos, target, tol)):
+                    return st
+            elif (st.idle and start is not None and target is not None
+                  and not near_position(st.mpos, start, tol)):
+                st = self.status_agreed(first=st)
+                if (st.idle and not near_position(st.mpos, start, tol)
+                        and not near_position(st.mpos, target, tol)):
+                    raise WentElsewhere(f"{self.link.name}: Idle at {st.mpos[:3]}, not at the "
+                                        f"target {target} (a garbled move line)", st)
             if time.monotonic() >= deadline:
                 raise LinkTimeout(f"{self.link.name}: not Idle at {target} within {timeout:g} s "
                                   f"(last: {st.state} {st.mpos})")
             time.sleep(pause)
             pause = min(2.0 * pause, self.poll_s)
+
+
+class WentElsewhere(GrblProtocolError):
+    """A move ended Idle at a position that is neither its start nor its target (``status``:
+    the agreed report): its line was garbled into another valid target."""
+
+    def __init__(self, message: str, status: Status):
+        self.status = status
+        super().__init__(message)
+
+
+def near_position(pos: tuple[float, ...], target: tuple[float, ...], tol: tuple[float, ...]) -> bool:
+    return all(abs(a - b) <= t for a, b, t in zip(pos, target, tol))
+
+
+def _status_key(st: Status) -> tuple:
+    return (st.state, st.substate, tuple(st.mpos[:3]), st.enc_x_mm)
 
 
 def _code(reply: str) -> int | None:

@@ -51,6 +51,20 @@ class PortError(InputError):
     """A port named by the user cannot be opened."""
 
 
+def edit_distance(a: str, b: str, cap: int) -> int:
+    """Levenshtein distance of a and b, or cap + 1 once it is known to exceed cap (how many
+    bytes a noisy line garbled, lost or added between what was sent and what arrived)."""
+    prev = list(range(len(b) + 1))
+    for i, ca in enumerate(a, 1):
+        cur = [i]
+        for j, cb in enumerate(b, 1):
+            cur.append(min(prev[j] + 1, cur[j - 1] + 1, prev[j - 1] + (ca != cb)))
+        if min(cur) > cap:
+            return cap + 1
+        prev = cur
+    return prev[-1]
+
+
 def register_sim_urls() -> None:
     """Let ``serial_for_url("sim://...")`` find firmware_sim.protocol_sim."""
     if "firmware_sim" not in serial.protocol_handler_packages:
@@ -172,6 +186,11 @@ class Link:
             chunk = self._read_some()
             if chunk:
                 self._buf.extend(chunk)
+
+    def partial(self) -> bytes:
+        """Bytes received after the last line end and not yet a line (a line whose end was
+        lost on the wire, or is still coming)."""
+        return bytes(self._buf).lstrip(b"\r\n")
 
     def drain(self, quiet_s: float = 0.2, max_s: float = 5.0) -> bytes:
         """Discard input until the line has been quiet for `quiet_s` s (at most `max_s`); return it."""

@@ -30,6 +30,9 @@ from droplet_firmware import range_algorithms
 # (droplet_firmware.range_algorithms computes them as the robot does, on its six directions);
 # a line where they disagree was corrupted on the way.
 ESTIMATE_TOL_DEG = 5e-4       # the AVR's libm and printf's 8 digits against ours: < 1e-5 deg
+# the printed range against ours: float32 against the emulator's float64 differ by < 1e-7
+# relative; %f rounds to 5e-7 cm
+RANGE_TOL_REL, RANGE_TOL_CM = 2e-7, 1e-6
 
 # printf %f: digits with a decimal point, or the non-finite tokens it prints (the 2013
 # estimate is NaN when A^-1 takes the root of a negative number: the matrix is still good)
@@ -199,3 +202,25 @@ def printed_angles_agree(res: RnbResult) -> bool:
     b, h = firmware_angles_deg(res.L)
     return (abs(wrap_angle(res.bearing_deg - b, half_turn=180.0)) <= ESTIMATE_TOL_DEG
             and abs(wrap_angle(res.heading_deg - h, half_turn=180.0)) <= ESTIMATE_TOL_DEG)
+
+
+def firmware_range_cm(L: np.ndarray, power: int) -> float:
+    """The range a 264557f result line prints for L[sensor, emitter] measured at the power byte
+    `power` (``droplet_firmware.range_algorithms``: NaN where the firmware's is undefined)."""
+    r = range_algorithms.run(range_algorithms.matrix_bytes(L), int(power) & 0xFF)
+    return float(r.range_cm)
+
+
+def ranges_agree(printed: float | np.ndarray, computed: float | np.ndarray) -> np.ndarray:
+    """Whether printed ranges are the computed ones (both NaN counts as agreeing: the firmware
+    prints nan when its estimate is undefined)."""
+    p, c = np.asarray(printed, dtype=float), np.asarray(computed, dtype=float)
+    with np.errstate(invalid="ignore"):
+        close = np.abs(p - c) <= RANGE_TOL_CM + RANGE_TOL_REL * np.abs(c)
+    return close | (np.isnan(p) & np.isnan(c)) | ((p == c) & np.isinf(p))
+
+
+def printed_range_agrees(res: RnbResult, power: int) -> bool:
+    """The printed range is what the 2013 firmware computes from the printed matrix at
+    `power`: a digit of the range flipped or lost on the wire shows up here and nowhere else."""
+    return bool(ranges_agree(res.range_cm, firmware_range_cm(res.L, power)))

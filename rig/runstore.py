@@ -562,6 +562,7 @@ def _running_so_far(df: pd.DataFrame, events: list[dict[str, Any]]) -> dict[str,
 
 
 #: Per-session counts (stop.json, session_end events) that `droplet-rig runs` reports.
-FAULT_COUNTS = ("rejected_lines", "garbled_commands", "garbled_replies", "rnb_errors",
+FAULT_COUNTS = ("rejected_lines", "rejected_syntax", "rejected_checksum", "rejected_estimate",
+                "repaired_lines", "garbled_commands", "garbled_replies", "rnb_errors",
                 "timeouts", "background", "reconnects", "alarms", "missed_steps",
-                "points_given_up")
+                "points_given_up", "moves_sent_again", "terminators_sent")

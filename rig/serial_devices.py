@@ -13,7 +13,7 @@ from rig.config import RigConfig
 from rig.droplet import (CommandRefused, DropletClient, EchoMismatch, LineConsumed, RnbFailed,
                          UnknownCommand)
 from rig.result_line import ParseError, RnbResult
-from rig.gantry import GrblClient, GrblError, Status
+from rig.gantry import GrblClient, GrblError, GrblProtocolError, Status, WentElsewhere, near_position
 from rig.kinematics import Kinematics, MachinePos
 from rig.link import Link, LinkTimeout
 
@@ -29,6 +29,8 @@ class SerialGantry:
                                  poll_s=t.poll_s)
         self.home_s = t.home_s
         self.tol = (1e-3, 1e-3, 1e-3)
+        self._at: tuple[float, ...] | None = None   # the last position two reports agreed on
+        self.moves_sent_again = 0
 
     @property
     def reports_asked_again(self) -> int:
@@ -58,21 +60,64 @@ class SerialGantry:
         (InputError when one the host needs is missing)."""
         self._set_tolerance(settings)
 
+    MOVE_TRIES = 6   # a move line garbled on the way (refused, or another valid target) is sent again
+
     def home(self) -> None:
-        self.client.home(timeout=self.home_s)
+        self._at = None
+        st = self.client.home(timeout=self.home_s)
+        self._at = st.mpos[:3] if st is not None else None
 
     def move(self, target: MachinePos, timeout: float) -> Status:
-        self.client.move_to(*target.as_tuple())
-        return self.client.wait_idle(target.as_tuple(), timeout=timeout, tol=self.tol)
+        """Move and wait for Idle at `target`. A move line damaged on the wire is sent again
+        (``MOVE_TRIES`` in all) when the machine's state says what happened: ``error:N``
+        (GRBL refused the line: nothing moved), Idle at another position (a digit garbled into
+        another valid target: the reports agree where it is), or no ``ok`` and Idle where it
+        started (the line, or its end, never arrived). Nothing here needs a reset: GRBL
+        knows where it is, and the reports are read until two agree."""
+        t = target.as_tuple()
+        last: Exception | None = None
+        for k in range(self.MOVE_TRIES):
+            if k:
+                self.moves_sent_again += 1
+            try:
+                self.client.move_to(*t)
+                acked = True
+            except GrblError as exc:
+                last = exc
+                continue
+            except LinkTimeout as exc:
+                last, acked = exc, False
+            if not acked and self._at is not None and not near_position(self._at, t, self.tol):
+                try:
+                    st = self.client.status_agreed()
+                except GrblProtocolError:   # moving: the reports differ; wait for Idle
+                    st = None
+                if st is not None and st.idle and near_position(st.mpos, self._at, self.tol):
+                    continue
+            try:
+                st = self.client.wait_idle(t, timeout=timeout, tol=self.tol, start=self._at)
+            except WentElsewhere as exc:
+                last = exc
+                self._at = exc.status.mpos[:3]
+                continue
+            self._at = st.mpos[:3]
+            return st
+        assert last is not None
+        if isinstance(last, (GrblError, GrblProtocolError, LinkTimeout)):
+            raise last
+        raise GrblProtocolError(str(last))
 
     def status(self) -> Status:
-        return self.client.status()
+        """A status report two reads agree on (the machine is at rest when the engine asks)."""
+        return self.client.status_agreed()
 
     def recover(self) -> None:
+        self._at = None
         self.client.soft_reset()
         self.home()
 
     def reconnect(self, total_s: float) -> None:
+        self._at = None
         self.client.link.reconnect(total_s)
         self.client.link.drain(quiet_s=0.1, max_s=1.0)
         self.client.soft_reset()
@@ -91,6 +136,16 @@ class SerialDroplet:
         self.max_batch = m.max_batch
 
     START_TRIES = 5   # a garbled or lost reply during the handshake is asked again
+
+    @property
+    def repaired_lines(self) -> int:
+        """Damaged result lines repaired and proven by their check (``rig.line_repair``)."""
+        return self.client.repaired_lines
+
+    @property
+    def terminators_sent(self) -> int:
+        """Bare line ends sent for commands whose own line end was lost on the way in."""
+        return self.client.terminators_sent
 
     def start(self) -> dict[str, Any]:
         tries = 0

@@ -31,6 +31,11 @@ class Tally:
     homings: int = 0
     #: failed attempts by cause (each one was retried or ended in a failed row)
     rejected_lines: int = 0        # corrupt, truncated or checksum-failing lines: never accepted
+    #: ... of them by cause: not the result line's syntax, a failed checksum, a printed
+    #: estimate (bearing, heading, range) that is not its matrix's
+    rejected_syntax: int = 0
+    rejected_checksum: int = 0
+    rejected_estimate: int = 0
     garbled_commands: int = 0      # a command the device did not get as sent (echo differs, refused)
     garbled_replies: int = 0       # a gantry reply that is not GRBL (a corrupt status report, error:N)
     rnb_errors: int = 0            # the firmware's own error lines (gave up hearing TX)
@@ -39,6 +44,9 @@ class Tally:
     points_given_up: int = 0       # points whose recoveries ran out (their repeats written failed)
     #: gantry status reports garbled or lost and asked again (not failed attempts)
     reports_asked_again: int = 0
+    moves_sent_again: int = 0      # gantry move lines garbled on the way and sent again
+    repaired_lines: int = 0        # damaged result lines repaired and proven by their check
+    terminators_sent: int = 0      # line ends sent again for a command whose end was lost
     rig_time_s: float = 0.0
     wall_s: float = 0.0
     point: int = -1                # the point last worked on

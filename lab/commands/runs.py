@@ -85,12 +85,17 @@ def format_summary(s: dict) -> list[str]:
 
 
 _FAULT_LABELS = (("rejected_lines", "corrupt lines rejected"),
+                 ("rejected_syntax", "by syntax"), ("rejected_checksum", "by checksum"),
+                 ("rejected_estimate", "by printed estimate"),
+                 ("repaired_lines", "damaged lines repaired"),
                  ("garbled_commands", "garbled commands"),
                  ("garbled_replies", "garbled gantry replies"),
                  ("rnb_errors", "firmware errors"),
                  ("timeouts", "timeouts"), ("background", "unheard"),
                  ("reconnects", "reconnects"), ("alarms", "alarms"),
-                 ("missed_steps", "missed steps"), ("points_given_up", "points given up"))
+                 ("missed_steps", "missed steps"), ("points_given_up", "points given up"),
+                 ("moves_sent_again", "gantry moves sent again"),
+                 ("terminators_sent", "lost line ends sent again"))
 
 
 def _faults(f: dict) -> str:

@@ -103,6 +103,10 @@ class FakeDroplet:
             return RnbFailed("ERROR: Gave up hearing from other droplet.")
         if kind == "parse":
             return ParseError("checksum mismatch")
+        if kind == "noise":   # a line of the result line's shape, damaged on the wire
+            exc = ParseError("checksum mismatch")
+            exc.noise = True
+            return exc
         if kind == "timeout":
             return LinkTimeout("droplet: no reply")
         raise AssertionError(kind)
@@ -169,11 +173,33 @@ def test_retries_are_counted_and_background_is_a_failure(tmp_path):
 
 
 def test_five_failed_attempts_write_a_failed_row(tmp_path):
-    df, counts, *_ = run(tmp_path, grid_plan(1, 1), script=["bg", "timeout", "fail", "parse", "bg"])
+    df, counts, *_ = run(tmp_path, grid_plan(1, 1), script=["bg", "timeout", "fail", "bg", "fail"])
     row = df.iloc[0]
     assert row.status == "failed" and row.attempts == 5 and counts.failed == 1
     assert df[INTENSITY_COLUMNS].iloc[0].isna().all()    # a failed row's matrix is null
     assert math.isnan(row.fw_range_cm)
+
+
+def test_attempts_lost_to_line_noise_have_their_own_budget_scaled_to_the_noise_seen(tmp_path):
+    # 12 damaged lines in a row, then a good one: the noise rate seen (13/14) asks for far
+    # more than 5 tries, so the repeat gets through instead of failing at the fifth
+    df, counts, *_ = run(tmp_path, grid_plan(1, 1), script=["noise"] * 12 + ["ok"])
+    assert df.status.tolist() == ["ok"] and df.attempts.tolist() == [13]
+    assert counts.rejected_lines == 12 and counts.rejected_syntax == 12
+    # noise and other failures mixed: the other failures still end the repeat at 5
+    df, *_ = run(tmp_path, grid_plan(1, 1), name="mixed",
+                 script=["noise", "fail", "noise", "bg", "fail", "noise", "timeout", "fail"])
+    assert df.status.tolist() == ["failed"] and df.attempts.tolist() == [8]
+
+
+def test_the_noise_budget_is_capped_and_a_clean_line_keeps_five(tmp_path):
+    cfg = RigConfig(measure=Measure(max_noisy_attempts=9))
+    df, counts, *_ = run(tmp_path, grid_plan(1, 1), script=["noise"] * 40, config=cfg)
+    assert df.status.tolist() == ["failed"] and df.attempts.tolist() == [9]
+    *_, eng = run(tmp_path, grid_plan(4, 5), name="clean")
+    assert eng.noisy_attempts_allowed() == 5    # no noise seen: (1/22)**5 < 1e-3 already
+    eng._tries, eng._noisy_tries = 1000, 500    # half the lines damaged: 10 for 1e-3
+    assert eng.noisy_attempts_allowed() == 10
 
 
 def test_spurious_points_are_kept_and_flagged(tmp_path):

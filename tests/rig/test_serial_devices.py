@@ -44,13 +44,14 @@ def test_grbl_move_is_g53_rapid_and_wait_idle_polls_until_at_target():
     pairs = [(b"G53 G0 X-10.000 Y-360.000 Z-150.300\n", b"ok\r\n"),
              (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0|Enc:0.000>\r\n"),   # not started yet
              (b"?", b"<Run|MPos:-5.000,-200.000,-100.000|FS:600,0|Enc:-5.000>\r\n"),
-             (b"?", b"<Idle|MPos:-10.000,-360.000,-150.300|FS:0,0|Ov:100,100,100|Enc:-10.012>\r\n")]
+             (b"?", b"<Idle|MPos:-10.000,-360.000,-150.300|FS:0,0|Ov:100,100,100|Enc:-10.012>\r\n"),
+             # Idle at the target is confirmed by a second report (a digit could be garbled)
+             (b"?", b"<Idle|MPos:-10.000,-360.000,-150.300|FS:0,0|Enc:-10.012>\r\n")]
     with expected_protocol(GrblClient, pairs, poll_s=0.0) as g:
         g.move_to(-10.0, -360.0, -150.3)
         st = g.wait_idle((-10.0, -360.0, -150.3), timeout=2.0)
     assert st.idle and st.mpos == (-10.0, -360.0, -150.3)
     assert st.enc_x_mm == pytest.approx(-10.012)
-    assert st.fields["Ov"] == "100,100,100"
 
 
 def test_grbl_alarm_line_and_alarm_state_raise():
@@ -266,17 +267,20 @@ def test_grbl_home_position_checked_against_pull_off_and_options():
     controller elsewhere is one the host cannot place poses on: one clear error."""
     dump = b"$27=1.000\r\n$100=80.000\r\n$101=1.111\r\n$102=1.111\r\nok\r\n"
     stock = [(b"$$\n", dump), (b"$H\n", b"ok\r\n"),
+             (b"?", b"<Idle|MPos:-1.000,-0.900,-0.900|FS:0,0|Enc:-1.000>\r\n"),
              (b"?", b"<Idle|MPos:-1.000,-0.900,-0.900|FS:0,0|Enc:-1.000>\r\n")]
     with expected_protocol(GrblClient, stock) as g:
         g.settings()
         assert g.home(timeout=1.0).mpos == (-1.0, -0.9, -0.9)
     origin = [(b"$I\n", b"[VER:1.1h.20190830:]\r\n[OPT:VZ,15,128]\r\nok\r\n"), (b"$$\n", dump),
-              (b"$H\n", b"ok\r\n"), (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n")]
+              (b"$H\n", b"ok\r\n"), (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n"),
+              (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n")]
     with expected_protocol(GrblClient, origin) as g:
         g.build_info()
         g.settings()
         assert g.origin_at_home and g.home(timeout=1.0).mpos == (0.0, 0.0, 0.0)
     wrong = [(b"$$\n", dump), (b"$H\n", b"ok\r\n"),
+             (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n"),
              (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n")]
     with expected_protocol(GrblClient, wrong) as g:
         g.settings()

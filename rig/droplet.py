@@ -69,6 +69,9 @@ _IR_BUSY_TX = re.compile(r"IR busy: -?\d+ TX")
 
 VERIFY_LEARN = 10             # this many disagreeing lines and none agreeing: another estimator
 ECHO_STALL_S = 0.1            # an echo without its line end for this long: the end was lost
+ECHO_WAIT_S = 0.25            # no echo at all for this long: end the line anyway (see send)
+NEAR_EDITS = 6                # a firmware outcome line garbled by this many bytes is still known
+_NOT_RECOGNIZED = re.compile(r"\(.*\)")
 
 _UNKNOWN_RE = re.compile(r"^\s*Command \( (.*) \) not recognized\.\s*$")
 
@@ -210,13 +213,17 @@ class DropletClient:
                 line = self.link.readline(left if ended else min(left, ECHO_STALL_S),
                                           glued=GLUED)
             except LinkTimeout:
-                if not ended and self._echo_unterminated(text):
-                    # the echo came without its line end: the command's own end was lost on
-                    # the way in, and the console holds the line; a bare line end ends it
-                    # (an empty line does nothing on either console)
+                quiet = time.monotonic() - self._last_write >= ECHO_WAIT_S
+                if not ended and (self._echo_unterminated(text) or quiet):
+                    # the echo came without its line end, or not at all: the command's own
+                    # line end may have been lost on the way in, and the console holds the
+                    # line (a console, or a link, that passes output on by lines shows
+                    # nothing of it). A bare line end ends it; when the echo itself was what
+                    # got lost, it is an empty line, which does nothing on either console.
                     ended = True
                     self.terminators_sent += 1
                     self.link.write(b"\n")
+                    self._last_write = time.monotonic()
                     deadline = time.monotonic() + self.line_timeout
                     continue
                 if time.monotonic() < deadline:
@@ -361,6 +368,15 @@ class DropletClient:
             if text in (GAVE_UP, NOT_OK):
                 self._time_proven = True
                 raise RnbFailed(text)
+            if _near(text, GAVE_UP):   # the outcome, garbled: the measurement is over
+                self._time_proven = True
+                self.diagnostics["garbled outcome"] += 1
+                raise RnbFailed(GAVE_UP)
+            if _near(_NOT_RECOGNIZED.sub("()", text, count=1), "Command () not recognized."):
+                # a "not recognized" answer with bytes garbled: the command arrived garbled
+                # (no outcome will come), or the answer did: either way one failed attempt
+                raise ParseError(f"{self.link.name}: garbled 'not recognized' answer to "
+                                 f"{command!r}: {text[:60]!r}")
             if text.startswith(("ERROR: bad argument", "ERROR: no amplitude table")):
                 raise CommandRefused(f"{self.link.name}: {text}")
             if text == "Initialized.":
@@ -496,6 +512,11 @@ def _is_echo(line: bytes, text: str) -> bool:
     if got.startswith(("{", "ERROR", "RNB done", "\tCommand")) or abs(len(got) - len(text)) > 2:
         return False
     return edit_distance(got, text, 2) <= 2
+
+
+def _near(text: str, want: str, edits: int = NEAR_EDITS) -> bool:
+    """`text` is `want` with at most `edits` bytes garbled, lost or added."""
+    return abs(len(text) - len(want)) <= edits and edit_distance(text, want, edits) <= edits
 
 
 def _check_known(line: bytes, command: str, name: str) -> None:

@@ -150,6 +150,13 @@ class Engine:
         elif rule.action is Action.RESET:
             tag("gantry", self.gantry.recover)
             self._homed()
+        elif rule.action is Action.UNLOCK:
+            unlock = getattr(self.gantry, "unlock", None)
+            if unlock is None:         # a gantry without it: the full reset
+                tag("gantry", self.gantry.recover)
+                self._homed()
+            else:
+                tag("gantry", unlock)
         elif rule.action is Action.HOME:
             self._home(rule.event.replace("_", " "))
 

@@ -115,6 +115,11 @@ class GrblAlarm(RuntimeError):
         super().__init__(f"GRBL {what}" + (f" during {context}" if context else ""))
 
 
+class SoftLimitAlarm(GrblAlarm):
+    """``ALARM:2``: a target beyond the travel (soft limits), refused before any motion, so
+    the machine position is kept (GRBL's own text): a reset and ``$X`` recover it, no homing."""
+
+
 class GrblProtocolError(RuntimeError):
     """A reply that is not GRBL (a garbled status report or an unexpected line)."""
 
@@ -209,7 +214,7 @@ class GrblClient:
         code = _code(reply)
         if code in CRITICAL_ALARMS:
             self.locked = code
-        return GrblAlarm(code, context)
+        return (SoftLimitAlarm if code == 2 else GrblAlarm)(code, context)
 
     def _check_unlocked(self, context: str) -> None:
         if self.locked is not None:

@@ -23,7 +23,7 @@ from typing import Any, Callable, Mapping, TypeVar
 
 from rig.droplet import CommandRefused, UnknownCommand
 from rig.result_line import ParseError
-from rig.gantry import GrblAlarm, GrblError, GrblProtocolError
+from rig.gantry import GrblAlarm, GrblError, GrblProtocolError, SoftLimitAlarm
 from rig.link import LinkLost, LinkTimeout, PortGone
 
 __all__ = ["EngineError", "PortLost", "GaveUp", "MissedSteps", "Action", "Rule", "Policy",
@@ -68,6 +68,7 @@ class Action(enum.Enum):
     RETRY = "retry"           # nothing to recover: the pose is not in doubt
     HOME = "home"             # re-home the gantry (missed steps)
     RESET = "reset"           # soft-reset and home the gantry (alarm, timeout, garbled reply)
+    UNLOCK = "unlock"         # soft-reset and $X: an alarm that kept the position (ALARM:2)
     RECONNECT = "reconnect"   # reopen the port that vanished (the gantry's too if it went), home
     STOP = "stop"             # stop the run cleanly (a port that did not come back)
 
@@ -105,6 +106,8 @@ DEFAULT_POLICY = Policy({
     (None, PortGone): Rule(Action.STOP, "port_lost", "reconnects"),
     (None, LinkLost): Rule(Action.RECONNECT, "reconnect", "reconnects", keep_rows=True),
     (None, GrblAlarm): Rule(Action.RESET, "alarm", "alarms"),
+    # a move line garbled into a target beyond the travel: refused before any motion
+    (None, SoftLimitAlarm): Rule(Action.UNLOCK, "soft_limit_alarm", "alarms", keep_rows=True),
     (None, MissedSteps): Rule(Action.HOME, "missed_steps", "missed_steps"),
     (None, LinkTimeout): Rule(Action.RESET, "gantry_timeout", "timeouts"),
     (None, GrblProtocolError): Rule(Action.RESET, "gantry_garbled", "garbled_replies"),

@@ -57,8 +57,10 @@ class SerialGantry:
 
     def use_settings(self, settings: dict[int, float]) -> None:
         """Take the agreed settings: the position tolerance of the steps they give
-        (InputError when one the host needs is missing)."""
+        (InputError when one the host needs is missing); the homed position is checked
+        against them too, never against the last read alone (one garbled digit there)."""
         self._set_tolerance(settings)
+        self.client.last_settings = dict(settings)
 
     MOVE_TRIES = 6   # a move line garbled on the way (refused, or another valid target) is sent again
 
@@ -110,6 +112,12 @@ class SerialGantry:
     def status(self) -> Status:
         """A status report two reads agree on (the machine is at rest when the engine asks)."""
         return self.client.status_agreed()
+
+    def unlock(self) -> None:
+        """After a soft-limit alarm: a soft reset (1.1h answers nothing until one) and ``$X``;
+        the position GRBL kept stays the host's."""
+        self.client.soft_reset()
+        self.client.unlock()
 
     def recover(self) -> None:
         self._at = None

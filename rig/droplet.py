@@ -36,7 +36,8 @@ from droplet_firmware import range_algorithms
 from rig.link import Link, LinkTimeout, edit_distance
 from rig.line_repair import repair_result_line
 from rig.result_line import (CHECKSUM_RE, ParseError, RnbResult, parse_result_line,
-                             printed_angles_agree, printed_range_agrees, strip_checksum)
+                             printed_angles_agree, printed_range_agrees, range_proves_power,
+                             strip_checksum)
 
 log = logging.getLogger("rig.droplet")
 
@@ -423,7 +424,9 @@ class DropletClient:
 
     def _verified(self, res: RnbResult) -> RnbResult:
         """`res`, unless (without checksums) its printed estimate disagrees with its matrix."""
-        if self.checksum or self.verify_estimate is False:
+        if self.checksum:
+            return self._range_checked(res)
+        if self.verify_estimate is False:
             return res
         if printed_angles_agree(res):
             self.verify_estimate = True
@@ -452,9 +455,22 @@ class DropletClient:
                 raise
             raise EchoMismatch(f"{self.link.name}: {cmd!r} refused after a garbled echo") from None
         if not echoed:
+            if self._power_proven(res):
+                return res
             raise EchoMismatch(f"{self.link.name}: echo of {cmd!r} {self.last_echo}: result of "
                                "unverified power discarded")
         return res
+
+    def _power_proven(self, res: RnbResult) -> bool:
+        """A result whose command's echo came back damaged (or not at all) is kept when its
+        own printed range proves it ran at the power asked (``range_proves_power``), on a
+        device whose printed ranges have proven to be the 2013 firmware's."""
+        if self.verify_range is not True or self._power is None:
+            return False
+        if range_proves_power(res, self._power):
+            self.diagnostics["echo damaged, power proven by the range"] += 1
+            return True
+        return False
 
     @property
     def has_batch(self) -> bool | None:

@@ -144,9 +144,12 @@ class Engine:
                     tag("gantry", self.gantry.status)
                 except LinkLost:
                     tag("gantry", self.gantry.reconnect, r)
+                    self._home("reconnect")
+                # else the gantry kept its port, its controller and its position: the
+                # point's move (done again) is checked against the encoder as always
             else:
                 tag("gantry", self.gantry.reconnect, r)
-            self._home("reconnect")
+                self._home("reconnect")
         elif rule.action is Action.RESET:
             tag("gantry", self.gantry.recover)
             self._homed()

@@ -224,3 +224,24 @@ def printed_range_agrees(res: RnbResult, power: int) -> bool:
     """The printed range is what the 2013 firmware computes from the printed matrix at
     `power`: a digit of the range flipped or lost on the wire shows up here and nowhere else."""
     return bool(ranges_agree(res.range_cm, firmware_range_cm(res.L, power)))
+
+
+#: power bytes whose range the 2013 firmware computes with a model of their own; every other
+#: byte shares the "no model" inverse (0)
+MODELLED_POWERS = (250, 255)
+
+
+def range_proves_power(res: RnbResult, power: int) -> bool:
+    """Whether the printed range shows the firmware measured at `power` (250 or 255): it is
+    the range the firmware computes from the printed matrix at `power`, finite, and not the
+    one it computes at the other modelled power or at any unmodelled byte (the firmware's
+    amplitude inverse is chosen by the power byte it ran with). A measuring command whose
+    echo came back garbled is then known to have run as sent: a garbled power byte would
+    have printed another range."""
+    power = int(power) & 0xFF
+    if power not in MODELLED_POWERS or not np.isfinite(res.range_cm):
+        return False
+    if not printed_range_agrees(res, power):
+        return False
+    others = [p for p in MODELLED_POWERS if p != power] + [0]
+    return not any(bool(ranges_agree(res.range_cm, firmware_range_cm(res.L, q))) for q in others)

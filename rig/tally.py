@@ -66,6 +66,22 @@ class Tally:
         else:
             self.failed += 1
 
+    def noise_summary(self) -> str | None:
+        """One line of what the serial lines did (None when they did nothing): result lines
+        rejected by cause, lines repaired, commands and gantry replies garbled, and what
+        was asked or sent again."""
+        if not any((self.rejected_lines, self.repaired_lines, self.garbled_commands,
+                    self.garbled_replies, self.reports_asked_again, self.moves_sent_again,
+                    self.terminators_sent)):
+            return None
+        return (f"line noise: {self.rejected_lines} damaged result lines rejected "
+                f"({self.rejected_syntax} syntax, {self.rejected_checksum} checksum, "
+                f"{self.rejected_estimate} printed estimate), {self.repaired_lines} repaired "
+                f"and proven, {self.garbled_commands} garbled commands, "
+                f"{self.garbled_replies} garbled gantry replies, {self.reports_asked_again} "
+                f"status reports asked again, {self.moves_sent_again} moves sent again, "
+                f"{self.terminators_sent} lost line ends sent again")
+
     def as_dict(self) -> dict[str, int]:
         """The session's event counts (what stop.json and ``session_end`` record)."""
         return {k: getattr(self, k) for k in EVENT_COUNTS}

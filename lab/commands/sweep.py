@@ -270,6 +270,8 @@ def run(args: argparse.Namespace) -> int:
     c = result.tally
     print(f"{result.run_dir}: {result.status}; {c.ok} ok, {c.failed} failed, "
           f"{c.spurious} spurious, {c.retries} retries")
+    if c.noise_summary():
+        print(f"{result.run_dir}: {c.noise_summary()}")
     if result.status == RunStatus.INTERRUPTED:
         print(f"droplet-rig: stopped; resume with: {_resume_command(args, out)}", file=sys.stderr)
         return stopping.exit_code()

@@ -481,6 +481,8 @@ class Engine:
             tally.positions_done += 1
             tally.reports_asked_again = getattr(self.gantry, "reports_asked_again", 0)
             tally.moves_sent_again = getattr(self.gantry, "moves_sent_again", 0)
+            tally.holds_resumed = getattr(getattr(self.gantry, "client", None),
+                                          "holds_resumed", 0)
             tally.repaired_lines = getattr(self.droplet, "repaired_lines", 0)
             tally.terminators_sent = getattr(self.droplet, "terminators_sent", 0)
             tally.wall_s = time.monotonic() - t0

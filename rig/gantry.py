@@ -195,6 +195,7 @@ class GrblClient:
         self.link = link
         self.line_timeout = line_timeout
         self.reports_asked_again = 0     # status reports garbled or lost, then asked again
+        self.holds_resumed = 0           # feed holds the line made (a byte flipped into '!')
         self.reset_timeout = reset_timeout
         self.poll_s = poll_s
         self.messages: list[str] = []   # [MSG:...] and other informational lines seen
@@ -490,7 +491,8 @@ class GrblClient:
         `tol` should be about half a step: GRBL reports steps / its own steps-per-unit.
         The pause between polls starts at FIRST_POLL_S and doubles up to ``poll_s``: a move
         that is already over (a short one, or the emulator in virtual time) costs one or two
-        polls instead of a full ``poll_s``, a long one is polled at ``poll_s``. An Idle at the
+        polls instead of a full ``poll_s``, a long one is polled at ``poll_s``. A completed
+        feed hold (``Hold:0``: the host never sends ``!``) is resumed with ``~``. An Idle at the
         target is confirmed by a second report (``status_agreed``). With `start` (where the
         move began), two agreeing reports Idle away from both raise ``WentElsewhere``: the
         line was garbled into another valid target, and the machine is where it says."""
@@ -500,6 +502,12 @@ class GrblClient:
             st = self.status()
             if st.state == "Alarm":
                 raise GrblAlarm(self.locked, "move")
+            if st.state == "Hold" and st.substate == "0":
+                # a feed hold the host never asked for: a byte of a line flipped into '!'
+                # (a space or a '1' is one bit from it), which GRBL acts on at once; '~'
+                # resumes the planned motion
+                self.holds_resumed += 1
+                self.resume()
             if st.idle and (target is None or near_position(st.mpos, target, tol)):
                 st = self.status_agreed(first=st)
                 if st.state == "Alarm":
@@ -529,7 +537,8 @@ class WentElsewhere(GrblProtocolError):
         super().__init__(message)
 
 
-def near_position(pos: tuple[float, ...], target: tuple[float, ...], tol: tuple[float, ...]) -> bool:
+def near_position(pos: tuple[float, ...], target: tuple[float, ...],
+                  tol: tuple[float, ...]) -> bool:
     return all(abs(a - b) <= t for a, b, t in zip(pos, target, tol))
 
 

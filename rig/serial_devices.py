@@ -13,7 +13,8 @@ from rig.config import RigConfig
 from rig.droplet import (CommandRefused, DropletClient, EchoMismatch, LineConsumed, RnbFailed,
                          UnknownCommand)
 from rig.result_line import ParseError, RnbResult
-from rig.gantry import GrblClient, GrblError, GrblProtocolError, Status, WentElsewhere, near_position
+from rig.gantry import (GrblClient, GrblError, GrblProtocolError, Status, WentElsewhere,
+                        near_position)
 from rig.kinematics import Kinematics, MachinePos
 from rig.link import Link, LinkTimeout
 
@@ -62,7 +63,7 @@ class SerialGantry:
         self._set_tolerance(settings)
         self.client.last_settings = dict(settings)
 
-    MOVE_TRIES = 6   # a move line garbled on the way (refused, or another valid target) is sent again
+    MOVE_TRIES = 6   # a move line garbled on the way (refused, another target) is sent again
 
     def home(self) -> None:
         self._at = None

@@ -45,6 +45,7 @@ class Tally:
     #: gantry status reports garbled or lost and asked again (not failed attempts)
     reports_asked_again: int = 0
     moves_sent_again: int = 0      # gantry move lines garbled on the way and sent again
+    holds_resumed: int = 0         # feed holds a byte flipped into '!' made, resumed with '~'
     repaired_lines: int = 0        # damaged result lines repaired and proven by their check
     terminators_sent: int = 0      # line ends sent again for a command whose end was lost
     rig_time_s: float = 0.0
@@ -80,6 +81,7 @@ class Tally:
                 f"and proven, {self.garbled_commands} garbled commands, "
                 f"{self.garbled_replies} garbled gantry replies, {self.reports_asked_again} "
                 f"status reports asked again, {self.moves_sent_again} moves sent again, "
+                f"{self.holds_resumed} feed holds resumed, "
                 f"{self.terminators_sent} lost line ends sent again")
 
     def as_dict(self) -> dict[str, int]:

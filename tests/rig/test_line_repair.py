@@ -12,7 +12,7 @@ from rig.result_line import (ParseError, RnbResult, firmware_range_cm, format_re
                              range_proves_power)
 
 L0 = np.array([[3, 2, 87, 29, 3, 3], [3, 3, 4, 2, 3, 1], [2, 3, 4, 2, 2, 1],
-               [3, 4, 3, 2, 2, 4], [4, 3, 2, 4, 4, 2], [1, 4, 65, 5, 4, 2]]).T   # L[sensor, emitter]
+               [3, 4, 3, 2, 2, 4], [4, 3, 2, 4, 4, 2], [1, 4, 65, 5, 4, 2]]).T  # L[sensor, e]
 
 
 def true_line(L=L0, power=255, checksum=False) -> bytes:

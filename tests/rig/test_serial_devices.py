@@ -287,3 +287,39 @@ def test_grbl_home_position_checked_against_pull_off_and_options():
         with pytest.raises(InputError, match=r"after \$H the machine is at 0.000,0.000,0.000, "
                                               r"expected -1.000,-0.900,-0.900"):
             g.home(timeout=1.0)
+
+
+def test_a_feed_hold_the_line_made_is_resumed():
+    """A space of a move line flipped into '!' holds the motion: the host never sends it, so
+    a completed hold is resumed with '~' instead of waiting out the move's timeout."""
+    pairs = [(b"?", b"<Hold:0|MPos:-60.000,-334.800,-540.000|FS:0,0|Enc:-60.000>\r\n"),
+             (b"~", b""),
+             (b"?", b"<Run|MPos:-90.000,-334.800,-540.000|FS:600,0|Enc:-90.000>\r\n"),
+             (b"?", b"<Idle|MPos:-160.000,-334.800,-540.000|FS:0,0|Enc:-160.000>\r\n"),
+             (b"?", b"<Idle|MPos:-160.000,-334.800,-540.000|FS:0,0|Enc:-160.000>\r\n")]
+    with expected_protocol(GrblClient, pairs, poll_s=0.0) as g:
+        st = g.wait_idle((-160.0, -334.8, -540.0), timeout=2.0)
+    assert st.idle and g.holds_resumed == 1
+
+
+def test_a_move_garbled_into_another_target_is_sent_again_without_a_reset():
+    from rig.config import RigConfig
+    from rig.kinematics import MachinePos
+    from rig.serial_devices import SerialGantry
+    from rig.testing import FakePort
+    from rig.link import Link
+    move = b"G53 G0 X-160.000 Y-185.400 Z-540.000\n"
+    idle = b"<Idle|MPos:%s|FS:0,0|Enc:%s>\r\n"
+    pairs = [(move, b"ok\r\n"),                                   # arrived as X-100.000
+             (b"?", idle % (b"-100.000,-185.400,-540.000", b"-100.000")),
+             (b"?", idle % (b"-100.000,-185.400,-540.000", b"-100.000")),
+             (move, b"ok\r\n"),
+             (b"?", idle % (b"-160.000,-185.400,-540.000", b"-160.000")),
+             (b"?", idle % (b"-160.000,-185.400,-540.000", b"-160.000"))]
+    port = FakePort(pairs)
+    g = SerialGantry(Link("fake", opener=lambda spec: port, name="gantry"), RigConfig())
+    g.client.poll_s = 0.0
+    g._at = (-1.0, -0.9, -0.9)
+    st = g.move(MachinePos(-160.0, -185.4, -540.0), timeout=2.0)
+    assert st.mpos[:3] == (-160.0, -185.4, -540.0) and g.moves_sent_again == 1
+    assert not port.pairs

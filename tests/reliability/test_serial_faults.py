@@ -139,11 +139,13 @@ def test_ports_that_vanish_mid_command_and_return_are_reopened(tmp_path):
     events = read_events(tmp_path / "run")
     reconnects = [e for e in events if e["event"] == "reconnect"]
     assert len(reconnects) == res.tally.reconnects >= 1
-    # after each reconnect the gantry was homed again before the point was redone
+    # after each reconnect of the gantry it was homed again before the point was redone; a
+    # Droplet port that came back leaves the gantry (its port, controller and position) be
     kinds = [e["event"] for e in events]
-    for i, k in enumerate(kinds):
-        if k == "reconnect":
+    for i, e in enumerate(events):
+        if e["event"] == "reconnect" and e["error"].startswith("gantry"):
             assert "home" in kinds[i + 1:i + 3]
+    assert any(e["event"] == "reconnect" and e["error"].startswith("droplet") for e in events)
     ok = df[df.status == "ok"]
     assert (abs(ok.enc_x_mm - ok.cmd_x_mm) <= 1.0).all()
 

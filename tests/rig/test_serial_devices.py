@@ -44,13 +44,14 @@ def test_grbl_move_is_g53_rapid_and_wait_idle_polls_until_at_target():
     pairs = [(b"G53 G0 X-10.000 Y-360.000 Z-150.300\n", b"ok\r\n"),
              (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0|Enc:0.000>\r\n"),   # not started yet
              (b"?", b"<Run|MPos:-5.000,-200.000,-100.000|FS:600,0|Enc:-5.000>\r\n"),
-             (b"?", b"<Idle|MPos:-10.000,-360.000,-150.300|FS:0,0|Ov:100,100,100|Enc:-10.012>\r\n")]
+             (b"?", b"<Idle|MPos:-10.000,-360.000,-150.300|FS:0,0|Ov:100,100,100|Enc:-10.012>\r\n"),
+             # Idle at the target is confirmed by a second report (a digit could be garbled)
+             (b"?", b"<Idle|MPos:-10.000,-360.000,-150.300|FS:0,0|Enc:-10.012>\r\n")]
     with expected_protocol(GrblClient, pairs, poll_s=0.0) as g:
         g.move_to(-10.0, -360.0, -150.3)
         st = g.wait_idle((-10.0, -360.0, -150.3), timeout=2.0)
     assert st.idle and st.mpos == (-10.0, -360.0, -150.3)
     assert st.enc_x_mm == pytest.approx(-10.012)
-    assert st.fields["Ov"] == "100,100,100"
 
 
 def test_grbl_alarm_line_and_alarm_state_raise():
@@ -266,20 +267,59 @@ def test_grbl_home_position_checked_against_pull_off_and_options():
     controller elsewhere is one the host cannot place poses on: one clear error."""
     dump = b"$27=1.000\r\n$100=80.000\r\n$101=1.111\r\n$102=1.111\r\nok\r\n"
     stock = [(b"$$\n", dump), (b"$H\n", b"ok\r\n"),
+             (b"?", b"<Idle|MPos:-1.000,-0.900,-0.900|FS:0,0|Enc:-1.000>\r\n"),
              (b"?", b"<Idle|MPos:-1.000,-0.900,-0.900|FS:0,0|Enc:-1.000>\r\n")]
     with expected_protocol(GrblClient, stock) as g:
         g.settings()
         assert g.home(timeout=1.0).mpos == (-1.0, -0.9, -0.9)
     origin = [(b"$I\n", b"[VER:1.1h.20190830:]\r\n[OPT:VZ,15,128]\r\nok\r\n"), (b"$$\n", dump),
-              (b"$H\n", b"ok\r\n"), (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n")]
+              (b"$H\n", b"ok\r\n"), (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n"),
+              (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n")]
     with expected_protocol(GrblClient, origin) as g:
         g.build_info()
         g.settings()
         assert g.origin_at_home and g.home(timeout=1.0).mpos == (0.0, 0.0, 0.0)
     wrong = [(b"$$\n", dump), (b"$H\n", b"ok\r\n"),
+             (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n"),
              (b"?", b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n")]
     with expected_protocol(GrblClient, wrong) as g:
         g.settings()
         with pytest.raises(InputError, match=r"after \$H the machine is at 0.000,0.000,0.000, "
                                               r"expected -1.000,-0.900,-0.900"):
             g.home(timeout=1.0)
+
+
+def test_a_feed_hold_the_line_made_is_resumed():
+    """A space of a move line flipped into '!' holds the motion: the host never sends it, so
+    a completed hold is resumed with '~' instead of waiting out the move's timeout."""
+    pairs = [(b"?", b"<Hold:0|MPos:-60.000,-334.800,-540.000|FS:0,0|Enc:-60.000>\r\n"),
+             (b"~", b""),
+             (b"?", b"<Run|MPos:-90.000,-334.800,-540.000|FS:600,0|Enc:-90.000>\r\n"),
+             (b"?", b"<Idle|MPos:-160.000,-334.800,-540.000|FS:0,0|Enc:-160.000>\r\n"),
+             (b"?", b"<Idle|MPos:-160.000,-334.800,-540.000|FS:0,0|Enc:-160.000>\r\n")]
+    with expected_protocol(GrblClient, pairs, poll_s=0.0) as g:
+        st = g.wait_idle((-160.0, -334.8, -540.0), timeout=2.0)
+    assert st.idle and g.holds_resumed == 1
+
+
+def test_a_move_garbled_into_another_target_is_sent_again_without_a_reset():
+    from rig.config import RigConfig
+    from rig.kinematics import MachinePos
+    from rig.serial_devices import SerialGantry
+    from rig.testing import FakePort
+    from rig.link import Link
+    move = b"G53 G0 X-160.000 Y-185.400 Z-540.000\n"
+    idle = b"<Idle|MPos:%s|FS:0,0|Enc:%s>\r\n"
+    pairs = [(move, b"ok\r\n"),                                   # arrived as X-100.000
+             (b"?", idle % (b"-100.000,-185.400,-540.000", b"-100.000")),
+             (b"?", idle % (b"-100.000,-185.400,-540.000", b"-100.000")),
+             (move, b"ok\r\n"),
+             (b"?", idle % (b"-160.000,-185.400,-540.000", b"-160.000")),
+             (b"?", idle % (b"-160.000,-185.400,-540.000", b"-160.000"))]
+    port = FakePort(pairs)
+    g = SerialGantry(Link("fake", opener=lambda spec: port, name="gantry"), RigConfig())
+    g.client.poll_s = 0.0
+    g._at = (-1.0, -0.9, -0.9)
+    st = g.move(MachinePos(-160.0, -185.4, -540.0), timeout=2.0)
+    assert st.mpos[:3] == (-160.0, -185.4, -540.0) and g.moves_sent_again == 1
+    assert not port.pairs

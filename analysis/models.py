@@ -30,7 +30,7 @@ from analysis.platform import Platform
 __all__ = ["Model", "PaperSensor", "PaperEmitter", "Cosine", "SqrtCosine", "CosinePower",
            "OffsetInverseSquare", "InverseSquare", "Exponential", "FAMILIES", "model_from_dict",
            "AngularCurve", "AmplitudeCurve", "CURVES", "is_curve", "MODELS_VERSION",
-           "NoiseModel", "Gaussian", "FirmwareStatistic", "ObservationModel", "EntryMoments",
+           "Gaussian", "FirmwareStatistic", "ObservationModel", "EntryMoments",
            "ModelSet"]
 
 
@@ -363,8 +363,6 @@ MODELS_VERSION = 2
 
 # --- noise: the observation model ----------------------------------------------------------
 
-#: The paper's Gaussian entry model under its old name (``NoiseModel(sigma, shot)``).
-NoiseModel = Gaussian
 
 
 # --- the set of models an estimator uses -------------------------------------------------

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize, stats
 
-from analysis.models import NoiseModel
+from analysis.models import Gaussian
 
 QQ_POINTS = 199
 INTENSITY_BINS = 10
@@ -41,8 +41,8 @@ class NoiseFit:
     qq_sample: np.ndarray | None = None
 
     @property
-    def noise_model(self) -> NoiseModel:
-        return NoiseModel(self.sigma, self.shot)
+    def noise_model(self) -> Gaussian:
+        return Gaussian(self.sigma, self.shot)
 
     def sd_at(self, lam) -> np.ndarray:
         """Noise sd (counts) at expected intensity lam (counts)."""

@@ -54,7 +54,7 @@ from lab.progress import Progress
 from lab.provenance import provenance
 from lab.rigs import check_rig_options, open_rig
 from rig.config import RigConfig
-from rig.engine import EngineError
+from rig.recovery import EngineError
 from rig.kinematics import Kinematics
 from rig.plans import dry_run, make_plan, plan_from_params
 from rig.locks import LOCK_NAME

@@ -21,9 +21,8 @@ finishes the current point and writes a clean stop.
 
 Module map: device protocols in ``rig.protocols``, serial adapters in
 ``rig.serial_devices``, faults and the recovery loop in ``rig.recovery``, the
-counter in ``rig.tally``, ports and run directories in ``rig.session``. This
-module re-exports their public names, so ``from rig.engine import run_sweep``
-keeps working.
+counter in ``rig.tally``, ports and run directories in ``rig.session``; each name
+is imported from the module that defines it.
 """
 
 from __future__ import annotations
@@ -495,5 +494,4 @@ class Engine:
 
 
 
-__all__ = ["Engine", "EngineError", "PortLost", "MissedSteps", "GaveUp", "GantryDevice",
-           "RnbDevice", "SerialGantry", "SerialDroplet", "Tally"]
+__all__ = ["Engine"]

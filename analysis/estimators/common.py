@@ -25,7 +25,6 @@ class Flag(IntEnum):
     # firmware-2013: the C source has no defined result (the range is NaN, the angles kept)
     UNDEFINED_UNINITIALISED = int(Undefined.UNINITIALISED)  # an index or amplitude never set
     UNDEFINED_NAN_ABS = int(Undefined.NAN_ABS)  # a NaN angle through the integer abs()
-    NAN = 1            # the old name of NOT_FINITE (an alias: code 1 is still "not_finite")
 
 
 FLAG_NAMES = {f.value: f.name.lower() for f in Flag}

@@ -10,7 +10,7 @@ import pytest
 
 from analysis.crlb import CRLB, bound, bound_from_information, entry_information, fisher_information
 from analysis.forward import brightness
-from analysis.models import InverseSquare, ModelSet, NoiseModel
+from analysis.models import Gaussian, InverseSquare, ModelSet
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def test_information_against_direct_computation(published, pose):
 
 
 def test_shot_noise_weights_at_the_prediction(published):
-    models = dataclasses.replace(published, noise=NoiseModel(1.5, 0.4))
+    models = dataclasses.replace(published, noise=Gaussian(1.5, 0.4))
     pose = (12.0, 0.7, -0.2)
     np.testing.assert_allclose(fisher_information(models, *pose), _direct_information(models, *pose),
                                rtol=1e-5)
@@ -73,7 +73,7 @@ def test_vectorised_over_poses_and_power(published):
 def test_bound_scales_with_sigma_and_grows_with_range(published):
     pose = (np.array([10.0, 15.0, 20.0, 25.0]), 0.4, -0.3)
     b2 = bound(published, *pose)
-    b4 = bound(dataclasses.replace(published, noise=NoiseModel(4.0)), *pose)
+    b4 = bound(dataclasses.replace(published, noise=Gaussian(4.0)), *pose)
     for a, b in zip((b2.range_cm, b2.bearing, b2.heading), (b4.range_cm, b4.bearing, b4.heading)):
         np.testing.assert_allclose(b, 2 * a, rtol=1e-12)
         assert np.all(np.diff(a) > 0)
@@ -148,7 +148,7 @@ def test_firmware_statistic_information_is_the_exact_pmf_information(published):
     p, dp = fw.pmf(lam), fw.pmf_slope(lam)
     keep = p > 1e-12
     w = np.sum(np.where(keep, dp ** 2 / np.where(keep, p, 1.0), 0.0), axis=-1)
-    gauss = _direct_information(dataclasses.replace(published, noise=NoiseModel(1.0)), *pose)
+    gauss = _direct_information(dataclasses.replace(published, noise=Gaussian(1.0)), *pose)
     F = fisher_information(models, *pose)
     # J^T diag(w) J, J recovered from the unit-sigma Gaussian information's construction
     h = 1e-6
@@ -162,7 +162,7 @@ def test_firmware_statistic_information_is_the_exact_pmf_information(published):
     np.testing.assert_allclose(F, J.T @ (J * w[:, None]), rtol=2e-2)
     np.testing.assert_allclose(gauss, J.T @ J, rtol=1e-5)
     # the saturated entries carry (almost) nothing, unlike an uncensored normal of the same sd
-    sd_only = dataclasses.replace(published, noise=NoiseModel(float(fw.sd(60.0))), adc_ceiling=None)
+    sd_only = dataclasses.replace(published, noise=Gaussian(float(fw.sd(60.0))), adc_ceiling=None)
     assert bound(models, *pose).range_cm > 1.2 * bound(sd_only, *pose).range_cm
 
 

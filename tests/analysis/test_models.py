@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from analysis.errors import InputError
 from analysis.models import (
-    Cosine, CosinePower, Exponential, InverseSquare, ModelSet, NoiseModel,
+    Cosine, CosinePower, Exponential, InverseSquare, ModelSet, Gaussian,
     OffsetInverseSquare, PaperEmitter, PaperSensor, SqrtCosine, model_from_dict,
 )
 
@@ -100,10 +100,10 @@ def test_stand_ins():
 
 
 def test_noise_model():
-    assert NoiseModel(2.0)(100.0) == pytest.approx(2.0)
-    assert NoiseModel(2.0, 0.5)(8.0) == pytest.approx(np.sqrt(4 + 4))
+    assert Gaussian(2.0)(100.0) == pytest.approx(2.0)
+    assert Gaussian(2.0, 0.5)(8.0) == pytest.approx(np.sqrt(4 + 4))
     with pytest.raises(InputError):
-        NoiseModel.from_dict({"sigma": -1})
+        Gaussian.from_dict({"sigma": -1})
 
 
 def test_model_set_round_trips_through_json(tmp_path):

@@ -338,7 +338,7 @@ def test_bit_flips_in_a_checksummed_part_are_detected(runs, tmp_path, capsys, co
 
 
 def test_the_not_finite_flag_reads_back_as_a_string(tmp_path):
-    assert FLAG_NAMES[1] == "not_finite" and Flag.NAN is Flag.NOT_FINITE
+    assert FLAG_NAMES[1] == "not_finite" and Flag(1) is Flag.NOT_FINITE
     assert "nan" not in FLAG_NAMES.values()
     L = np.full((2, 36), 20.0)
     L[0, 4] = np.nan

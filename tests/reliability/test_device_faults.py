@@ -89,7 +89,9 @@ def test_gantry_serial_faults_do_not_stop_the_sweep(tmp_path, capsys, fault, see
     assert met + stop["reports_asked_again"] >= 1        # it did meet one: a fault, or a report
     if met:                                              # the line damaged and asked again
         kinds = {e["event"] for e in read_events(out)}
-        assert kinds & {"gantry_garbled", "gantry_error", "gantry_timeout", "alarm"}
+        # a soft-limit alarm: a garbled move target beyond the travel (ALARM:2, unlocked)
+        assert kinds & {"gantry_garbled", "gantry_error", "gantry_timeout", "alarm",
+                        "soft_limit_alarm"}
     assert (df.status == "ok").all()
 
 

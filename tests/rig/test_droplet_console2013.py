@@ -18,7 +18,7 @@ from rig.testing import FakePort
 from rig.config import RigConfig, Timeouts
 from rig.droplet import COMMAND_GAP_S, GIVE_UP_S, MEASURE_TIMEOUT_S, NOT_OK, CommandRefused, DropletClient, EchoMismatch, RnbFailed
 from rig.result_line import ParseError, RnbResult, format_result_line
-from rig.engine import SerialDroplet
+from rig.serial_devices import SerialDroplet
 from rig.session import run_sweep
 from lab.rigs import run_emulated
 from rig.link import Link

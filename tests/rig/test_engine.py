@@ -11,7 +11,10 @@ import pytest
 from rig.config import RigConfig, Measure, Run
 from rig.droplet import RnbFailed
 from rig.result_line import ParseError, RnbResult
-from rig.engine import Engine, EngineError, GantryDevice, RnbDevice, SerialDroplet, SerialGantry
+from rig.engine import Engine
+from rig.protocols import GantryDevice, RnbDevice
+from rig.recovery import EngineError
+from rig.serial_devices import SerialDroplet, SerialGantry
 from rig.gantry import GrblAlarm, Status
 from rig.kinematics import Kinematics, MachinePos
 from rig.link import Link, LinkLost, LinkTimeout

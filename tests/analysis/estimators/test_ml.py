@@ -298,8 +298,8 @@ def test_per_unit_gains_and_offsets(published):
 
 def test_signal_dependent_noise(published):
     """With shot noise the weights follow the predicted intensity; still near the bound."""
-    from analysis.models import NoiseModel
-    models = dataclasses.replace(published, noise=NoiseModel(1.0, 0.5))
+    from analysis.models import Gaussian
+    models = dataclasses.replace(published, noise=Gaussian(1.0, 0.5))
     rng = np.random.default_rng(41)
     R, th, ph = _poses(rng, 600, 14.0)
     lam = brightness(models, R, th, ph)
@@ -340,9 +340,9 @@ def _offset_models(published):
 
 def test_entry_moments_of_the_gaussian_entry(published):
     """The paper's entry: mean lam, slope 1, sd noise_sigma(lam), sd slope its derivative."""
-    from analysis.models import NoiseModel
+    from analysis.models import Gaussian
     lam = np.array([[0.0, 0.5, 12.0], [80.0, 150.0, 999.0]])
-    for noise in (NoiseModel(2.0, 0.0), NoiseModel(1.0, 0.5)):
+    for noise in (Gaussian(2.0, 0.0), Gaussian(1.0, 0.5)):
         models = dataclasses.replace(published, noise=noise)
         m = models.entry_moments(lam)
         assert isinstance(m, ModelSet.EntryMoments)
@@ -441,7 +441,7 @@ def test_degenerate_matrices_are_flagged_not_raised(published):
     inf[1, 1] = np.inf
     L = np.stack([good, nan, neg, np.zeros((6, 6)), zero, inf])
     est = ml.estimate(L, published)
-    assert est.flag.tolist() == [Flag.OK, Flag.NAN, Flag.NEGATIVE, Flag.NO_SIGNAL, Flag.OK, Flag.NAN]
+    assert est.flag.tolist() == [Flag.OK, Flag.NOT_FINITE, Flag.NEGATIVE, Flag.NO_SIGNAL, Flag.OK, Flag.NOT_FINITE]
     assert np.all(np.isnan(est.range_cm[1:4])) and np.isnan(est.cost[1])
     assert np.all(est.pair_sensor == -1)
 

@@ -22,7 +22,7 @@ EVERY_FAULT.update({"droplet.reply_delay_s": 0.5, "gantry.reply_delay_s": 0.5,
 GRID = {"range_cm": [12.0, 20.0], "theta_deg": [-60.0, 30.0], "phi_deg": [180.0], "repeats": 4}
 
 
-@pytest.mark.slow
+@pytest.mark.heavy        # about a minute of emulated sweep: CI runs it after the README's suite
 def test_every_fault_at_1e2_a_sweep_completes_with_every_pair_once_and_no_corrupt_matrix(
         tmp_path):
     plan = make_plan("grid", grid=GRID)

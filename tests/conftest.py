@@ -1,7 +1,9 @@
 """Shared fixtures: the published models on the Droplet and on n = 8 and n = 12 platforms."""
 
 import dataclasses
+import shutil
 
+import numpy as np
 import pytest
 
 from analysis.models import ModelSet
@@ -68,3 +70,22 @@ def legends_clear_of_axes(fig) -> list[str]:
             if ax.get_visible() and ax.axison and box.overlaps(ax.get_window_extent()):
                 bad.append(f"legend of {leg_ax.get_title()!r} over {ax.get_title()!r}")
     return bad
+
+
+@pytest.fixture(scope="session")
+def cc():
+    """The machine's C compiler, for the tests that compile generated firmware C (skipped,
+    saying so, when there is none)."""
+    exe = shutil.which("cc")
+    if exe is None:
+        pytest.skip("no C compiler (cc) on this machine: the generated file is not compiled")
+    return exe
+
+
+def brightness_bytes(**entries) -> np.ndarray:
+    """The firmware's brightness_matrix[emitter][sensor] bytes with the given entries, each
+    named e<emitter>s<sensor> (``brightness_bytes(e0s3=50)``), the rest 0."""
+    B = np.zeros((6, 6), np.uint8)
+    for k, v in entries.items():
+        B[int(k[1]), int(k[3])] = v
+    return B

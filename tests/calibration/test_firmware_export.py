@@ -4,7 +4,6 @@ computes what the Python models and ``--method firmware-2013 --models`` compute.
 
 import dataclasses
 import json
-import shutil
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,14 +69,6 @@ def model_sets():
     cosine = dataclasses.replace(pub, sensor_model=Cosine(scale=1.0),
                                  emitter_model=Tabulated(scale=0.9))
     return {"published": pub, "fitted": fitted, "stand-ins": stand_ins, "table": cosine}
-
-
-@pytest.fixture(scope="module")
-def cc():
-    exe = shutil.which("cc")
-    if exe is None:
-        pytest.skip("no C compiler (cc) on this machine: the generated file is not compiled")
-    return exe
 
 
 def build(cc, models, tmp_path, name):

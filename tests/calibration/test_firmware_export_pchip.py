@@ -6,7 +6,6 @@ run on the compiled functions."""
 
 import dataclasses
 import json
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -46,14 +45,6 @@ def curve_models() -> ModelSet:
     return dataclasses.replace(m, sensor_model=S, emitter_model=E,
                                amplitude_models={255: a255, 250: a250},
                                sensor_gain=np.linspace(0.95, 1.05, 6))
-
-
-@pytest.fixture(scope="module")
-def cc():
-    exe = shutil.which("cc")
-    if exe is None:
-        pytest.skip("no C compiler (cc) on this machine: the generated file is not compiled")
-    return exe
 
 
 @pytest.fixture(scope="module")

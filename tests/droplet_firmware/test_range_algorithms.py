@@ -12,16 +12,9 @@ import pytest
 
 from droplet_firmware import range_algorithms as ra
 from droplet_firmware.range_algorithms import PI, SHIPPED, Undefined
+from tests.conftest import brightness_bytes
 
 F = np.float32
-
-
-def es(**entries):
-    """brightness_matrix[emitter][sensor] bytes with the given entries, e.g. e0s3=50."""
-    B = np.zeros((6, 6), np.uint8)
-    for k, v in entries.items():
-        B[int(k[1]), int(k[3])] = v
-    return B
 
 
 def test_contact_range_all_255_gives_bearing_0_heading_minus_180():
@@ -35,7 +28,7 @@ def test_contact_range_all_255_gives_bearing_0_heading_minus_180():
 
 def test_uint8_totals_wrap_and_pick_the_best_sensor_after_wrapping():
     # sensor 0: 200 + 100 = 300 -> 44; sensor 1: 50. The best sensor is 1, not 0.
-    B = es(e0s0=200, e1s0=100, e2s1=50)
+    B = brightness_bytes(e0s0=200, e1s0=100, e2s1=50)
     r = ra.run(B, 255)
     assert int(r.best_s) == 1 and int(r.best_e) == 0       # emitter totals 200, 100, 50
     x = F(F(0.866025) * F(44)) + F(0) * F(50)
@@ -46,7 +39,7 @@ def test_uint8_totals_wrap_and_pick_the_best_sensor_after_wrapping():
 
 
 def test_a_total_of_256_is_zero_and_no_positive_total_is_undefined():
-    B = es(e2s0=128, e2s1=128)              # emitter 2's total wraps to 0, the only emitter
+    B = brightness_bytes(e2s0=128, e2s1=128)              # emitter 2's total wraps to 0, the only emitter
     r = ra.run(B, 255)
     assert int(r.undefined) == Undefined.UNINITIALISED and np.isnan(r.range_cm)
 
@@ -59,7 +52,7 @@ def test_all_zero_is_no_signal_and_undefined_in_the_firmware():
 
 @pytest.mark.parametrize("v,zero", [(1, True), (7, True), (8, False), (9, False)])
 def test_a_lone_entry_at_or_below_7_gives_range_0(v, zero):
-    r = ra.run(es(e0s3=v), 255)
+    r = ra.run(brightness_bytes(e0s3=v), 255)
     assert int(r.undefined) == Undefined.DEFINED
     assert (float(r.range_cm) == 0.0) == zero
     assert np.isfinite(r.range_cm) and float(r.range_cm) >= 0
@@ -67,7 +60,7 @@ def test_a_lone_entry_at_or_below_7_gives_range_0(v, zero):
 
 def test_opposite_totals_cancel_exactly():
     # sensors 1 and 4 are {0, -1} and {0, 1}: equal totals give x = 0, y = 0 exactly
-    r = ra.run(es(e0s1=90, e3s4=90), 255)
+    r = ra.run(brightness_bytes(e0s1=90, e3s4=90), 255)
     assert float(r.bearing) == 0.0
     # and the emitters 0 and 3 ({0.866025, -0.5}, {-0.866025, 0.5}) as well: heading -pi
     assert float(r.heading) == float(-PI)
@@ -76,7 +69,7 @@ def test_opposite_totals_cancel_exactly():
 def test_unknown_power_inverts_to_zero_and_the_range_is_the_sensor_offset():
     # inverse_amplitude_model returns 0 at power 100: initial guess 0 + 4; for e0 s3 the range
     # is |2 (basis[3] - basis[0])| = 2 |(-1.73205, 1)| = 3.99999...
-    r = ra.run(es(e0s3=50), 100)
+    r = ra.run(brightness_bytes(e0s3=50), 100)
     assert float(r.initial_cm) == 4.0
     d = (F(-0.866025) - F(0.866025), F(0.5) - F(-0.5))
     assert float(r.range_cm) == pytest.approx(2 * math.hypot(*map(float, d)), rel=1e-6)
@@ -106,7 +99,7 @@ def test_power_250_weak_matrix_reaches_abs_with_nan_and_is_flagged():
     # a lone e0 s0 = 10: bearing -30 deg, heading -180, alpha and beta ~0, so S E ~ 0.9375 and
     # 10 / S E = 10.67 < 12.5: sqrtf(negative) makes the initial range NaN; the entry (above
     # 7) then takes the integer abs() of a NaN angle (undefined in C)
-    B = es(e0s0=10)
+    B = brightness_bytes(e0s0=10)
     r = ra.run(B, 250)
     assert np.isnan(r.initial_cm) and int(r.undefined) == Undefined.NAN_ABS
 

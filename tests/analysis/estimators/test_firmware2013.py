@@ -12,19 +12,12 @@ from analysis.estimators import Flag, firmware2013 as fw
 from analysis.models import ModelSet, OffsetInverseSquare
 from droplet_firmware import range_algorithms as ra
 from droplet_firmware.range_algorithms import Undefined
+from tests.conftest import brightness_bytes
 
 
 @pytest.fixture(scope="module")
 def published():
     return ModelSet.published()
-
-
-def es(**entries):
-    """brightness_matrix[emitter][sensor] bytes with the given entries, e.g. e0s3=50."""
-    B = np.zeros((6, 6), np.uint8)
-    for k, v in entries.items():
-        B[int(k[1]), int(k[3])] = v
-    return B
 
 
 def test_the_flags_name_the_firmware_s_undefined_cases():
@@ -41,7 +34,7 @@ def test_contact_range_estimate_and_its_pair(published):
 
 
 def test_estimate_reads_L_sensor_emitter_as_the_transposed_bytes(published):
-    B = es(e0s0=200, e1s0=100, e2s1=50)
+    B = brightness_bytes(e0s0=200, e1s0=100, e2s1=50)
     L = np.swapaxes(B, 0, 1).astype(float)
     est = fw.estimate(L, published)
     r = ra.run(B, 255)
@@ -51,7 +44,7 @@ def test_estimate_reads_L_sensor_emitter_as_the_transposed_bytes(published):
 
 
 def test_no_positive_total_is_flagged_undefined_with_the_angles_kept(published):
-    B = es(e2s0=128, e2s1=128)              # emitter 2's total wraps to 0, the only emitter
+    B = brightness_bytes(e2s0=128, e2s1=128)              # emitter 2's total wraps to 0, the only emitter
     est = fw.estimate(np.swapaxes(B, 0, 1).astype(float), published)
     assert est.flag[()] == Flag.UNDEFINED_UNINITIALISED
     assert np.isnan(est.range_cm[()]) and np.isfinite(est.bearing[()])  # angles are defined
@@ -70,7 +63,7 @@ def test_zero_range_is_a_result_not_a_flag(published):
 
 
 def test_power_250_nan_abs_is_flagged_and_keeps_the_heading(published):
-    B = es(e0s0=10)
+    B = brightness_bytes(e0s0=10)
     est = fw.estimate(np.swapaxes(B, 0, 1).astype(float), published, power=250)
     assert est.flag[()] == Flag.UNDEFINED_NAN_ABS and np.isfinite(est.heading[()])
 

@@ -191,9 +191,12 @@ def _fit(out: Path, rounds: int, *, stand_ins: bool, observation: str, log):
         return fit_runs(frames, stand_ins=stand_ins, observation=observation, progress=None)
 
 
-def rig_time_s(out: Path, rounds: int) -> float:
-    """The rig's time over the rounds' run directories: every session, a killed one's up to
-    the last row it wrote (``rig.runstore.summarize``)."""
+def rig_time_s(out: Path, rounds: int | None = None) -> float:
+    """The rig's time over the first ``rounds`` rounds' run directories (None: every round
+    directory there, a round the budget stopped before its first row included): every
+    session, a killed one's up to the last row it wrote (``rig.runstore.summarize``)."""
+    if rounds is None:
+        rounds = len(list((out / RUNS).glob("round-*")))
     return float(sum(summarize(out / _rel(k))["rig_time_s"] for k in range(rounds)
                      if (out / _rel(k) / "start.json").is_file()))
 
@@ -483,7 +486,7 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
         doc["robots"] = {"rx": int(opts.mount[0]), "tx": int(opts.mount[1])}
         write_atomic(out / MODELS, json.dumps(doc, indent=2) + "\n")
     summary = {"status": "complete", "stopped": journal.get("stopped"),
-               "rig_time_s": rig_time_s(out, n), "budget_s": budget, "target": target,
+               "rig_time_s": rig_time_s(out), "budget_s": budget, "target": target,
                "rounds": n, "matrices": sum(r["matrices"] for r in journal["rounds"]),
                "positions": sum(r["positions"] for r in journal["rounds"]),
                **achieved(final, state)}

@@ -116,7 +116,7 @@ def test_calibrate_spends_its_budget_and_reaches_its_predicted_precision(straigh
     assert "Provenance" in html and prov["world_sha256"] in html and f"seed {SEED}" in html
 
 
-@pytest.mark.slow
+@pytest.mark.heavy     # 25 s; tests/e2e/test_kill_identity.py kills calibrate too (heavy)
 def test_kill_and_resume_gives_the_same_decisions_and_models(straight, tmp_path, monkeypatch):
     ref_out, ref = straight
     ref_journal = json.loads((ref_out / "design.json").read_text())

@@ -57,6 +57,7 @@ def test_small_emulated_sweep_cli(tmp_path, capsys):
     assert [p.read_bytes() for p in part_files(out)] == parts
 
 
+@pytest.mark.heavy     # 12 s; the suite keeps the stronger bit-identical kill test (test_kills)
 def test_sigkilled_sweep_resumes_without_gaps_or_duplicates(tmp_path):
     cfg = tmp_path / "rig.toml"
     cfg.write_text("[run]\nflush_rows = 40\nflush_s = 0.2\n")

@@ -70,7 +70,7 @@ def check_complete_and_clean(out: Path, plan, kin_tol_mm: float = 1.0) -> pd.Dat
 GANTRY_CASES = [pytest.param("gantry.serial_corrupt", 3, marks=pytest.mark.heavy),
                 pytest.param("gantry.serial_corrupt", 4, marks=pytest.mark.heavy),
                 ("gantry.serial_corrupt", 5), ("gantry.serial_drop", 3)]
-DROPLET_CASES = [("droplet.serial_corrupt", 3, True, 10, 0.3),
+DROPLET_CASES = [pytest.param("droplet.serial_corrupt", 3, True, 10, 0.3, marks=pytest.mark.heavy),
                  ("droplet.serial_corrupt", 1, False, 4, 0.15),
                  pytest.param("droplet.serial_drop", 1, True, 10, 0.3, marks=pytest.mark.heavy),
                  # a lost line end merging two commands; ~20 s on the shared machine: opt-in

@@ -84,7 +84,9 @@ def test_standard_errors_cover_the_truth(published_fit):
     assert report.fit.cov.shape == (report.fit.p, report.fit.p)
 
 
-@pytest.mark.parametrize("world", sorted(WORLDS))
+# narrow-sensor (7 s) is heavy: broad-sensor keeps a generic-start fit in the README's suite
+@pytest.mark.parametrize("world", [pytest.param(w, marks=pytest.mark.heavy)
+                                   if w == "narrow-sensor" else w for w in sorted(WORLDS)])
 def test_other_worlds_recovered_from_generic_starts(world):
     truth = WORLDS[world]
     report = fit_runs(runs_for(truth, 3), stand_ins=False, observation="gaussian")
@@ -164,6 +166,7 @@ def _inject(frames, rng, fraction=0.02):
     return injected
 
 
+@pytest.mark.heavy     # 10 s of fitting; CI runs it after the README's suite
 def test_outliers_reported_and_not_biasing():
     truth = ModelSet.published()
     rng = np.random.default_rng(21)

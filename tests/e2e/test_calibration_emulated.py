@@ -21,7 +21,7 @@ from lab.cli import main
 PLANS = ("sensor", "emitter", "amplitude", "amplitude-low")
 
 
-@pytest.mark.slow
+@pytest.mark.heavy     # 11 s; reproduce --quick end to end fits emulated sweeps in the suite
 def test_reduced_emulated_sweeps_recover_the_paper_ideal_truth(tmp_path, capsys):
     world = resources.files("droplet_data") / "worlds" / "paper-ideal.toml"
     dirs = []

@@ -221,6 +221,7 @@ def test_parts_never_overwrite_even_without_the_lock(tmp_path):
     a.close()
 
 
+@pytest.mark.heavy     # two whole sweeps (10 s); the lock's refusal is tested in the suite
 def test_two_concurrent_sweeps_on_one_run_directory_lose_nothing(tmp_path, capsys):
     out = tmp_path / "r"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}

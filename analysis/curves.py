@@ -252,7 +252,7 @@ class _Curve:
         return "counts" if self.kind == "amplitude" else "1"
 
     def to_dict(self) -> dict:
-        return {"family": self.family, self._knot_key: list(self._stored_knots), "values": list(self.values)}
+        return {"family": self.family, self._knot_key: list(self.knots), "values": list(self.values)}
 
 
 class AngularCurve(_Curve):
@@ -263,10 +263,6 @@ class AngularCurve(_Curve):
     family: ClassVar[str] = "curve-angular"
     flat_ends: ClassVar[bool] = True
     _knot_key: ClassVar[str] = "knots_deg"
-
-    @property
-    def _stored_knots(self):
-        return self.knots
 
     @cached_property
     def x(self) -> np.ndarray:
@@ -311,10 +307,6 @@ class AmplitudeCurve(_Curve):
     family: ClassVar[str] = "curve-amplitude"
     flat_ends: ClassVar[bool] = False
     _knot_key: ClassVar[str] = "knots_cm"
-
-    @property
-    def _stored_knots(self):
-        return self.knots
 
     def _slopes(self, y):
         """PCHIP's slopes, the last one the tail's -2 y_last / r_last (so A is smooth through

@@ -17,6 +17,7 @@ from analysis.files import check_output_file
 from analysis.fleet import models_and_fleet
 from analysis.table import (intensity_columns, matrices_from_frame, read_table, table_format,
                             write_table)
+from lab.argtypes import add_fleet_option
 
 NAME = "estimate"
 HELP = "estimate range, bearing and heading from brightness matrices (CSV, Parquet or a run)"
@@ -64,9 +65,7 @@ def add_arguments(p) -> None:
     p.add_argument("--adc-ceiling", type=float, metavar="COUNTS",
                    help="entries above it are flagged out_of_range (default: the models' "
                    "adc_ceiling, else 255, the largest entry a Droplet result line carries)")
-    p.add_argument("--fleet", metavar="FLEET.json",
-                   help="`fleet calibrate`'s fleet.json: each row's rx_robot's sensor and tx_robot's "
-                   "emitter factors (a robot it lacks: the fleet's median, flagged in fleet_flag)")
+    add_fleet_option(p)
     p.add_argument("--crlb", action="store_true",
                    help="add the Cramer-Rao bound on the standard deviations at the estimated "
                    "pose: crlb_range_cm, crlb_bearing_deg, crlb_heading_deg")

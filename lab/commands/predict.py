@@ -9,6 +9,7 @@ from analysis.errors import InputError
 from analysis.files import check_output_file
 from analysis.fleet import models_and_fleet
 from analysis.table import read_table, table_format, write_table
+from lab.argtypes import add_fleet_option
 
 NAME = "predict"
 HELP = "the noise-free brightness matrix (and the expected reading) at each pose of a table"
@@ -43,9 +44,7 @@ def add_arguments(p) -> None:
                         "default: CSV on stdout")
     p.add_argument("--models", metavar="M",
                    help="models.json from `droplet-rig fit` (default: the published constants)")
-    p.add_argument("--fleet", metavar="FLEET.json",
-                   help="`fleet calibrate`'s fleet.json: each row's rx_robot's sensor and "
-                        "tx_robot's emitter factors, the fleet's shapes (leave out --models)")
+    add_fleet_option(p)
     p.add_argument("--reading", action="store_true",
                    help="also the expected reading under the models' observation model "
                         "(m_s{i}_e{j})")

@@ -473,7 +473,9 @@ class GrblClient:
         lines = self.command("$I")
         for text in lines:
             m = OPT_RE.match(text)
-            if m:
+            # an RX buffer that cannot hold one whole line is no GRBL build: the reply lost a
+            # digit on the wire ('128' read as '28'), and the line is not believed at all
+            if m and int(m.group(3)) > LINE_MAX:
                 self.options = m.group(1)
                 self.rx_buffer_size = int(m.group(3))
         return " ".join(lines)

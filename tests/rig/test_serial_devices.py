@@ -323,3 +323,15 @@ def test_a_move_garbled_into_another_target_is_sent_again_without_a_reset():
     st = g.move(MachinePos(-160.0, -185.4, -540.0), timeout=2.0)
     assert st.mpos[:3] == (-160.0, -185.4, -540.0) and g.moves_sent_again == 1
     assert not port.pairs
+
+
+def test_a_build_info_that_lost_a_digit_of_the_rx_buffer_is_not_believed():
+    # '[OPT:V,15,128]' with the '1' dropped on the wire: a 28-byte buffer holds no whole line,
+    # so the default is kept and an ordinary move line still goes out
+    reply = b"[VER:1.1h.20190830:]\r\n[OPT:V,15,28]\r\nok\r\n"
+    with expected_protocol(GrblClient, [(b"$I\n", reply),
+                                        (b"G53 G0 X-160.000 Y-195.300 Z-540.000\n", b"ok\r\n")]) as g:
+        g.build_info()
+        assert g.rx_buffer_size == 128
+        g.move_to(-160.0, -195.3, -540.0)
+

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import os
 from pathlib import Path
 
@@ -41,7 +42,6 @@ def _check_last_csv_line(p: Path, columns: int, rows: int) -> None:
     if not raw.endswith((b"\n", b"\r")) and not raw.endswith(b'"'):
         raise InputError(f"{p}: the last line has no line end, so its last field may be cut "
                          "(a truncated file? if it is complete, end it with a newline)")
-    import csv
     fields = next(csv.reader([tail]), [])
     if len(fields) < columns:
         raise InputError(f"{p}: the last line has {len(fields)} of {columns} fields "
@@ -50,7 +50,6 @@ def _check_last_csv_line(p: Path, columns: int, rows: int) -> None:
 
 def _check_csv_header(p: Path) -> None:
     """pandas renames a repeated column name (``a``, ``a.1``): refuse it, naming the column."""
-    import csv
     with open(p, newline="", encoding="utf-8", errors="replace") as fh:
         names = next(csv.reader(fh), [])
     seen = set()
@@ -77,7 +76,9 @@ def read_table(path: str | Path) -> pd.DataFrame:
             df = pd.read_parquet(p, page_checksum_verification=True)
             _check_duplicate_columns(p, df)
             return df
-        df = pd.read_csv(p)
+        # round_trip: every float reads back as the double that was written (pandas' default
+        # parser can land one ulp off on older releases).
+        df = pd.read_csv(p, float_precision="round_trip")
         _check_csv_header(p)
         _check_last_csv_line(p, len(df.columns), len(df))
         return df

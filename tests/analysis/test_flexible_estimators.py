@@ -15,7 +15,7 @@ from analysis.forward import brightness
 from analysis.jacobian import brightness_and_jacobian
 from analysis.models import ModelSet
 from analysis.platform import wrap_angle
-from analysis.table import intensity_columns
+from analysis.table import intensity_columns, read_table
 from lab.cli import main
 
 ANG = [0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100, 120, 140, 160, 180]
@@ -138,7 +138,7 @@ def test_firmware_2013_runs_the_pchip_tables_firmware_models_writes(tmp_path, ca
     assert main(["estimate", str(table), "--method", "firmware-2013", "--models", str(models),
                  "-o", str(out)]) == 0
     assert "left out" in capsys.readouterr().err
-    got = pd.read_csv(out)["est_range_cm"].to_numpy()
+    got = read_table(out)["est_range_cm"].to_numpy()
     res = ra.run(ra.matrix_bytes(L), 255, exported(m))
     want = np.where(res.undefined == 0, res.range_cm.astype(float), np.nan)
     np.testing.assert_array_equal(got, want)

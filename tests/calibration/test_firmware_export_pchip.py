@@ -19,7 +19,7 @@ from analysis.estimators.firmware_functions import exported
 from analysis.estimators.firmware_pchip import NEWTON_STEPS, PchipAmplitudeCurve
 from analysis.forward import brightness
 from analysis.models import ModelSet, OffsetInverseSquare
-from analysis.table import intensity_columns
+from analysis.table import intensity_columns, read_table
 from calibration.firmware_export import FUNCTIONS, c_source
 from droplet_firmware import range_algorithms as ra
 from lab.cli import main
@@ -235,7 +235,7 @@ def test_estimate_cli_with_a_curve_models_file_equals_the_compiled_functions(com
     assert main(["estimate", str(table), "--method", "firmware-2013", "--models", str(mfile),
                  "-o", str(out)]) == 0
     assert "left out" in capsys.readouterr().err
-    got = pd.read_csv(out)
+    got = read_table(out)
     res = ra.run(ra.matrix_bytes(L), power, CompiledFunctions(compiled))
     R = np.where(res.undefined == 0, res.range_cm.astype(float), np.nan)
     np.testing.assert_array_equal(got["est_range_cm"].to_numpy(), R)

@@ -185,7 +185,7 @@ def test_predict_fleet_uses_each_rows_pair(tmp_path, capsys):
                           np.radians(poses.theta_deg[k]), np.radians(poses.phi_deg[k]))
         np.testing.assert_allclose(got.loc[k, cols].to_numpy(float), want.reshape(-1), rtol=1e-12)
     assert got["fleet_flag"].tolist() == ["ok", "ok", "unknown_tx"]
-    assert not np.allclose(got.loc[0, cols], got.loc[1, cols])
+    assert not np.allclose(got.loc[0, cols].to_numpy(float), got.loc[1, cols].to_numpy(float))
     assert main(["predict", "--fleet", str(p), "--models", str(p), str(src)]) == 2
     assert "leave out --models" in capsys.readouterr().err
 

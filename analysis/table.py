@@ -13,6 +13,9 @@ from analysis.errors import InputError
 from analysis.files import write_atomic_with
 
 FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet"}
+#: Every CSV float read back as the double written: pandas before 3 parses one ulp off unless
+#: asked for round_trip; pandas 3 parses exactly and deprecates the option.
+_EXACT_FLOATS = {"float_precision": "round_trip"} if int(pd.__version__.split(".")[0]) < 3 else {}
 
 
 def intensity_columns(n: int = 6) -> list[str]:
@@ -76,9 +79,7 @@ def read_table(path: str | Path) -> pd.DataFrame:
             df = pd.read_parquet(p, page_checksum_verification=True)
             _check_duplicate_columns(p, df)
             return df
-        # round_trip: every float reads back as the double that was written (pandas' default
-        # parser can land one ulp off on older releases).
-        df = pd.read_csv(p, float_precision="round_trip")
+        df = pd.read_csv(p, **_EXACT_FLOATS)
         _check_csv_header(p)
         _check_last_csv_line(p, len(df.columns), len(df))
         return df

@@ -184,16 +184,23 @@ ANGLE_KNOTS_DEG = tuple(sorted({7.5 * k for k in range(13)} | {85.0, 87.5, 92.5,
 #: the family fit's (beyond the entries the family's form is the better guess than a straight
 #: continuation, and a value no entry sees would wander in the fit without changing its cost).
 MIN_KNOT_SUPPORT = 20
+#: A_p's last knot: at or below this quantile of the fitted entries' r (the 1/r^2 tail beyond).
+AMPLITUDE_LAST_KNOT_QUANTILE = 0.98
+
+
+def _amplitude_step(x: float) -> float:
+    return 0.5 if x < 10 else 1.0 if x < 16 else 2.0 if x < 26 else 3.0
 
 
 def amplitude_knots(r_lo: float, r_hi: float) -> tuple[float, ...]:
     """Knots (cm) for A_p over entries at r_lo..r_hi: from the 0.5-cm grid point at or below
     r_lo, 0.5 cm apart up to 10 cm, 1 cm to 16 cm, 2 cm to 26 cm, 3 cm beyond (A falls as about
-    1/r^2, its curvature with it), to the first knot at or beyond r_hi; all on one 0.5-cm grid."""
+    1/r^2, its curvature with it), to the last knot at or below r_hi (at least 4 knots); all on
+    one 0.5-cm grid. Past the last knot the curve is its 1/r^2 tail, so the entries beyond it
+    fit the tail's level with the knot's, rather than a knot past the data that few entries see."""
     knots = [max(float(np.floor(2.0 * r_lo) / 2.0), 0.5)]
-    while knots[-1] < r_hi or len(knots) < 4:
-        x = knots[-1]
-        knots.append(x + (0.5 if x < 10 else 1.0 if x < 16 else 2.0 if x < 26 else 3.0))
+    while knots[-1] + _amplitude_step(knots[-1]) <= r_hi or len(knots) < 4:
+        knots.append(knots[-1] + _amplitude_step(knots[-1]))
     return tuple(knots)
 
 
@@ -340,9 +347,17 @@ def curve_component_like(model, role: str, x, power: int | None = None) -> Curve
         curve = angular_curve_of(model, ANGLE_KNOTS_DEG)
         at_zero = SENSOR_AT_ZERO if role == "sensor" else EMITTER_AT_ZERO
         support = knot_support(np.deg2rad(ANGLE_KNOTS_DEG), np.abs(x))[1:]
-        return CurveComponent(role, ANGLE_KNOTS_DEG, tuple(curve.values[1:]),
-                              tuple(bool(s >= MIN_KNOT_SUPPORT) for s in support), at_zero)
-    knots = amplitude_knots(float(x.min()), float(x.max()))
+        free = support >= MIN_KNOT_SUPPORT
+        values = np.asarray(curve.values[1:], dtype=float)
+        if free.any():
+            # Past the last knot the fitted entries see, the family was never fitted (its
+            # branches may rise there). The sweeps turn each unit through the full circle, so
+            # an angle no fitted entry sees is one where every entry was cut, tiny or far
+            # below the family: no light is held there, not the family's tail.
+            values[int(np.flatnonzero(free)[-1]) + 1:] = 0.0
+        return CurveComponent(role, ANGLE_KNOTS_DEG, tuple(float(v) for v in values),
+                              tuple(bool(f) for f in free), at_zero)
+    knots = amplitude_knots(float(x.min()), float(np.quantile(x, AMPLITUDE_LAST_KNOT_QUANTILE)))
     v = np.asarray(amplitude_curve_of(model, knots).values)
     d = np.maximum(v - np.append(v[1:], 0.0), 0.0)
     # d_k moves every value at and before knot k: free where entries see the interval after k

@@ -38,10 +38,12 @@ from analysis.platform import Platform
 from calibration import cuts, observation_fit
 from calibration.families import amplitude_component, emitter_component, sensor_component
 from calibration.fitting import FitResult
+from calibration.flexible import RoughnessPrior, refit_noise
+from calibration.flexible import choose as choose_model
 from calibration.joint import JointModel, Units
 from calibration.noise import NoiseFit, fit_noise
 from calibration.passes import (COMMON_PASSES, MEMBER_PASSES, OUTLIER_ROW_FRACTION, OUTLIER_SD,
-                                FitState, first_entries, row_stride, run_passes)
+                                FitState, by_name, first_entries, row_stride, run_passes)
 from calibration.samples import Samples, build_samples
 from calibration.stand_ins import StandIn, fit_stand_ins
 
@@ -283,13 +285,13 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
         if stand_ins else []
     model_choice = None
     if flexible:
-        from calibration.flexible import choose
-        model_choice = choose(samples=samples, used=used, sd=state.obs_sd if firmware else state.sd,
-                              observation=state.observation if firmware else None,
-                              family_joint=joint, family_res=res, fit_units=fit_units,
-                              offset_gauge=offset_gauge, row_weight=state.heard, progress=progress)
+        model_choice = choose_model(samples=samples, used=used,
+                                    sd=state.obs_sd if firmware else state.sd,
+                                    observation=state.observation if firmware else None,
+                                    family_joint=joint, family_res=res, fit_units=fit_units,
+                                    offset_gauge=offset_gauge, row_weight=state.heard,
+                                    progress=progress)
         if model_choice.changed:
-            from calibration.flexible import refit_noise
             noise, state.observation, _ = refit_noise(
                 model_choice, samples=samples, used=used,
                 observation=state.observation if firmware else None, noise_fitter=fit_noise,
@@ -298,6 +300,11 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
             log(f"fit: the chosen models at their own noise: chi2/dof {res.reduced_chi2:.3f}, "
                 f"{state.observation.name} sd at 50 counts "
                 f"{float(state.observation.sd(np.array([50.0]))[0]):.3f} counts")
+            if observation == "auto" and not firmware:
+                state = dataclasses.replace(state, joint=joint, result=res, noise=noise)
+                state, choice = _members_on_curves(state, choice)
+                firmware = choice["chosen"] == "firmware"
+                joint, res, noise, used = state.joint, state.result, state.noise, state.used
     final_units = joint.units(res.values)
     S_model, E_model, A_models = joint.models(res.values, tolerant=False)
     derived = _derived(joint, res)
@@ -345,6 +352,25 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
                      cut=cut, outlier_rows=state.bad_rows, ceiling=ceiling, stand_ins=stand,
                      derived=derived, provenance=prov, seconds=seconds, observation_choice=choice,
                      model_choice=model_choice)
+
+
+def _members_on_curves(gaussian: FitState, family_choice: dict) -> tuple[FitState, dict]:
+    """The observation model chosen again once curves replaced a family: the family's misfit
+    near zero (where the 2013 firmware's max - min reads 2-5 counts) can stop the firmware
+    statistic's passes there, and the Gaussian member then bends the curves' tails to follow
+    that floor. The firmware passes are run from the curves' solution, with their roughness
+    prior, and the member with the lower AIC on the entries both fit is the fit's."""
+    curves = (gaussian.joint.sensor, gaussian.joint.emitter, gaussian.joint.amplitudes)
+    firmware = dataclasses.replace(gaussian, comps=curves, observation=None, obs_sd=None,
+                                   observed=None, observed_start=None, prior=RoughnessPrior,
+                                   values=by_name(gaussian.joint, gaussian.result), forced=False)
+    firmware = run_passes(firmware, MEMBER_PASSES["firmware"])
+    choice = _choose({"gaussian": gaussian, "firmware": firmware}, forced=False)
+    choice["on"] = "the chosen curves"
+    choice["families"] = family_choice
+    firmware.log(f"fit: observation model on the chosen curves: {choice['chosen']} "
+                 f"({choice['reason']})")
+    return (firmware if choice["chosen"] == "firmware" else gaussian), choice
 
 
 def _choose(fitted: dict, *, forced: bool) -> dict:

@@ -97,6 +97,8 @@ class FitState:
     values: dict | None = None
     joint: JointModel | None = None
     result: FitResult | None = None
+    #: ``fit_pass``'s ``prior`` for every pass (the flexible curves' roughness prior), or None
+    prior: Callable | None = None
 
     def log(self, msg: str) -> None:
         if self.progress is not None:
@@ -184,7 +186,8 @@ def run_passes(state: FitState, passes) -> FitState:
             loss=p.loss, f_scale=p.f_scale, fit_units=state.fit_units, fixed_units=None,
             offset_gauge=state.offset_gauge, max_nfev=p.max_nfev,
             observation=state.observation if p.mean == "observation" else None,
-            row_weight=None if p.weights == "unit" else state.heard)
+            row_weight=None if p.weights == "unit" else state.heard, prior=state.prior,
+            lean=True if state.prior is not None else None)
         state.values = by_name(state.joint, state.result)
         if p.then is not None:
             p.then(state)

@@ -134,7 +134,8 @@ def test_curve_component_shape_and_jacobian():
     m = ModelSet.published()
     x = np.random.default_rng(0).uniform(8.0, 30.0, 20000)
     c = curve_component_like(m.amplitude_models[255], "amplitude", x, 255)
-    assert c.knots == amplitude_knots(float(x.min()), float(x.max()))
+    assert c.knots == amplitude_knots(float(x.min()), float(np.quantile(x, 0.98)))
+    assert c.knots[-1] <= np.quantile(x, 0.98) < c.knots[-1] + 3.0   # the tail takes the rest
     assert all(c.free_mask)
     v = np.asarray(c.start) * 1.1
     model = c.build(v)
@@ -152,6 +153,29 @@ def test_curve_component_shape_and_jacobian():
     assert not all(s.free_mask)                              # knots behind the data are held
     sup = knot_support(np.deg2rad(ANGLE_KNOTS_DEG), np.abs(a))
     assert sup[0] > 0 and sup[-1] == 0
+
+
+def test_amplitude_knots_end_at_or_below_the_data():
+    assert amplitude_knots(8.2, 30.0) == (8.0, 8.5, 9.0, 9.5, 10.0, 11.0, 12.0, 13.0, 14.0, 15.0,
+                                          16.0, 18.0, 20.0, 22.0, 24.0, 26.0, 29.0)
+    assert amplitude_knots(8.2, 28.9)[-1] == 26.0
+    assert amplitude_knots(8.2, 8.3) == (8.0, 8.5, 9.0, 9.5)          # four knots at least
+
+
+def test_held_angles_past_the_data_hold_no_light():
+    """A family's branch past the angles the entries see was never fitted: a curve started from
+    it holds 0 there, and the family's values where the entries are."""
+    m = ModelSet.published()
+    a = np.random.default_rng(3).uniform(-np.radians(70), np.radians(70), 4000)
+    s = curve_component_like(m.sensor_model, "sensor", a)
+    free = np.asarray(s.free_mask)
+    held_past = np.arange(free.size) > np.flatnonzero(free)[-1]
+    assert held_past.any() and free[:8].all()
+    values = np.asarray(s.params)
+    assert np.all(values[held_past] == 0.0)
+    knots = np.radians(ANGLE_KNOTS_DEG[1:])
+    np.testing.assert_allclose(values[free], m.sensor_model(knots[free]), rtol=1e-12)
+    assert np.any(m.sensor_model(knots[held_past]) > 0)      # the family's tail is not zero
 
 
 def test_roughness_is_zero_on_a_straight_line():

@@ -155,3 +155,24 @@ def test_calibration_figures_keep_their_legends_off_the_data(firmware_fit):
     for key, fig in figs.items():
         assert fig.axes[0].get_legend() is not None, key
         assert legends_clear_of_axes(fig) == [], key
+
+
+@pytest.mark.heavy          # a minute of fits on 2 cores; the rules it rests on are unit-tested
+def test_firmware_readings_of_curves_no_family_fits_choose_the_statistic_on_the_curves():
+    """A world in none of the families through the firmware's pipeline: the family's misfit stops
+    the statistic's passes at the family stage, so the Gaussian member is chosen there; once the
+    curves win, the member is chosen again on them, and the statistic wins. The curves then
+    predict the noise-free entries close to the truth, tails included (behind a unit, where
+    every entry was cut, nothing is held)."""
+    from tests.calibration.test_flexible import curve_truth, worst_error
+    truth = curve_truth()
+    rep = fit_runs(paper_runs(truth, np.random.default_rng(3), angle_step_deg=5.4, r_step_cm=0.8,
+                              pairs=PAIRS, low_pairs=PAIRS, measure=firmware_measure(WORLD)),
+                   stand_ins=False)
+    choice = rep.observation_choice
+    assert choice["on"] == "the chosen curves" and choice["families"]["chosen"] == "gaussian"
+    assert choice["chosen"] == "firmware"
+    assert isinstance(rep.models.noise, FirmwareStatistic)
+    assert set(rep.model_choice.chosen.values()) == {"flexible"}
+    assert worst_error(rep.models, truth) < 0.02
+    assert abs(float(rep.models.noise_sigma(50.0)) / pipeline_sd(WORLD, 50.0) - 1) < 0.10

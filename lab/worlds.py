@@ -13,7 +13,12 @@ import tomllib
 
 import numpy as np
 
+from analysis.curves import AmplitudeCurve, AngularCurve
 from analysis.errors import InputError
+from analysis.models import (FirmwareStatistic, Gaussian, ModelSet, OffsetInverseSquare,
+                             PaperEmitter, PaperSensor)
+from analysis.platform import Platform
+from firmware_sim.curves import AmplitudeTable, EmitterTable, SensorTable
 
 
 def base_world_text(base: str, relative_to: Path | None = None) -> str:
@@ -90,13 +95,25 @@ def derived_world_text(base: str, overrides: dict[str, Any], relative_to: Path |
     return text
 
 
+def _truth_curves(world):
+    """(S, E, {power: A_p}) of a world as analysis models: its families' constants, or its
+    tables as ``analysis.curves`` (the same PCHIP through the same points; only the end slopes
+    differ, flat at 0 and 180 deg and the 1/r^2 tail's at the last r, inside the first and
+    last intervals)."""
+    s, e = world.sensor, world.emitter
+    S = AngularCurve(s.angle_deg, s.value_at) if isinstance(s, SensorTable) \
+        else PaperSensor(s.c0, s.c4, s.k)
+    E = AngularCurve(e.angle_deg, e.value_at) if isinstance(e, EmitterTable) \
+        else PaperEmitter(e.c0, e.c2, e.c4, e.k)
+    amps = {a.power: AmplitudeCurve(a.r_cm, a.counts) if isinstance(a, AmplitudeTable)
+            else OffsetInverseSquare(a.a, a.r0, a.c) for a in world.amplitude}
+    return S, E, amps
+
+
 def world_models(world, observation=None, adc_ceiling=None):
     """The analysis ModelSet of an emulated world's truth: its sensor, emitter and amplitude
-    constants, platform, per-unit gains and skews, and ``observation`` (default: the
-    world's own pipeline as an observation model)."""
-    from analysis.models import (FirmwareStatistic, Gaussian, ModelSet, OffsetInverseSquare,
-                                 PaperEmitter, PaperSensor)
-    from analysis.platform import Platform
+    models (``_truth_curves``), platform, per-unit gains and skews, and ``observation``
+    (default: the world's own pipeline as an observation model)."""
 
     p = world.platform
     if observation is None:
@@ -109,10 +126,8 @@ def world_models(world, observation=None, adc_ceiling=None):
     platform = Platform.from_dict({"n": p.n, "rho_cm": p.sensor_radius_cm,
                                    "angles_deg": list(p.angles_deg),
                                    "body_diameter_cm": p.body_diameter_cm})
-    s, e = world.sensor, world.emitter
-    amps = {a.power: OffsetInverseSquare(a.a, a.r0, a.c) for a in world.amplitude}
-    return ModelSet(platform, PaperSensor(s.c0, s.c4, s.k), PaperEmitter(e.c0, e.c2, e.c4, e.k),
-                    amps, noise=observation, adc_ceiling=adc_ceiling,
+    S, E, amps = _truth_curves(world)
+    return ModelSet(platform, S, E, amps, noise=observation, adc_ceiling=adc_ceiling,
                     sensor_gain=np.asarray(world.units.sensor_gain, float),
                     emitter_gain=np.asarray(world.units.emitter_gain, float),
                     sensor_offset_rad=world.units.sensor_skew_rad,

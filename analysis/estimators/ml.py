@@ -69,6 +69,10 @@ RETRY_RANGE_FACTOR = 1.25
 #: near contact (R 5.2-5.9 cm for true ranges of 6.6-10.2 cm, the paper's estimate itself
 #: short there, so the range test above misses it)
 RETRY_NEAR_DIAMETERS = 1.4
+#: the second retry's starts, for the fits the first left improbable: RETRY_GRID with its range
+#: factors replaced by ranges in body diameters (6.6-29 cm on a Droplet)
+RETRY_FAR_GRID = RETRY_GRID.copy()
+RETRY_FAR_GRID[:, 0] = np.repeat([1.5, 2.2, 3.2, 4.6, 6.6], RETRY_GRID.shape[0] // 5)
 RETRY_KEPT = 4            # of those, how many take a head start
 RETRY_BLOCK = 128         # matrices retried together (the grid multiplies the working set)
 RETRY_MIN_BATCH = 32      # below this many matrices the batch median says too little
@@ -204,32 +208,44 @@ def _finish_stragglers(prob: Problem, fits: lm.Fits, max_iterations: int, tol: f
 
 def _retry_improbable(prob: Problem, fits: lm.Fits, p0, max_iterations: int, tol: float,
                       pause_at, chunk: int) -> None:
-    """Fits the noise cannot explain (``_retry_candidates``), whose range is off the paper's
+    """Fits the noise cannot explain (``_retry_threshold``), whose range is off the paper's
     by more than RETRY_RANGE_FACTOR, or nearer than RETRY_NEAR_DIAMETERS, may sit in a wrong
     basin: refit them from RETRY_GRID about the paper's estimate p0 (m, 3), keeping a refit
-    where it lowers the cost; ``fits`` is updated in place."""
+    where it lowers the cost. Those the noise still cannot explain are refitted once more with
+    the grid's ranges replaced by RETRY_FAR_RANGES (where the paper's range is itself far off,
+    its factors never reach the true basin); ``fits`` is updated in place."""
+    threshold = _retry_threshold(fits.cost, prob.L.shape[1])
+    finite = np.isfinite(fits.cost)
     with np.errstate(invalid="ignore", divide="ignore"):
         off = np.abs(np.log(fits.x[:, 0] / p0[:, 0])) > np.log(RETRY_RANGE_FACTOR)
         off |= fits.x[:, 0] < RETRY_NEAR_DIAMETERS * prob.r_min
-    bad = np.union1d(_retry_candidates(fits.cost, prob.L.shape[1]),
-                     np.flatnonzero(off & np.isfinite(fits.cost)))
-    if bad.size == 0:
+    bad = np.flatnonzero(finite & ((fits.cost > threshold) | off))
+    _refit_from(prob, fits, bad, p0, RETRY_GRID, max_iterations, tol, pause_at, chunk)
+    _refit_from(prob, fits, bad[fits.cost[bad] > threshold], p0, RETRY_FAR_GRID, max_iterations,
+                tol, pause_at, chunk, absolute=True)
+
+
+def _refit_from(prob: Problem, fits: lm.Fits, rows, p0, grid_of, max_iterations, tol, pause_at,
+                chunk, absolute: bool = False) -> None:
+    """Refit ``rows`` from the starts ``grid_of`` about p0: range factors (``absolute``: range
+    in body diameters), bearing and heading offsets; keep a refit where it lowers the cost."""
+    if rows.size == 0:
         return
-    again = _empty_fits(bad.size)
-    sub = prob.take(bad)
-    for lo in range(0, bad.size, RETRY_BLOCK):
-        idx = np.arange(lo, min(lo + RETRY_BLOCK, bad.size))
-        grid = np.repeat(p0[bad[idx], None, :], RETRY_GRID.shape[0], axis=1)
-        grid[:, :, 0] *= RETRY_GRID[:, 0]
-        grid[:, :, 1:] += RETRY_GRID[:, 1:]
+    again = _empty_fits(rows.size)
+    sub = prob.take(rows)
+    for lo in range(0, rows.size, RETRY_BLOCK):
+        idx = np.arange(lo, min(lo + RETRY_BLOCK, rows.size))
+        grid = np.repeat(p0[rows[idx], None, :], grid_of.shape[0], axis=1)
+        grid[:, :, 0] = grid_of[:, 0] * (prob.r_min if absolute else grid[:, :, 0])
+        grid[:, :, 1:] += grid_of[:, 1:]
         _put(again, idx, _multistart(sub.take(idx), grid, RETRY_KEPT, np.inf, max_iterations, tol,
                                      free=False, pause_at=pause_at))
     _finish_stragglers(sub, again, max_iterations, tol, chunk)
-    better = (again.cost < fits.cost[bad]) & (again.status != 0)
-    sel = bad[better]
+    better = (again.cost < fits.cost[rows]) & (again.status != 0)
+    sel = rows[better]
     fits.x[sel], fits.cost[sel], fits.status[sel] = (again.x[better], again.cost[better],
                                                      again.status[better])
-    fits.iterations[bad] += again.iterations
+    fits.iterations[rows] += again.iterations
 
 
 def _move_off_kinks(prob: Problem, fits: lm.Fits, max_iterations: int, tol: float,
@@ -324,19 +340,19 @@ def _no_signal(prob: Problem, fitted_cost, p) -> np.ndarray:
     return ~(ratio >= NO_SIGNAL_CHI2)
 
 
-def _retry_candidates(c: np.ndarray, K: int) -> np.ndarray:
-    """Indices of fits whose cost the noise model cannot explain: above the chi-square
-    (K - 3 dof) quantile 1 - RETRY_P, and, when the batch is large enough to tell, above that
-    quantile's multiple of the batch's median cost. On data whose noise the model understates
-    (every cost inflated alike), the second test keeps the retry for the outliers, the wrong
-    basins, instead of refitting every matrix."""
+def _retry_threshold(c: np.ndarray, K: int) -> float:
+    """The cost above which the noise model cannot explain a fit: the chi-square (K - 3 dof)
+    quantile 1 - RETRY_P, and, when the batch is large enough to tell, that quantile's multiple
+    of the batch's median cost. On data whose noise the model understates (every cost inflated
+    alike), the second test keeps the retry for the outliers, the wrong basins, instead of
+    refitting every matrix."""
     dof = K - 3
     threshold = chdtri(dof, RETRY_P)
     finite = np.isfinite(c)
     if finite.sum() >= RETRY_MIN_BATCH:
         inflation = np.median(c[finite]) / chdtri(dof, 0.5)
         threshold *= max(1.0, float(inflation))
-    return np.flatnonzero(finite & (c > threshold))
+    return float(threshold)
 
 
 # --- the estimator -----------------------------------------------------------------------------

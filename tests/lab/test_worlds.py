@@ -60,3 +60,20 @@ def test_an_emitter_offset_turns_that_emitter_as_the_emulator_does():
     plain = dataclasses.replace(models, emitter_offset_rad=None)
     assert np.max(np.abs(brightness(plain, R, th, ph) - brightness(models, R, th, ph))) > 1.0
 
+
+
+def test_a_table_worlds_truth_as_models_follows_its_tables():
+    """A world of tables becomes curves through the same points: the forward model agrees with
+    the emulator's physics to the end slopes' difference, and exactly at the table's points."""
+    from pathlib import Path
+    from analysis.curves import AmplitudeCurve, AngularCurve
+    world = load_world(Path(__file__).parents[2] / "data" / "worlds" / "droplet-datasheet.toml")
+    models = world_models(world)
+    assert isinstance(models.sensor_model, AngularCurve)
+    assert all(isinstance(a, AmplitudeCurve) for a in models.amplitude_models.values())
+    knots = np.radians(world.sensor.angle_deg)
+    np.testing.assert_allclose(models.sensor_model(knots), world.sensor.value(knots), atol=1e-12)
+    rng = np.random.default_rng(6)
+    R, th, ph = rng.uniform(10, 30, 200), rng.uniform(-np.pi, np.pi, 200), rng.uniform(-np.pi, np.pi, 200)
+    truth = brightness_matrix(world, R, th, ph)
+    assert np.max(np.abs(brightness(models, R, th, ph) - truth)) < 2e-3 * truth.max()

@@ -504,19 +504,43 @@ def test_cli_ml_with_crlb(tmp_path, published, capsys):
 def test_the_retry_adapts_to_noise_the_model_understates():
     # costs of fits whose noise is twice what the model says (every chi-square x4), plus a
     # few wrong basins: only those are refitted, not the whole batch
-    from analysis.estimators.ml import _retry_candidates
+    from analysis.estimators.ml import _retry_threshold
+
+    def picked(c):
+        return np.flatnonzero(c > _retry_threshold(c, K))
     rng = np.random.default_rng(21)
     K = 36
     c = 4.0 * rng.chisquare(K - 3, 2000)
     c[[5, 50, 500]] = 40.0 * (K - 3)
-    picked = _retry_candidates(c, K)
-    assert {5, 50, 500} <= set(picked.tolist())
-    assert picked.size < 20
+    assert {5, 50, 500} <= set(picked(c).tolist())
+    assert picked(c).size < 20
     # a well-modelled batch keeps the plain chi-square test (about 0.1 % picked)
     c = rng.chisquare(K - 3, 20000)
-    assert 0 < _retry_candidates(c, K).size < 60
+    assert 0 < picked(c).size < 60
     # a small batch is judged by the chi-square alone: inflated costs are all retried
-    assert _retry_candidates(4.0 * rng.chisquare(K - 3, 10) + 200, K).size == 10
+    assert picked(4.0 * rng.chisquare(K - 3, 10) + 200).size == 10
+
+
+def test_a_wrong_basin_the_paper_start_cannot_leave_is_found_from_far_ranges():
+    """At close range the paper's estimate (and every factor of it the first retry tries) can
+    sit near contact while the truth is twice as far: the fit's cost is thousands of times
+    what the noise explains there. The second retry starts from ranges across the sensing
+    range and finds the true basin. (A table world of the parts' datasheets, 10 cm.)"""
+    from pathlib import Path
+    from firmware_sim.world import load_world
+    from lab.worlds import readings, world_models
+    world = load_world(Path(__file__).parents[3] / "data" / "worlds" / "droplet-datasheet.toml")
+    truth = world_models(world)
+    n = 300
+    rng = np.random.default_rng([5, 100])
+    R = np.full(n, 10.0)
+    th, ph = rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
+    L, _ = readings(world, R, th, ph, rng)
+    rows = [123, 237]                # near contact before: 4.4 and 4.6 cm for 10 cm
+    e = ml.estimate(L[rows], truth)
+    np.testing.assert_allclose(e.range_cm, 10.0, atol=0.6)
+    assert np.all(ml.cost(L[rows], truth, e.range_cm, e.bearing, e.heading)
+                  <= ml.cost(L[rows], truth, R[rows], th[rows], ph[rows]) + 1e-6)
 
 
 def test_background_only_matrices_are_flagged_no_signal_and_weak_real_ones_are_not():

@@ -23,10 +23,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from calibration import cuts
 from calibration.families import curve_component_like
 from calibration.fitting import FitResult
 from calibration.joint import JointModel
-from calibration.passes import by_name, fit_pass
+from calibration.passes import OUTLIER_SD, by_name, fit_pass
 
 FOLDS = 5
 CHOICE_SE = 2.0            # the flexible curve must beat the family by this many standard errors
@@ -163,18 +164,48 @@ def _component_entries(samples, used, label: str) -> np.ndarray:
 
 
 def _z2(joint, res, samples, keep, sd, observation) -> np.ndarray:
-    """Whitened squared prediction error of the entries ``keep`` under the fit."""
+    """Whitened squared prediction error of the entries ``keep`` under the fit, each capped at
+    OUTLIER_SD^2 (the fits' own outlier cut): an entry that far off is an outlier to either
+    fit, and one held-out entry closer in than a fold's data (where a curve's first knot is
+    barely seen) must not decide a factor by itself."""
     lam = joint.predict(res.values, samples.subset(keep))
     mean = lam if observation is None else observation.mean(lam)
     z = (samples.y[keep] - mean) / sd[keep]
-    return z * z
+    return np.minimum(z * z, OUTLIER_SD ** 2)
+
+
+def _curves_on_their_entries(fit, samples, used, eligible, sd, family_joint, family_res):
+    """The curves' first fit and the entries they keep: the family's cuts (tiny by its lambda,
+    far from it) left out every entry the family mispredicts, and so the light a wrong family
+    says is not there. First the family's entries and every eligible one measured at least
+    SD_MARGIN sd (light seen); then the cuts again at the curves' own lambda (tiny below
+    SD_MARGIN sd, an outlier beyond OUTLIER_SD), which is free of the selection on the
+    measured value, and the curves once more from there, their free knots where those entries
+    are. Returns (entries, components, joint, result)."""
+    seen = used | (eligible & (samples.y >= cuts.SD_MARGIN * sd))
+    comps = flexible_components(family_joint, family_res, samples, seen)
+    joint, res = fit(comps, seen, by_name(family_joint, family_res), FLEX_MAX_NFEV)
+    lam = joint.predict(res.values, samples)
+    # the cuts at the curves' own noise: the family's weights carry its misfit (on the
+    # datasheet world 5.7 counts of shot-like sd for the pipeline's 1.1)
+    resid = (samples.y - lam)[seen]
+    sd_curves = max(1.4826 * float(np.median(np.abs(resid - np.median(resid)))), 1e-3)
+    keep = eligible & (lam >= cuts.SD_MARGIN * sd_curves) \
+        & (np.abs(samples.y - lam) <= OUTLIER_SD * sd_curves)
+    comps = flexible_components(joint, res, samples, keep)
+    joint, res = fit(comps, keep, by_name(joint, res), FLEX_MAX_NFEV)
+    return keep, comps, joint, res
 
 
 def choose(*, samples, used, sd, observation, family_joint: JointModel, family_res: FitResult,
-           fit_units: bool, offset_gauge: str, row_weight=None, progress=None) -> Choice:
+           fit_units: bool, offset_gauge: str, row_weight=None, progress=None,
+           eligible=None) -> Choice:
     """The flexible fit, the held-out comparison and (when a factor changes) the mixture's fit.
     sd: per-entry weights (counts) of the family fit's last pass; observation: its observation
-    model when that pass fitted the mean of a reported entry (None: lambda itself)."""
+    model when that pass fitted the mean of a reported entry (None: lambda itself).
+    eligible: the entries a fit may use at all (clean, not saturated, off the pole); given,
+    with lambda itself fitted, the curves choose their own entries (``_curves_on_their_entries``)
+    and the comparison and the mixture use those (``Choice.used``)."""
     t0 = time.perf_counter()
     sd = np.broadcast_to(np.asarray(sd, dtype=float), samples.y.shape)
 
@@ -192,8 +223,12 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
 
     fam_comps = (family_joint.sensor, family_joint.emitter, family_joint.amplitudes)
     fam_values = by_name(family_joint, family_res)
-    flex_comps = flexible_components(family_joint, family_res, samples, used)
-    flex_joint, flex_res = fit(flex_comps, used, fam_values, FLEX_MAX_NFEV)
+    if eligible is not None and observation is None:
+        used, flex_comps, flex_joint, flex_res = _curves_on_their_entries(
+            fit, samples, used, eligible, sd, family_joint, family_res)
+    else:
+        flex_comps = flexible_components(family_joint, family_res, samples, used)
+        flex_joint, flex_res = fit(flex_comps, used, fam_values, FLEX_MAX_NFEV)
     flex_values = by_name(flex_joint, flex_res)
     log(f"fit: flexible curves ({len(flex_res.values)} parameters): chi2/dof "
         f"{flex_res.reduced_chi2:.3f} (families {family_res.reduced_chi2:.3f}), "
@@ -222,6 +257,7 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
             f"{rec['flexible_mean_z2']:.3f} per entry ({rec['z']:+.1f} se) -> {chosen[label]}")
 
     choice = Choice(chosen, heldout, flex_joint, flex_res)
+    choice.used = used
     choice.family_models = family_joint.models(family_res.values)
     u = family_joint.units(family_res.values)
     choice.family_units = {"sensor_gain": u.sensor_gain, "emitter_gain": u.emitter_gain,

@@ -290,8 +290,10 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
                                     observation=state.observation if firmware else None,
                                     family_joint=joint, family_res=res, fit_units=fit_units,
                                     offset_gauge=offset_gauge, row_weight=state.heard,
-                                    progress=progress)
+                                    progress=progress,
+                                    eligible=state.clean & ~state.sat & ~state.pole)
         if model_choice.changed:
+            used = model_choice.used
             noise, state.observation, _ = refit_noise(
                 model_choice, samples=samples, used=used,
                 observation=state.observation if firmware else None, noise_fitter=fit_noise,
@@ -301,7 +303,7 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
                 f"{state.observation.name} sd at 50 counts "
                 f"{float(state.observation.sd(np.array([50.0]))[0]):.3f} counts")
             if observation == "auto" and not firmware:
-                state = dataclasses.replace(state, joint=joint, result=res, noise=noise)
+                state = dataclasses.replace(state, joint=joint, result=res, noise=noise, used=used)
                 state, choice = _members_on_curves(state, choice)
                 firmware = choice["chosen"] == "firmware"
                 joint, res, noise, used = state.joint, state.result, state.noise, state.used

@@ -90,6 +90,10 @@ class Engine:
     #: rig seconds this session may spend: a point whose predicted time would cross it is
     #: not started, and the run stops there (``stopped_by`` "budget", status interrupted)
     rig_time_limit_s: float | None = None
+    #: where the last run of this process left the machine, on a gantry port kept open since
+    #: (``rig.session.KeptGantry``): the start homes only if the controller disagrees (a
+    #: reset that lost the position reports Alarm, or another position); None: home
+    start_at: MachinePos | None = None
 
     def __post_init__(self) -> None:
         if self.kin is None:
@@ -119,6 +123,26 @@ class Engine:
         return self._stop.is_set()
 
     # -- recovery ------------------------------------------------------------
+    @property
+    def position(self) -> MachinePos:
+        """Where the engine last placed the machine (home after a homing)."""
+        return self._pos
+
+    def _start_position(self) -> None:
+        """Home at the start, unless ``start_at`` is known and the controller agrees: Idle at
+        that position within half a step on every axis (then no time goes on homing)."""
+        at = self.start_at
+        if at is not None:
+            st = tag("gantry", self.gantry.status)
+            tol = [0.5 / self.kin.settings[100 + i] + 1e-3 for i in range(3)]
+            if st.state == "Idle" and len(st.mpos) >= 3 and all(
+                    abs(a - b) <= t for a, b, t in zip(st.mpos, at.as_tuple(), tol)):
+                self.store.event("home_skipped", why="position kept from the last run",
+                                 mpos=list(at.as_tuple()))
+                self._pos = at
+                return
+        self._home("start")
+
     def _homed(self) -> None:
         self.tally.homings += 1
         self._pos = self.kin.home
@@ -441,7 +465,7 @@ class Engine:
             self.stopped_by = "budget"
             self.request_stop()
             return tally
-        self._guard(-1, self._home, "start")
+        self._guard(-1, self._start_position)
         self._guard(-1, self._probe_encoder)
         if self.rig_time_limit_s is not None and clock0 is not None:   # the homing counts
             clk = self._guard(-1, self._read_clock)

@@ -32,7 +32,7 @@ from rig.droplet import CommandRefused
 from rig.result_line import ParseError
 from rig.engine import Engine
 from rig.gantry import GrblAlarm, GrblError, GrblProtocolError
-from rig.kinematics import Kinematics
+from rig.kinematics import Kinematics, MachinePos
 from rig.link import Link, LinkLost, LinkTimeout, PortGone
 from rig.plans import Plan, check_travel, plan_from_params
 from rig.recovery import EngineError, PortLost
@@ -61,6 +61,43 @@ class SweepResult:
     run_dir: Path
     status: RunStatus
     tally: Tally
+
+
+class KeptGantry:
+    """A gantry port kept open across the runs of one process (``run_sweep(..., keep=...)``,
+    the fleet's phases). Opening a GRBL port resets its Arduino (the DTR pulse: position lost,
+    Alarm), so the first run opens it and the later ones reuse the link; a run then starts
+    where the last one left the machine without homing, if the controller agrees (Idle at that
+    position: ``Engine.start_at``). ``position`` is None when unknown: no run yet, a run that
+    ended in an error, or a link reopened since. ``close()`` when done."""
+
+    def __init__(self) -> None:
+        self.link: Link | None = None
+        self.position: MachinePos | None = None
+        self._reconnects = 0
+
+    def _take(self, port: str, opener: Callable[[str], Any] | None) -> Link:
+        if self.link is not None and self.link.spec != port:
+            self.close()
+        if self.link is None:
+            self.link = Link(port, opener=opener, name="gantry")
+            self.position = None
+        elif self.link.reconnects != self._reconnects:   # reopened: the controller reset
+            self.position = None
+        return self.link
+
+    def _ended(self, position: MachinePos | None) -> None:
+        """A run ended: where it left the machine (None: unknown, the link is closed)."""
+        if position is None:
+            self.close()
+            return
+        self.position = position
+        self._reconnects = self.link.reconnects if self.link is not None else 0
+
+    def close(self) -> None:
+        if self.link is not None:
+            self.link.close()
+        self.link, self.position = None, None
 
 
 def versions() -> dict[str, str]:
@@ -309,7 +346,8 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
               store: RunStore | None = None,
               rig_clock: Callable[[], float | None] | None = None,
               stop: threading.Event | None = None,
-              rig_time_limit_s: float | None = None) -> SweepResult:
+              rig_time_limit_s: float | None = None,
+              keep: KeptGantry | None = None) -> SweepResult:
     """Run `plan` on the rig behind two serial ports into the run directory `out_dir`.
 
     `rig_time_limit_s`: rig seconds this session may spend (``Engine.rig_time_limit_s``): it
@@ -332,7 +370,9 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
     `emulator`: what run_emulated records (world, seed, speedup, faults). `store`: the run,
     already opened (locked) by the caller, for a resume; run_sweep closes it. `stop`: an
     event the caller sets to stop after the current point (the command line's SIGINT and
-    SIGTERM, ``lab.stopping``); give ``handle_sigint=False`` with it.
+    SIGTERM, ``lab.stopping``); give ``handle_sigint=False`` with it. `keep`: the gantry port
+    kept open from the last run of this process (``KeptGantry``): the run does not home when
+    the machine is where that run left it.
     """
     out = Path(out_dir)
     if resume:
@@ -370,10 +410,14 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
     hint = resume_hint or _default_resume_hint(out, gantry_port, droplet_port, emulated)
 
     try:
-        glink = Link(gantry_port, opener=opener, name="gantry")
+        glink = (Link(gantry_port, opener=opener, name="gantry") if keep is None
+                 else keep._take(gantry_port, opener))
+        start_at = keep.position if keep is not None else None
         try:
             dlink = Link(droplet_port, opener=opener, name="droplet")
         except BaseException:
+            if keep is not None:
+                keep._ended(None)
             glink.close()
             raise
     except BaseException:
@@ -385,6 +429,7 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
     error: str | None = None
     started = False      # stop.json is written once the session has begun, or on an error
     unsaved: OSError | None = None     # the last rows, refused by the system at the end
+    between_points = False
     t0 = time.monotonic()
     try:
         gantry = SerialGantry(glink, config)
@@ -431,11 +476,12 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
                     user_progress(tally)
         engine = Engine(gantry=gantry, droplet=droplet, store=store, config=config, kin=kin,
                         progress=progress, on_row=on_row, rig_clock=rig_clock,
-                        rig_time_limit_s=rig_time_limit_s)
+                        rig_time_limit_s=rig_time_limit_s, start_at=start_at)
         if stop is not None and stop.is_set():
             engine.request_stop()
         with _stop_on_sigint(engine, handle_sigint):
             engine.run(plan)
+        between_points = True        # the engine returned: no move was cut short
         status = RunStatus.INTERRUPTED if engine.stop_requested else RunStatus.COMPLETE
     except KeyboardInterrupt:
         status = RunStatus.INTERRUPTED
@@ -482,7 +528,10 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
         finally:
             if store is not None:
                 store.close()
-            glink.close()
+            if keep is None:
+                glink.close()
+            else:      # the position is known after a run that ended between points
+                keep._ended(engine.position if between_points and engine is not None else None)
             dlink.close()
     if unsaved is not None:   # only here when nothing else is being raised
         raise EngineError(refused_write(unsaved, out)) from unsaved

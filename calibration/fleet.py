@@ -43,6 +43,11 @@ OUTLIER_SD = 8.0
 OUTLIER_SHARE = 0.25
 #: The robust loss's scale (sd) in the first fit, before outlier rows are known.
 ROBUST_SCALE = 3.0
+#: The greedy design's shortlist: the designed calibration ranks its candidates by each curve
+#: (all of a role's gains are one curve), so with a few hundred a unit whose own factors lack
+#: information can find none of the candidates it needs; a robot's 12 factors are a small
+#: problem, so every candidate of the fleet's table stays in.
+MAX_CANDIDATES = 10000
 #: An offset smaller than this is not tried in its mirror (``_mirror_starts``).
 MIRROR_MIN_DEG = 0.5
 
@@ -310,17 +315,18 @@ def predictions(role: str, n: int) -> design.Predictions:
 
 def choose(models, table: pd.DataFrame, *, sensor: Side, emitter: Side, role: str,
            budget_s: float, seconds_per_matrix: float, move_from, block: int = 2,
-           prior: np.ndarray | None = None) -> np.ndarray:
+           prior: np.ndarray | None = None,
+           max_candidates: int = MAX_CANDIDATES) -> np.ndarray:
     """Matrices per candidate (C,) chosen by ``design.greedy`` within ``budget_s`` of rig time
     (``move_from(i, idx)``: move times from candidate i, None the start, to ``idx``);
-    ``prior``: the information already held (a refinement's earlier runs)."""
+    ``prior``: the information already held (the phase's earlier runs)."""
     info = information(models, table, sensor=sensor, emitter=emitter, role=role)
     preds = predictions(role, models.platform.n)
     P = info.U.shape[2]
     held = np.zeros((P, P)) if prior is None else np.asarray(prior, float)
     ch = design.greedy(prior=held, info=info, preds=preds, budget_s=budget_s,
                        seconds_per_matrix=seconds_per_matrix, move_from=move_from, block=block,
-                       balance=True)
+                       balance=True, max_candidates=max_candidates)
     return ch.repeats
 
 

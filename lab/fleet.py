@@ -46,12 +46,12 @@ from analysis.models import ModelSet
 from calibration import fleet as cf
 from lab.rigs import open_rig
 from rig.config import RigConfig
-from rig.kinematics import Kinematics
+from rig.kinematics import Kinematics, MachinePos
 from rig.plans import dry_run
 from rig.poses import (GENERAL_RANGES_CM, SECONDS_PER_MATRIX_WITH_RETRIES, general_table,
                        machine_positions, move_times, point_table, round_plan, round_points)
 from rig.runstore import load_run, summarize
-from rig.session import run_sweep
+from rig.session import KeptGantry, run_sweep
 from rig.status import RunState, RunStatus
 
 JOURNAL = "fleet-journal.json"
@@ -59,16 +59,23 @@ FLEET = "fleet.json"
 RUNS = "runs"
 BUDGET_SAFETY = 0.97
 #: The rig's time beyond the dry run's is measured phase by phase: a phase is planned within
-#: its budget less the largest such excess so far (homing's slow seeks, each move's settling,
-#: the retries), or this before any (the emulated rig's excess on a phase was 19-33 s, about
-#: the same for 6 matrices as for 120: mostly a run's own start).
+#: its budget less the largest such excess so far of the phases that started alike (homing or
+#: not), or these before any. A phase that homes: the dry run counts a rapid over the travel,
+#: homing seeks at $25 (the emulated rig's excess was 19-33 s a phase, about the same for 6
+#: matrices as for 120). A phase on the port kept open starts where the last one ended: each
+#: move's settling and the retries' spread remain.
 FIRST_EXCESS_S = 30.0
+FIRST_EXCESS_KEPT_S = 8.0
 #: The candidates: the calibration kinds at 3 deg steps and the general poses (rig.poses).
 CANDIDATE_ANGLE_STEP_DEG = 3.0
 CANDIDATE_RANGES_CM = (10.0, 14.0, 18.0, 22.0, 26.0, 30.0)
 CANDIDATE_AMPLITUDE_R = {255: [8.0, 10.0, 12.0, 15.0, 20.0, 25.0, 30.0],
                          250: [5.0, 6.0, 7.5, 9.0, 11.0, 14.0]}
 GREEDY_STEPS = 60
+#: A phase's runs, as shares of its budget: the first designed at the fleet's median factors,
+#: the last at the factors the first gave (a design at the median leaves a unit whose own
+#: factors differ with little information); the last takes what the first left.
+STAGE_SHARES = (0.4, 0.6)
 #: The reference phase, in robot phases' budgets: every RX is fitted against the reference TX's
 #: emitters, so their errors reach every robot; it is measured once for the fleet.
 REFERENCE_BUDGET = 4.0
@@ -132,13 +139,31 @@ def candidate_table(kin: Kinematics) -> tuple[pd.DataFrame, np.ndarray]:
     return table[ok].reset_index(drop=True), m[ok]
 
 
+def phase_estimate(points: list, kin: Kinematics, start=None) -> float:
+    """The dry run's rig seconds of a phase's points: after homing (``rig.plans.dry_run``), or,
+    with ``start`` (a machine position: the port kept open since the last phase), from there
+    without homing: the moves along the points and the matrices with their retries."""
+    dr = dry_run(round_plan(points), kin)
+    if start is None:
+        return dr.total_s
+    pos = MachinePos(*map(float, start))
+    move_s = 0.0
+    for pt in round_plan(points).points():
+        place = kin.place(pt.pose).machine
+        move_s += kin.move_time(pos, place)
+        pos = place
+    return dr.total_s - dr.move_s + move_s
+
+
 def plan_phase(models: ModelSet, kin: Kinematics, cands, *, sensor, emitter, role: str,
-               budget_s: float, prior=None) -> tuple[list, float, dict]:
-    """A phase's points (tour order), its dry-run rig time and predicted standard errors."""
+               budget_s: float, prior=None, start=None) -> tuple[list, float, dict]:
+    """A phase's points (tour order), its dry-run rig time and predicted standard errors;
+    ``start``: the machine position it starts at without homing (None: it homes)."""
     table, machine = cands
+    origin = np.zeros(3) if start is None else np.asarray(start, float)
 
     def move_from(i, idx):
-        return move_times(kin, np.zeros(3) if i is None else machine[i], machine[idx])
+        return move_times(kin, origin if i is None else machine[i], machine[idx])
 
     block = max(1, int(round(budget_s / SECONDS_PER_MATRIX_WITH_RETRIES / GREEDY_STEPS)))
     budget = budget_s
@@ -150,8 +175,8 @@ def plan_phase(models: ModelSet, kin: Kinematics, cands, *, sensor, emitter, rol
         if not sel.any():
             raise InputError(f"--budget-per-robot: {format_duration(budget_s)} a role leaves no "
                              "rig time for a matrix after the run's fixed cost")
-        points = round_points(kin, table[sel].assign(repeats=reps[sel]))
-        est = dry_run(round_plan(points), kin).total_s
+        points = round_points(kin, table[sel].assign(repeats=reps[sel]), start)
+        est = phase_estimate(points, kin, start)
         if est <= budget_s:
             break
         budget -= est - budget_s + 1.0          # the tour's moves and homing: a fixed excess
@@ -300,7 +325,17 @@ def fleet_calibrate(opts: Options, *, log=None, starter=None, prompt=None,
                  if k.endswith("." + which)]
         return cf.median_side(known, n)
 
-    def run(ports, clock, handle):
+    def phase_budget(ph: Phase) -> float:
+        """Rig seconds for ``ph``: half the robot's budget, or for its second phase what its
+        first left of the whole (both phases measured in this calibration, not a refinement)."""
+        if ph.key == "reference":
+            return REFERENCE_BUDGET * budget_phase
+        other = journal["phases"].get(f"{ph.robot}-{'tx' if ph.role == 'rx' else 'rx'}", {})
+        if ph.robot in refine or other.get("status") != "fitted":
+            return budget_phase
+        return max(0.5 * budget_phase, 2 * budget_phase - float(other.get("rig_time_s", 0.0)))
+
+    def run(ports, clock, handle, keep):
         mounter = _Mounter(opts, handle, prompt, log)
         for ph in phases:
             rec = journal["phases"].setdefault(ph.key, {"runs": [], "points": [], "robot": ph.robot,
@@ -309,62 +344,18 @@ def fleet_calibrate(opts: Options, *, log=None, starter=None, prompt=None,
             wants = ph.robot in refine and not rec.get("refined_now")
             if done and not wants:
                 continue
-            sensor, emitter = side(ph.rx, "sensor"), side(ph.tx, "emitter")
-            pending = rec.get("pending")
-            if pending is None:
-                share = REFERENCE_BUDGET if ph.key == "reference" else 1.0
-                budget = share * budget_phase - excess_s(journal)
-                if budget <= 0:
-                    raise InputError(f"--budget-per-robot: {format_duration(2 * budget_phase)} "
-                                     f"is below the rig's fixed cost of two phases "
-                                     f"({format_duration(2 * excess_s(journal))} and more)")
-                prior = _prior(models, cands[0], rec["points"], sensor=sensor, emitter=emitter,
-                               role=ph.role)
-                pts, est, pred = plan_phase(models, kin, cands, sensor=sensor, emitter=emitter,
-                                            role=ph.role, budget_s=budget, prior=prior)
-                run_rel = f"{RUNS}/{ph.key}-{len(rec['runs']):02d}"
-                pending = {"run": run_rel, "points": pts, "predicted_rig_s": est,
-                           "predicted": pred}
-                rec["pending"] = pending
-                rec["status"] = "measuring"
-                _save(out, journal)
-                _say(f"fleet: {ph.key}: {len(pts)} positions, "
-                     f"{sum(p[4] for p in pts)} matrices, about {format_duration(est)} of rig "
-                     f"time", log)
-            mounter(ph.rx, ph.tx)
-            d = out / pending["run"]
-            resume = (d / "start.json").is_file()
-            if resume and summarize(d)["state"] == RunState.COMPLETE:
-                status = RunStatus.COMPLETE
-            else:
-                (out / RUNS).mkdir(exist_ok=True)
-                extra = {"rx_robot": ph.rx, "tx_robot": ph.tx, "fleet": {"phase": ph.key}}
-                if extra_emu is not None:
-                    extra["emulator"] = extra_emu
-                res = run_sweep(None if resume else round_plan(pending["points"]), ports[0],
-                                ports[1], d, resume=resume, seed=opts.seed, extra=extra,
-                                handle_sigint=True, rig_clock=clock)
-                status = res.status
-            if status != RunStatus.COMPLETE:
-                return status
-            rec["runs"].append(pending["run"])
-            rec["points"].append(pending["points"])
-            spent = float(summarize(d)["rig_time_s"])
-            rec["rig_time_s"] = float(rec.get("rig_time_s", 0.0)) + spent
-            if ph.key != "reference":        # another design: its moves differ
-                journal.setdefault("pace", []).append([spent, pending["predicted_rig_s"]])
-            fit = _fit_phase(models, out, rec["runs"], sensor=sensor, emitter=emitter,
-                             role=ph.role,
-                             log_gain_mean=float(np.mean(np.log(sensor.gain))))
-            if ph.role in ("rx", "pair"):
-                journal["sides"][f"{ph.rx}.sensor"] = cf.side_to_dict(fit.sensor)
-            if ph.role in ("tx", "pair"):
-                journal["sides"][f"{ph.tx}.emitter"] = cf.side_to_dict(fit.emitter)
-            rec.update(status="fitted", pending=None, entries=fit.entries,
-                       outlier_rows=fit.outlier_rows, reduced_chi2=fit.reduced_chi2,
-                       refined_now=ph.robot in refine)
+            if rec.get("goal") is None or done:     # a fresh phase: its stages; a refinement: one
+                shares = (1.0,) if done else STAGE_SHARES
+                rec["goal"] = {"runs": len(rec["runs"]) + len(shares), "shares": list(shares),
+                               "rig_time_s": float(rec.get("rig_time_s", 0.0))}
+            goal = rec["goal"]
+            while len(rec["runs"]) < goal["runs"]:
+                status = measure_stage(ph, rec, goal, mounter, ports, clock, keep)
+                if status != RunStatus.COMPLETE:
+                    return status
+            rec.update(status="fitted", goal=None, refined_now=ph.robot in refine)
             _save(out, journal)
-            _say(f"fleet: {ph.key}: fitted ({fit.entries} entries, rig time "
+            _say(f"fleet: {ph.key}: fitted ({rec['entries']} entries, rig time "
                  f"{format_duration(rec['rig_time_s'])})", log)
             _finish_robots(journal, opts.robots, ref)
             _save(out, journal)
@@ -372,11 +363,81 @@ def fleet_calibrate(opts: Options, *, log=None, starter=None, prompt=None,
             write_atomic(out / FLEET, json.dumps(json_safe(doc), indent=2, sort_keys=True) + "\n")
         return RunStatus.COMPLETE
 
+    def measure_stage(ph, rec, goal, mounter, ports, clock, keep):
+        """One run of a phase: designed at the factors fitted so far (the fleet's median
+        before any) with what its earlier runs hold as the prior, measured, and all the
+        phase's runs fitted again."""
+        sensor, emitter = side(ph.rx, "sensor"), side(ph.tx, "emitter")
+        pending = rec.get("pending")
+        if pending is None:
+            stage = len(goal["shares"]) - (goal["runs"] - len(rec["runs"]))
+            whole = phase_budget(ph)
+            spent = float(rec.get("rig_time_s", 0.0)) - goal["rig_time_s"]
+            last = stage == len(goal["shares"]) - 1
+            start = None if keep.position is None else list(keep.position.as_tuple())
+            excess = excess_s(journal, homes=start is None)
+            budget = (whole - spent if last else goal["shares"][stage] * whole) - excess
+            if budget <= 0:
+                raise InputError(f"--budget-per-robot: {format_duration(2 * budget_phase)} "
+                                 f"is below the rig's fixed cost of two phases "
+                                 f"({format_duration(2 * excess)} and more)")
+            prior = _prior(models, cands[0], rec["points"], sensor=sensor, emitter=emitter,
+                           role=ph.role)
+            pts, est, pred = plan_phase(models, kin, cands, sensor=sensor, emitter=emitter,
+                                        role=ph.role, budget_s=budget, prior=prior, start=start)
+            run_rel = f"{RUNS}/{ph.key}-{len(rec['runs']):02d}"
+            pending = {"run": run_rel, "points": pts, "predicted_rig_s": est,
+                       "predicted": pred, "start": start}
+            rec["pending"] = pending
+            rec["status"] = "measuring"
+            _save(out, journal)
+            _say(f"fleet: {ph.key}: {len(pts)} positions, {sum(p[4] for p in pts)} matrices, "
+                 f"about {format_duration(est)} of rig time", log)
+        mounter(ph.rx, ph.tx)
+        d = out / pending["run"]
+        resume = (d / "start.json").is_file()
+        if resume and summarize(d)["state"] == RunState.COMPLETE:
+            status = RunStatus.COMPLETE
+        else:
+            (out / RUNS).mkdir(exist_ok=True)
+            extra = {"rx_robot": ph.rx, "tx_robot": ph.tx, "fleet": {"phase": ph.key}}
+            if extra_emu is not None:
+                extra["emulator"] = extra_emu
+            if pending.get("start") is None or resume:
+                keep.position = None      # planned to home (a resume: a new process)
+            res = run_sweep(None if resume else round_plan(pending["points"]), ports[0],
+                            ports[1], d, resume=resume, seed=opts.seed, extra=extra,
+                            handle_sigint=True, rig_clock=clock, keep=keep)
+            status = res.status
+        if status != RunStatus.COMPLETE:
+            return status
+        rec["runs"].append(pending["run"])
+        rec["points"].append(pending["points"])
+        spent = float(summarize(d)["rig_time_s"])
+        rec["rig_time_s"] = float(rec.get("rig_time_s", 0.0)) + spent
+        if not resume:                   # a resumed run's sessions each started anew
+            journal.setdefault("pace", []).append(
+                [spent, pending["predicted_rig_s"], pending.get("start") is None])
+        fit = _fit_phase(models, out, rec["runs"], sensor=sensor, emitter=emitter, role=ph.role,
+                         log_gain_mean=float(np.mean(np.log(sensor.gain))))
+        if ph.role in ("rx", "pair"):
+            journal["sides"][f"{ph.rx}.sensor"] = cf.side_to_dict(fit.sensor)
+        if ph.role in ("tx", "pair"):
+            journal["sides"][f"{ph.tx}.emitter"] = cf.side_to_dict(fit.emitter)
+        rec.update(pending=None, entries=fit.entries, outlier_rows=fit.outlier_rows,
+                   reduced_chi2=fit.reduced_chi2)
+        _save(out, journal)
+        return RunStatus.COMPLETE
+
     # the fits and the design are small dense problems: more BLAS threads only contend
+    keep = KeptGantry()      # one gantry port for every phase: homed once, swaps do not move it
     with threadpool_limits(limits=1), open_rig(
             gantry=opts.gantry, droplet=opts.droplet, world=opts.world, seed=opts.seed,
             starter=starter, mount=ref if opts.emulated else None) as r:
-        status = run(r.ports, r.clock, r.handle)
+        try:
+            status = run(r.ports, r.clock, r.handle, keep)
+        finally:
+            keep.close()
     for rec in journal["phases"].values():
         rec.pop("refined_now", None)
     _save(out, journal)
@@ -385,12 +446,13 @@ def fleet_calibrate(opts: Options, *, log=None, starter=None, prompt=None,
     return json.loads((out / FLEET).read_text())
 
 
-def excess_s(journal: dict) -> float:
-    """The largest rig time beyond the dry run's estimate of the robots' phases so far."""
-    done = journal.get("pace") or []
+def excess_s(journal: dict, homes: bool = True) -> float:
+    """The largest rig time beyond the dry run's estimate of the phases so far that started
+    alike (``homes``: with homing; an entry without the flag did)."""
+    done = [e for e in journal.get("pace") or [] if (len(e) < 3 or bool(e[2])) == homes]
     if not done:
-        return FIRST_EXCESS_S
-    return float(max(0.0, max(a - b for a, b in done)))
+        return FIRST_EXCESS_S if homes else FIRST_EXCESS_KEPT_S
+    return float(max(0.0, max(e[0] - e[1] for e in done)))
 
 
 def _finish_robots(journal: dict, robots: list[int], ref: tuple[int, int]) -> None:

@@ -118,11 +118,12 @@ def move_times(kin: Kinematics, a, B: np.ndarray) -> np.ndarray:
     return t
 
 
-def tour(kin: Kinematics, machine: np.ndarray) -> list[int]:
-    """An order of the positions from the gantry's home with short moves: nearest neighbour,
-    then segment reversals (2-opt) while one shortens the path (the moves are symmetric)."""
+def tour(kin: Kinematics, machine: np.ndarray, start=None) -> list[int]:
+    """An order of the positions from the gantry's home (or the machine position ``start``)
+    with short moves: nearest neighbour, then segment reversals (2-opt) while one shortens
+    the path (the moves are symmetric)."""
     n = len(machine)
-    stops = np.vstack([np.zeros(3), machine])
+    stops = np.vstack([np.zeros(3) if start is None else np.asarray(start, float), machine])
     D = np.stack([move_times(kin, a, stops) for a in stops])       # (n + 1, n + 1) s
     path = np.asarray([0] + [k + 1 for k in _nearest_neighbour(D)])
     for _ in range(TOUR_PASSES):
@@ -156,9 +157,10 @@ def _nearest_neighbour(D: np.ndarray) -> list[int]:
     return order
 
 
-def round_points(kin: Kinematics, table: pd.DataFrame) -> list[list[Any]]:
-    """The ``points`` plan rows of a round (table with repeats), in tour order."""
-    order = tour(kin, machine_positions(kin, table))
+def round_points(kin: Kinematics, table: pd.DataFrame, start=None) -> list[list[Any]]:
+    """The ``points`` plan rows of a round (table with repeats), in tour order (from home, or
+    the machine position ``start``)."""
+    order = tour(kin, machine_positions(kin, table), start)
     t = table.iloc[order]
     return [[float(r.range_cm), float(r.theta_deg), float(r.phi_deg), int(r.power), int(r.repeats),
              str(r.kind)] for r in t.itertuples()]

@@ -13,6 +13,7 @@ from benchmarks.fleet import fleet_world_text, truth_factors
 from benchmarks.observation import world_models
 from calibration.modelfile import save_models
 from firmware_sim.world import load_world
+from lab import fleet as lf
 from lab.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -57,8 +58,12 @@ def test_fleet_json_holds_the_robot_within_its_budget(fleet_setup):
     assert np.all(np.abs(s - np.r_[tf[3][1], tf[3][3]]) < 5 * sse)
     # every run records the robots on the rig
     starts = {p.parent.name: json.loads(p.read_text()) for p in (out / "runs").glob("*/start.json")}
+    mounts = {"reference": (1, 2), "3-rx": (3, 2), "3-tx": (1, 3), "1-tx": (3, 1)}
     assert {k: (v["rx_robot"], v["tx_robot"]) for k, v in starts.items()} == {
-        "reference-00": (1, 2), "3-rx-00": (3, 2), "3-tx-00": (1, 3), "1-tx-00": (3, 1)}
+        f"{k}-{i:02d}": m for k, m in mounts.items() for i in range(len(lf.STAGE_SHARES))}
+    # one gantry port for the whole calibration: only its first run homes
+    homed = {k for k in starts if '"event": "home"' in (out / "runs" / k / "events.jsonl").read_text()}
+    assert homed == {"reference-00"}
     assert sorted(doc["robots"]) == ["1", "3"]        # 1: the calibration's sensors, its emitters
     np.testing.assert_allclose(doc["robots"]["1"]["sensor_gain"], tf[1][0])
 
@@ -67,13 +72,15 @@ def test_resume_skips_and_a_rerun_refines_that_robot_only(fleet_setup, capsys):
     d, world, out, tf, argv = fleet_setup
     before = json.loads((out / "fleet.json").read_text())
     assert main(argv + ["--resume"]) == 0
-    assert sorted(p.name for p in (out / "runs").iterdir()) == ["1-tx-00", "3-rx-00", "3-tx-00",
-                                                               "reference-00"]
+    first = sorted(p.name for p in (out / "runs").iterdir())
+    assert first == sorted(f"{k}-{i:02d}" for k in ("1-tx", "3-rx", "3-tx", "reference")
+                           for i in range(len(lf.STAGE_SHARES)))
     assert json.loads((out / "fleet.json").read_text())["robots"] == before["robots"]
     i = argv.index("--robots")
     assert main(argv[:i + 1] + ["3"] + argv[i + 2:]) == 0     # again on robot 3: refined
     runs = sorted(p.name for p in (out / "runs").iterdir())
-    assert runs == ["1-tx-00", "3-rx-00", "3-rx-01", "3-tx-00", "3-tx-01", "reference-00"]
+    k = len(lf.STAGE_SHARES)
+    assert runs == sorted(first + [f"3-rx-{k:02d}", f"3-tx-{k:02d}"])   # one run a role
     doc = json.loads((out / "fleet.json").read_text())
     assert doc["robots"]["1"] == before["robots"]["1"]
     after = doc["robots"]["3"]

@@ -89,6 +89,10 @@ def test_pace_and_robot_bookkeeping():
     assert lf.excess_s({}) == lf.FIRST_EXCESS_S
     assert lf.excess_s({"pace": [[120.0, 100.0], [130.0, 100.0]]}) == pytest.approx(30.0)
     assert lf.excess_s({"pace": [[50.0, 100.0]]}) == 0.0
+    kept = {"pace": [[120.0, 100.0, True], [104.0, 100.0, False], [101.0, 100.0, False]]}
+    assert lf.excess_s(kept, homes=False) == pytest.approx(4.0)
+    assert lf.excess_s(kept, homes=True) == pytest.approx(20.0)
+    assert lf.excess_s({"pace": [[120.0, 100.0, True]]}, homes=False) == lf.FIRST_EXCESS_KEPT_S
     side = {"gain": [1.0] * 6, "offset_deg": [0.0] * 6, "gain_se": None, "offset_se_deg": None}
     j = {"phases": {"reference": {"status": "fitted", "rig_time_s": 400.0},
                     "5-rx": {"status": "fitted", "rig_time_s": 140.0},

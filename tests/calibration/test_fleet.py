@@ -142,3 +142,22 @@ def test_a_start_in_the_mirror_of_an_offset_is_left():
     start = cf.Side(np.ones(6), np.where(np.arange(6) == 0, -np.radians(3.0), 0.0))
     fit = cf.fit_factors(models, df, sensor=start, emitter=e, role="rx")
     assert abs(np.degrees(fit.sensor.offset_rad[0]) - 3.0) < 0.5
+
+
+def test_the_design_considers_every_candidate_not_a_shortlist_by_curve():
+    # a robot far from the design's start (skews of 4 deg): with a short shortlist, ranked by
+    # curve (all gains one curve), some unit's factors are left with little information
+    rng = np.random.default_rng(21)
+    models = _models()
+    table = _poses(rng, 400)
+    truth = cf.Side(np.exp(rng.normal(0.0, 0.08, 6)), np.radians(rng.choice([-4.0, 4.0], 6)))
+    e = cf.Side.nominal(6)
+    moves = lambda i, idx: np.full(len(idx), 2.0)  # noqa: E731
+    kw = dict(sensor=truth, emitter=e, role="rx", budget_s=50.0, seconds_per_matrix=0.8,
+              move_from=moves, block=2)
+    every = cf.choose(models, table, **kw)
+    short = cf.choose(models, table, max_candidates=12, **kw)
+    assert np.count_nonzero(short) <= 12 < len(table) == every.size
+    se_every = cf.predicted_se(models, table, every, sensor=truth, emitter=e, role="rx")
+    se_short = cf.predicted_se(models, table, short, sensor=truth, emitter=e, role="rx")
+    assert se_every["gain"] < se_short["gain"] and se_every["offset_deg"] < se_short["offset_deg"]

@@ -238,3 +238,27 @@ def test_start_json_robot_ids_from_the_user_or_get_id():
                                                                           "tx_robot": 9}
     assert _robot_ids(None, {"id": "4A3B"}) == {"rx_robot": 0x4A3B, "tx_robot": None}
     assert _robot_ids({}, {"id": None}) == {"rx_robot": None, "tx_robot": None}
+
+
+def test_a_phase_on_the_kept_port_is_estimated_from_where_the_last_ended_without_homing():
+    from rig.kinematics import Kinematics
+    from rig.plans import dry_run
+    from rig.poses import machine_positions, round_plan, round_points
+    kin = Kinematics()
+    table = pd.DataFrame({"range_cm": [12.0, 20.0, 28.0], "theta_deg": [0.0, 90.0, -150.0],
+                          "phi_deg": [30.0, -60.0, 120.0], "power": 255, "repeats": [2, 3, 1],
+                          "kind": "general"})
+    m = machine_positions(kin, table)
+    homed = lf.phase_estimate(round_points(kin, table), kin)
+    assert homed == pytest.approx(dry_run(round_plan(round_points(kin, table)), kin).total_s)
+    # from the last point's position: the tour starts there, no homing, no move to the first
+    pts = round_points(kin, table, start=m[2])
+    assert pts[0][:3] == [28.0, -150.0, 120.0]
+    kept = lf.phase_estimate(pts, kin, start=m[2])
+    matrices = dry_run(round_plan(pts), kin)
+    assert kept == pytest.approx(matrices.measure_s + matrices.retry_s
+                                 + kin.move_time(*[kin.place(p.pose).machine for p in
+                                                   list(round_plan(pts).points())[:2]])
+                                 + kin.move_time(*[kin.place(p.pose).machine for p in
+                                                   list(round_plan(pts).points())[1:]]))
+    assert kept < homed

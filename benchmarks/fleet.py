@@ -5,6 +5,8 @@ and rig, and ``robots`` [[robot]] tables whose factors are drawn from a seeded g
 lognormal, sd 8 %; skews normal, sd 2 deg, clipped to +-5 deg), ids 1..robots.
 ``fleet_calibrate`` (benchmark ``fleet``): a reference calibration, then ``droplet-rig fleet
 calibrate`` of the fleet on the emulator; wall and rig time, and the factors against the truth.
+``ml_against_bound``: ML with ``--fleet`` on fresh readings of random pairs against the
+Cramer-Rao bound under the world's truth factors.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import numpy as np
 GAIN_SD = 0.08
 SKEW_SD_DEG = 2.0
 SKEW_MAX_DEG = 5.0
+#: Sets of random pairs ``main`` draws for ML against the bound (``ml_against_bound``).
+ML_SEEDS = 4
 
 
 def _fmt(v) -> str:
@@ -91,11 +95,85 @@ def score(fleet_json: Path, world_path: str | Path) -> dict:
     return out
 
 
+def truth_fleet(fleet, world):
+    """``fleet`` (an ``analysis.fleet.Fleet``) with every robot's factors the world's truth (the
+    shapes kept): what the bound under the truth is computed with."""
+    import dataclasses
+    robots = {}
+    for rid, (sg, ss, eg, es) in truth_factors(world).items():
+        robots[rid] = {"sensor_gain": sg.tolist(), "sensor_offset_deg": ss.tolist(),
+                       "emitter_gain": eg.tolist(), "emitter_skew_deg": es.tolist()}
+    return dataclasses.replace(fleet, robots=robots)
+
+
+def ml_against_bound(fleet_json: str | Path, world_path: str | Path, out: Path, *,
+                     pairs: int = 8, poses: int = 50, seed: int = 0) -> dict:
+    """ML with ``--fleet`` against the Cramer-Rao bound under the truth on fresh readings of
+    random robot pairs: ``pairs`` pairs (RX != TX) of the world's robots the fleet lists,
+    ``poses`` random poses each (R 10-30 cm, bearing and heading uniform, full power), read
+    through the world's own pipeline with the pair mounted (its truth factors), estimated by
+    ``droplet-rig estimate TABLE --method ml --fleet FLEET`` and compared with the bound under
+    the world's truth factors (``analysis.fleet.fleet_bound``). Per quantity: the RMS error of
+    the rows ML estimated (flag ok), the RMS of the bound, their ratio; OUT/pairs.csv holds the
+    rows."""
+    import math
+
+    import pandas as pd
+
+    from analysis.fleet import fleet_bound, load_fleet
+    from analysis.table import intensity_columns
+    from firmware_sim.physics import brightness_matrix
+    from firmware_sim.sensing import measure_matrix
+    from firmware_sim.world import load_world
+    from lab.cli import main as cli
+
+    world = load_world(world_path)
+    fleet = load_fleet(fleet_json)
+    ids = [r.id for r in world.robots if r.id in fleet.robots]
+    rng = np.random.default_rng(seed)
+    n = world.platform.n
+    frames = []
+    for _ in range(pairs):
+        rx, tx = (int(v) for v in rng.choice(ids, 2, replace=False))
+        w = world.mounted(rx, tx)
+        R = rng.uniform(10.0, 30.0, poses)
+        th = rng.uniform(-math.pi, math.pi, poses)
+        ph = rng.uniform(-math.pi, math.pi, poses)
+        L = brightness_matrix(w, R, th, ph, 255)
+        M = np.stack([measure_matrix(w, rng, L[k])[0] for k in range(poses)]).astype(float)
+        f = pd.DataFrame(M.reshape(poses, n * n), columns=intensity_columns(n))
+        frames.append(f.assign(range_cm=R, theta_deg=np.degrees(th), phi_deg=np.degrees(ph),
+                               power=255, rx_robot=rx, tx_robot=tx))
+    table = pd.concat(frames, ignore_index=True)
+    out.mkdir(parents=True, exist_ok=True)
+    src, dst = out / "readings.csv", out / "pairs.csv"
+    table.to_csv(src, index=False)
+    if cli(["estimate", str(src), "--fleet", str(fleet_json), "--method", "ml",
+            "-o", str(dst)]) != 0:
+        raise RuntimeError("estimate --fleet failed")
+    est = pd.read_csv(dst)
+    b = fleet_bound(truth_fleet(fleet, world), table, table["range_cm"].to_numpy(),
+                    np.radians(table["theta_deg"].to_numpy()),
+                    np.radians(table["phi_deg"].to_numpy()), 255)
+    ok = est["est_flag"].eq("ok").to_numpy()
+    res = {"pairs": pairs, "poses_per_pair": poses, "rows": len(table),
+           "ml_ok": int(ok.sum()), "quantities": {}}
+    for q, err, bound, scale in (("range_cm", "err_range_cm", b.range_cm, 1.0),
+                                 ("bearing_deg", "err_bearing_deg", b.bearing, 180 / math.pi),
+                                 ("heading_deg", "err_heading_deg", b.heading, 180 / math.pi)):
+        e = est[err].to_numpy(float)[ok]
+        sd = np.asarray(bound, float)[ok] * scale
+        rms, brms = float(np.sqrt(np.mean(e ** 2))), float(np.sqrt(np.mean(sd ** 2)))
+        res["quantities"][q] = {"rms": rms, "bound_rms": brms, "ratio": rms / brms}
+    return res
+
+
 def main(argv=None) -> int:
     """``python -m benchmarks.fleet OUTDIR [ROBOTS [FLEETWORLD]]``: a fleet of ROBOTS (default
     12) on droplet-2013.toml's shapes (or FLEETWORLD's first ROBOTS robots), calibrated on the
-    emulator against robots 1 and 2 (the first two); prints wall and rig times and the factors'
-    errors (JSON also in OUTDIR/benchmark.json)."""
+    emulator against robots 1 and 2 (the first two); prints wall and rig times, the factors'
+    errors and ML against the bound on ``ML_SEEDS`` sets of random pairs (JSON also in
+    OUTDIR/benchmark.json)."""
     import json
     import sys
     import time
@@ -123,7 +201,10 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - t0
     doc = json.loads((out / "fleet" / "fleet.json").read_text())
     res = {"robots": robots, "wall_s": wall, "reference_rig_time_s": doc["reference_rig_time_s"],
-           "per_robot": score(out / "fleet" / "fleet.json", world)}
+           "per_robot": score(out / "fleet" / "fleet.json", world),
+           "ml_against_bound": [ml_against_bound(out / "fleet" / "fleet.json", world,
+                                                 out / f"ml-{seed}", seed=seed)
+                                for seed in range(ML_SEEDS)]}
     (out / "benchmark.json").write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps(res, indent=2))
     return 0

@@ -113,3 +113,14 @@ def test_bad_input_is_one_line(fleet_setup, capsys):
     err = capsys.readouterr().err
     assert "not a robot id" in err and len(err.strip().splitlines()) == 1
     assert not tmp.exists()
+
+
+def test_ml_with_the_fleet_against_the_bound_under_the_truth(fleet_setup, tmp_path):
+    from benchmarks.fleet import ml_against_bound
+    d, world, out, tf, _ = fleet_setup
+    r = ml_against_bound(out / "fleet.json", world, tmp_path / "ml", pairs=2, poses=15, seed=4)
+    assert r["rows"] == 30 and r["ml_ok"] >= 27
+    assert set(pd.read_csv(tmp_path / "ml" / "pairs.csv")["rx_robot"]) <= {1, 3}
+    for q in ("range_cm", "bearing_deg", "heading_deg"):
+        v = r["quantities"][q]
+        assert 0 < v["bound_rms"] and 0.5 < v["ratio"] < 2.0      # near the bound, not at 0

@@ -386,8 +386,12 @@ def fleet_calibrate(opts: Options, *, log=None, starter=None, prompt=None,
             pts, est, pred = plan_phase(models, kin, cands, sensor=sensor, emitter=emitter,
                                         role=ph.role, budget_s=budget, prior=prior, start=start)
             run_rel = f"{RUNS}/{ph.key}-{len(rec['runs']):02d}"
+            # the phase's last run is held to what is left (the robot's second phase: of the
+            # robot's whole budget): a burst of retries stops it before a point that would cross
+            limit = (whole - spent + (1.0 - BUDGET_SAFETY) * opts.budget_per_robot_s / 2.0
+                     if last else None)
             pending = {"run": run_rel, "points": pts, "predicted_rig_s": est,
-                       "predicted": pred, "start": start}
+                       "predicted": pred, "start": start, "rig_time_limit_s": limit}
             rec["pending"] = pending
             rec["status"] = "measuring"
             _save(out, journal)
@@ -396,7 +400,7 @@ def fleet_calibrate(opts: Options, *, log=None, starter=None, prompt=None,
         mounter(ph.rx, ph.tx)
         d = out / pending["run"]
         resume = (d / "start.json").is_file()
-        if resume and summarize(d)["state"] == RunState.COMPLETE:
+        if resume and (summarize(d)["state"] == RunState.COMPLETE or _stopped_by_budget(d)):
             status = RunStatus.COMPLETE
         else:
             (out / RUNS).mkdir(exist_ok=True)
@@ -405,10 +409,14 @@ def fleet_calibrate(opts: Options, *, log=None, starter=None, prompt=None,
                 extra["emulator"] = extra_emu
             if pending.get("start") is None or resume:
                 keep.position = None      # planned to home (a resume: a new process)
+            limit = pending.get("rig_time_limit_s")
+            if limit is not None and resume:      # what the killed sessions spent counts
+                limit -= float(summarize(d)["rig_time_s"] or 0.0)
             res = run_sweep(None if resume else round_plan(pending["points"]), ports[0],
                             ports[1], d, resume=resume, seed=opts.seed, extra=extra,
-                            handle_sigint=True, rig_clock=clock, keep=keep)
-            status = res.status
+                            handle_sigint=True, rig_clock=clock, keep=keep,
+                            rig_time_limit_s=limit)
+            status = RunStatus.COMPLETE if _stopped_by_budget(d) else res.status
         if status != RunStatus.COMPLETE:
             return status
         rec["runs"].append(pending["run"])
@@ -444,6 +452,14 @@ def fleet_calibrate(opts: Options, *, log=None, starter=None, prompt=None,
     if status != RunStatus.COMPLETE:
         return {"status": status}
     return json.loads((out / FLEET).read_text())
+
+
+def _stopped_by_budget(run_dir: Path) -> bool:
+    """The run stopped before a point that would have crossed its rig-time limit: done."""
+    try:
+        return json.loads((run_dir / "stop.json").read_text()).get("stopped") == "budget"
+    except (OSError, ValueError):
+        return False
 
 
 def excess_s(journal: dict, homes: bool = True) -> float:

@@ -262,3 +262,11 @@ def test_a_phase_on_the_kept_port_is_estimated_from_where_the_last_ended_without
                                  + kin.move_time(*[kin.place(p.pose).machine for p in
                                                    list(round_plan(pts).points())[1:]]))
     assert kept < homed
+
+
+def test_a_run_stopped_by_its_rig_time_limit_is_done(tmp_path):
+    assert not lf._stopped_by_budget(tmp_path)                 # no stop.json
+    (tmp_path / "stop.json").write_text(json.dumps({"status": "interrupted", "stopped": "budget"}))
+    assert lf._stopped_by_budget(tmp_path)
+    (tmp_path / "stop.json").write_text(json.dumps({"status": "interrupted"}))   # a Ctrl-C
+    assert not lf._stopped_by_budget(tmp_path)

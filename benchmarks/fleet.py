@@ -114,8 +114,8 @@ def ml_against_bound(fleet_json: str | Path, world_path: str | Path, out: Path, 
     through the world's own pipeline with the pair mounted (its truth factors), estimated by
     ``droplet-rig estimate TABLE --method ml --fleet FLEET`` and compared with the bound under
     the world's truth factors (``analysis.fleet.fleet_bound``). Per quantity: the RMS error of
-    the rows ML estimated (flag ok), the RMS of the bound, their ratio; OUT/pairs.csv holds the
-    rows."""
+    the rows ML estimated (flag ok) where the bound is finite, the RMS of the bound there, their
+    ratio; OUT/pairs.csv holds the rows."""
     import math
 
     import pandas as pd
@@ -149,15 +149,17 @@ def ml_against_bound(fleet_json: str | Path, world_path: str | Path, out: Path, 
     src, dst = out / "readings.csv", out / "pairs.csv"
     table.to_csv(src, index=False)
     if cli(["estimate", str(src), "--fleet", str(fleet_json), "--method", "ml",
-            "-o", str(dst)]) != 0:
+            "-o", str(dst), "--force"]) != 0:
         raise RuntimeError("estimate --fleet failed")
     est = pd.read_csv(dst)
     b = fleet_bound(truth_fleet(fleet, world), table, table["range_cm"].to_numpy(),
                     np.radians(table["theta_deg"].to_numpy()),
                     np.radians(table["phi_deg"].to_numpy()), 255)
-    ok = est["est_flag"].eq("ok").to_numpy()
+    ok = est["est_flag"].eq("ok").to_numpy().copy()
+    finite = np.isfinite(b.range_cm) & np.isfinite(b.bearing) & np.isfinite(b.heading)
     res = {"pairs": pairs, "poses_per_pair": poses, "rows": len(table),
-           "ml_ok": int(ok.sum()), "quantities": {}}
+           "ml_ok": int(ok.sum()), "bound_finite": int(finite.sum()), "quantities": {}}
+    ok &= finite          # a pose the readings cannot place (the bound infinite) is left out
     for q, err, bound, scale in (("range_cm", "err_range_cm", b.range_cm, 1.0),
                                  ("bearing_deg", "err_bearing_deg", b.bearing, 180 / math.pi),
                                  ("heading_deg", "err_heading_deg", b.heading, 180 / math.pi)):

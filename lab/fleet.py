@@ -1,8 +1,8 @@
 """``droplet-rig fleet calibrate``: every robot of a fleet's factors, a few minutes of rig each.
 
 A calibration of a reference pair (models.json, with the pair's robot ids) gives the fleet's
-shared shapes. Then, phase by phase, each a run directory ``FLEETDIR/runs/<phase>-NN`` of the
-``points`` plan:
+shared shapes. Then, phase by phase, each run directories ``FLEETDIR/runs/<phase>-NN`` of the
+``points`` plan (``STAGE_SHARES``: two a phase):
 
 - ``reference``: the reference pair as mounted, the reference TX's emitter gains and skews
   fitted with the shapes and the reference RX's sensors (models.json) held: models.json has no
@@ -11,8 +11,12 @@ shared shapes. Then, phase by phase, each a run directory ``FLEETDIR/runs/<phase
 - ``<id>-rx``: robot id as RX against the reference TX, its sensors' gains and offsets fitted;
 - ``<id>-tx``: the reference RX against robot id as TX, its emitters' gains and skews.
 
-Each phase's poses are chosen by the designed calibration's Fisher-information greedy design
-(``calibration.fleet.choose``) within half the per-robot budget. The reference robots' other
+Each run's poses are chosen by the designed calibration's Fisher-information greedy design
+(``calibration.fleet.choose``): the first run of a phase at the fleet's median factors, the
+second at the factors the first gave, with its information as the prior; a robot's two phases
+share its budget. The gantry's port stays open for every phase (``rig.session.KeptGantry``):
+only the first run homes, and each run is planned from where the last one left the machine.
+The reference robots' other
 sides are measured against the first robot calibrated in that role. Before a phase the robots
 are mounted: by the emulator itself (``EmulatorHandle.mount``), or by the operator, prompted
 ("mount robot 17 as RX on the left table, ..."), or by a command (``--mount-command``).
@@ -72,6 +76,9 @@ CANDIDATE_RANGES_CM = (10.0, 14.0, 18.0, 22.0, 26.0, 30.0)
 CANDIDATE_AMPLITUDE_R = {255: [8.0, 10.0, 12.0, 15.0, 20.0, 25.0, 30.0],
                          250: [5.0, 6.0, 7.5, 9.0, 11.0, 14.0]}
 GREEDY_STEPS = 60
+#: A fit's reduced chi-square beyond this is said: with shapes that describe the parts it lies
+#: within a few hundredths of 1 (thousands of entries).
+MISFIT_CHI2 = 1.3
 #: A phase's runs, as shares of its budget: the first designed at the fleet's median factors,
 #: the last at the factors the first gave (a design at the median leaves a unit whose own
 #: factors differ with little information); the last takes what the first left.
@@ -435,6 +442,9 @@ def fleet_calibrate(opts: Options, *, log=None, starter=None, prompt=None,
         rec.update(pending=None, entries=fit.entries, outlier_rows=fit.outlier_rows,
                    reduced_chi2=fit.reduced_chi2)
         _save(out, journal)
+        if fit.reduced_chi2 > MISFIT_CHI2:
+            _say(f"fleet: {ph.key}: reduced chi-square {fit.reduced_chi2:.2f}: the shapes do not "
+                 "describe these readings, and the factors take on their error", log)
         return RunStatus.COMPLETE
 
     # the fits and the design are small dense problems: more BLAS threads only contend

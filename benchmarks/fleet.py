@@ -51,8 +51,9 @@ def truth_factors(world) -> dict:
 
 
 def reference_models(world_path: str | Path, rx: int, tx: int, out: Path) -> Path:
-    """A reference pair's models.json: the world's truth shapes and observation model (a world
-    of tables: ``fitted_family_models``), robot ``rx``'s sensor and ``tx``'s emitter factors (a
+    """A reference pair's models.json: the world's truth shapes (a world of tables: curves
+    through them, ``lab.worlds.world_models``) and observation model, robot ``rx``'s sensor and
+    ``tx``'s emitter factors (a
     stand-in for `droplet-rig calibrate --mount rx=..,tx=..`, which the benchmark does not
     spend the time on)."""
     import dataclasses
@@ -64,8 +65,7 @@ def reference_models(world_path: str | Path, rx: int, tx: int, out: Path) -> Pat
 
     w = load_world(world_path).mounted(rx, tx)
     tf = truth_factors(w)
-    tables = not hasattr(w.sensor, "c0")
-    shapes = fitted_family_models(w) if tables else world_models(w)
+    shapes = world_models(w)
     m = dataclasses.replace(shapes, sensor_gain=tf[rx][0], emitter_gain=tf[tx][2],
                             sensor_offset_rad=np.radians(tf[rx][1]))
     path = out / "models.json"
@@ -211,44 +211,6 @@ def main(argv=None) -> int:
     print(json.dumps(res, indent=2))
     return 0
 
-
-
-def fitted_family_models(world):
-    """A ModelSet for a world whose shapes are tables (the datasheet world): cos-power S and
-    E and an offset-inverse-square A_p least-squares fitted to the world's own curves over the
-    informative range (S, E to 85 deg; A_p where it is below the knee, r <= 60 cm), and the
-    world's firmware observation model. A stand-in for a calibration with those families."""
-    from scipy.optimize import least_squares
-
-    from analysis.models import CosinePower, FirmwareStatistic, ModelSet, OffsetInverseSquare
-    from analysis.platform import Platform
-    from firmware_sim.physics import amplitude_response, emitter_response, sensor_response
-
-    ang = np.radians(np.linspace(0.0, 85.0, 120))
-
-    def cos_power(f):
-        y = np.asarray(f(ang), float)
-        sol = least_squares(lambda m: CosinePower(scale=float(y[0]), m=float(m[0]))(ang) - y, [1.0])
-        return CosinePower(scale=float(y[0]), m=float(sol.x[0]))
-
-    amps = {}
-    for a in world.amplitude:
-        r = np.linspace(0.5, 60.0, 400)
-        y = np.asarray(amplitude_response(a, r), float)
-        keep = y < 0.9 * y.max()
-        r, y = r[keep], y[keep]
-        sol = least_squares(lambda p: (OffsetInverseSquare(p[0], p[1], p[2])(r) - y)
-                            / np.maximum(y, 1.0) ** 0.5, [float(y[0] * r[0] ** 2), 0.0, 0.0],
-                            bounds=([0.0, -10.0, -50.0], [np.inf, float(r.min()) - 0.05, 50.0]))
-        amps[a.power] = OffsetInverseSquare(*map(float, sol.x))
-    p = world.platform
-    platform = Platform.from_dict({"n": p.n, "rho_cm": p.sensor_radius_cm,
-                                   "angles_deg": list(p.angles_deg),
-                                   "body_diameter_cm": p.body_diameter_cm})
-    obs = FirmwareStatistic(sigma=world.noise.sigma, ambient=world.adc.ambient,
-                            ceiling=world.adc.ceiling, floor=world.adc.floor)
-    return ModelSet(platform, cos_power(lambda x: sensor_response(world.sensor, x)),
-                    cos_power(lambda x: emitter_response(world.emitter, x)), amps, noise=obs)
 
 
 if __name__ == "__main__":

@@ -170,6 +170,7 @@ class DropletClient:
         self._power: int | None = None     # the power byte of the measurement being read
         self.repaired_lines = 0            # damaged result lines repaired (line_repair) and kept
         self.terminators_sent = 0          # bare line ends sent for a command whose end was lost
+        self.echoes_damaged = 0            # command echoes garbled or missing (counted, not logged)
 
     # -- lines -----------------------------------------------------------------
     def _readline(self, timeout: float) -> bytes:
@@ -248,10 +249,18 @@ class DropletClient:
         return bool(part) and (text.encode("ascii").startswith(part) or _is_echo(part, text))
 
     def _echo_fault(self, text: str, got: bytes | None) -> None:
+        """Count a damaged echo; the first of each kind (garbled, missing) of this client is a
+        warning, the rest are counted only (``echoes_damaged``, in stop.json and ``runs``'
+        counts): on a noisy line there is one a few commands."""
         self.last_echo = "missing" if got is None else "garbled"
-        self.diagnostics["echo mismatch" if got is not None else "echo missing"] += 1
-        log.warning("%s: echo of %r %s", self.link.name, text,
-                    "missing" if got is None else f"came back as {got[:40]!r}")
+        kind = "echo mismatch" if got is not None else "echo missing"
+        self.diagnostics[kind] += 1
+        self.echoes_damaged += 1
+        first = self.diagnostics[kind] == 1
+        log.log(logging.WARNING if first else logging.DEBUG, "%s: echo of %r %s%s",
+                self.link.name, text, "missing" if got is None else f"came back as {got[:40]!r}",
+                " (further damaged echoes are counted, not logged: echoes_damaged)"
+                if first else "")
 
     def _reply(self, command: str, timeout: float | None = None) -> str:
         """One reply line to `command` (UnknownCommand when the console does not know it)."""

@@ -484,6 +484,7 @@ class Engine:
                                           "holds_resumed", 0)
             tally.repaired_lines = getattr(self.droplet, "repaired_lines", 0)
             tally.terminators_sent = getattr(self.droplet, "terminators_sent", 0)
+            tally.echoes_damaged = getattr(self.droplet, "echoes_damaged", 0)
             tally.wall_s = time.monotonic() - t0
             if clock0 is None:
                 tally.rig_time_s = tally.wall_s

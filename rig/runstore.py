@@ -565,4 +565,5 @@ def _running_so_far(df: pd.DataFrame, events: list[dict[str, Any]]) -> dict[str,
 FAULT_COUNTS = ("rejected_lines", "rejected_syntax", "rejected_checksum", "rejected_estimate",
                 "repaired_lines", "garbled_commands", "garbled_replies", "rnb_errors",
                 "timeouts", "background", "reconnects", "alarms", "missed_steps",
-                "points_given_up", "moves_sent_again", "holds_resumed", "terminators_sent")
+                "points_given_up", "moves_sent_again", "holds_resumed", "terminators_sent",
+                "echoes_damaged")

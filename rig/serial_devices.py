@@ -152,6 +152,11 @@ class SerialDroplet:
         return self.client.repaired_lines
 
     @property
+    def echoes_damaged(self) -> int:
+        """Command echoes that came back garbled or not at all."""
+        return self.client.echoes_damaged
+
+    @property
     def terminators_sent(self) -> int:
         """Bare line ends sent for commands whose own line end was lost on the way in."""
         return self.client.terminators_sent

@@ -48,6 +48,7 @@ class Tally:
     holds_resumed: int = 0         # feed holds a byte flipped into '!' made, resumed with '~'
     repaired_lines: int = 0        # damaged result lines repaired and proven by their check
     terminators_sent: int = 0      # line ends sent again for a command whose end was lost
+    echoes_damaged: int = 0        # Droplet command echoes garbled or missing (logged once a kind)
     rig_time_s: float = 0.0
     wall_s: float = 0.0
     point: int = -1                # the point last worked on
@@ -73,7 +74,7 @@ class Tally:
         was asked or sent again."""
         if not any((self.rejected_lines, self.repaired_lines, self.garbled_commands,
                     self.garbled_replies, self.reports_asked_again, self.moves_sent_again,
-                    self.terminators_sent)):
+                    self.terminators_sent, self.echoes_damaged)):
             return None
         return (f"line noise: {self.rejected_lines} damaged result lines rejected "
                 f"({self.rejected_syntax} syntax, {self.rejected_checksum} checksum, "
@@ -82,7 +83,8 @@ class Tally:
                 f"{self.garbled_replies} garbled gantry replies, {self.reports_asked_again} "
                 f"status reports asked again, {self.moves_sent_again} moves sent again, "
                 f"{self.holds_resumed} feed holds resumed, "
-                f"{self.terminators_sent} lost line ends sent again")
+                f"{self.terminators_sent} lost line ends sent again, "
+                f"{self.echoes_damaged} damaged echoes")
 
     def as_dict(self) -> dict[str, int]:
         """The session's event counts (what stop.json and ``session_end`` record)."""

@@ -95,7 +95,8 @@ _FAULT_LABELS = (("rejected_lines", "corrupt lines rejected"),
                  ("reconnects", "reconnects"), ("alarms", "alarms"),
                  ("missed_steps", "missed steps"), ("points_given_up", "points given up"),
                  ("moves_sent_again", "gantry moves sent again"),
-                 ("terminators_sent", "lost line ends sent again"))
+                 ("terminators_sent", "lost line ends sent again"),
+                 ("echoes_damaged", "damaged echoes"))
 
 
 def _faults(f: dict) -> str:

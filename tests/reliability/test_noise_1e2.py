@@ -41,3 +41,4 @@ def test_every_fault_at_1e2_a_sweep_completes_with_every_pair_once_and_no_corrup
     assert counts["rejected_lines"] == (counts["rejected_syntax"] + counts["rejected_checksum"]
                                         + counts["rejected_estimate"])
     assert counts["rejected_lines"] > 0 and counts["repaired_lines"] > 0
+    assert counts["echoes_damaged"] > 0       # counted (the log warns once a kind)

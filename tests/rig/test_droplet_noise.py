@@ -3,6 +3,8 @@ damaged exchange costs, and that nothing it keeps is unproven."""
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 
@@ -80,3 +82,21 @@ def test_a_printed_range_that_is_not_the_matrix_s_is_rejected_once_proven():
         c.measure(255)
         with pytest.raises(Exception, match="printed range disagrees"):
             c.measure(255)
+
+
+def test_damaged_echoes_are_counted_and_only_the_first_of_a_kind_is_a_warning(caplog):
+    ok = line()
+    pairs = first() + [(b"rnb_c 255\n", b"rnb_x 255\r\n" + ok + b"\r\n"),     # echo garbled
+                       (b"rnb_c 255\n", b"rnb_c 2x5\r\n" + ok + b"\r\n"),     # and again
+                       (b"rnb_c 255\n", b"rnb_c 25\r\n" + ok + b"\r\n")]      # and again
+    with caplog.at_level(logging.DEBUG, logger="rig.droplet"):
+        with client(pairs) as c:
+            for _ in range(4):
+                try:
+                    c.measure(255)
+                except Exception:
+                    pass
+    assert c.echoes_damaged == 3 and c.diagnostics["echo mismatch"] == 3
+    warned = [r for r in caplog.records if r.levelno == logging.WARNING and "echo of" in r.message]
+    assert len(warned) == 1 and "counted, not logged" in warned[0].message
+    assert sum("echo of" in r.message for r in caplog.records) == 3      # the rest at DEBUG

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,10 +36,9 @@ from analysis.files import write_atomic
 from analysis.jsonsafe import json_safe
 
 from calibration import design
-from calibration.design_state import (State, achieved, fitted_state, predicted, prior_state,
-                                      round_information, table_for)
+from calibration.design_state import State, achieved, fitted_state, predicted, table_for
 from calibration import fit_runs, save_models
-from lab import stopping
+from lab import round0, stopping
 from lab.design_page import write_page
 from lab.outputs import locked_output_dir
 from lab.rigs import open_rig
@@ -185,8 +185,16 @@ def _rel(k: int) -> str:
     return f"{RUNS}/round-{k:02d}"
 
 
+def round_dirs(out: Path, k: int) -> list[Path]:
+    """Round ``k``'s run directories with a start.json: its own, then its parts
+    (``lab.round0.part_run``), in order."""
+    own = out / _rel(k)
+    dirs = [own] + sorted((out / RUNS).glob(f"round-{k:02d}-part-*"))
+    return [d for d in dirs if (d / "start.json").is_file()]
+
+
 def _fit(out: Path, rounds: int, *, stand_ins: bool, observation: str, log):
-    frames = [load_run(out / _rel(k)) for k in range(rounds)]
+    frames = [load_run(d) for k in range(rounds) for d in round_dirs(out, k)]
     with threadpool_limits(limits=1):
         return fit_runs(frames, stand_ins=stand_ins, observation=observation, progress=None)
 
@@ -196,17 +204,21 @@ def rig_time_s(out: Path, rounds: int | None = None) -> float:
     directory there, a round the budget stopped before its first row included): every
     session, a killed one's up to the last row it wrote (``rig.runstore.summarize``)."""
     if rounds is None:
-        rounds = len(list((out / RUNS).glob("round-*")))
-    return float(sum(summarize(out / _rel(k))["rig_time_s"] for k in range(rounds)
-                     if (out / _rel(k) / "start.json").is_file()))
+        rounds = len(list((out / RUNS).glob("round-[0-9][0-9]")))
+    return float(sum(summarize(d)["rig_time_s"] for k in range(rounds)
+                     for d in round_dirs(out, k)))
 
 
 def _too_little(budget: float, k: int, out: Path, exc: BaseException) -> EngineError:
     """A round cut short by the budget can leave too little to fit (round 0's coarse design
     is what makes the fit identifiable)."""
     return EngineError(f"calibrate: the budget ({format_duration(budget)}) ran out in round {k} "
-                       f"after {len(load_run(out / _rel(k)))} matrices: too little to fit "
+                       f"after {_round_rows(out, k)} matrices: too little to fit "
                        f"({type(exc).__name__}: {exc})")
+
+
+def _round_rows(out: Path, k: int) -> int:
+    return sum(len(load_run(d)) for d in round_dirs(out, k))
 
 
 def measured_rows(out: Path) -> int:
@@ -225,36 +237,50 @@ def measured_rows(out: Path) -> int:
 
 
 def _measure(out: Path, k: int, points, *, ports, resume: bool, log, seed, extra,
-             rig_clock=None, limit_s: float | None = None, progress=None):
-    """Measure round ``k`` (or resume it) within ``limit_s`` rig seconds: its status, and
-    "budget" when the limit stopped it (None otherwise)."""
-    d = out / _rel(k)
+             rig_clock=None, limit_s: float | None = None, progress=None, rel: str | None = None,
+             checkpoint: tuple[Kinematics, float] | None = None):
+    """Measure round ``k`` (or resume it; ``rel``: one of its parts) within ``limit_s`` rig
+    seconds: its status, why it stopped ("budget" when the limit stopped it, "thinned" when
+    a checkpoint did, else None), and the checkpoint's decision. ``checkpoint``: (the rig's
+    kinematics, the budget): project the round's end every few points
+    (``lab.round0.Checkpoint``)."""
+    d = out / (rel or _rel(k))
     resume = resume and (d / "start.json").is_file()
     if resume:
         if summarize(d)["state"] == RunState.COMPLETE:
-            return RunStatus.COMPLETE, None
+            return RunStatus.COMPLETE, None, None
     elif d.exists():
         raise InputError(f"{d}: exists without a start.json; move it away to measure round {k}")
     (out / RUNS).mkdir(exist_ok=True)
     _say(f"calibrate: round {k}: measuring {len(points)} positions"
-         + (" (resumed)" if resume else ""), log)
+         + (f" ({Path(rel).name})" if rel else "") + (" (resumed)" if resume else ""), log)
     if progress is not None:
         progress.start(f"round {k}")
+    watch = None
     try:
         with stopping.deferred() as stop:   # the command line's SIGINT/SIGTERM: after a point
+            halt, prog = stop, progress
+            if checkpoint is not None:
+                halt = threading.Event()
+                watch = round0.Checkpoint(
+                    checkpoint[0], points, budget_s=checkpoint[1], halt=halt, signal_stop=stop,
+                    spent_before_s=rig_time_s(out, k + 1), progress=progress)
+                prog = watch
             res = run_sweep(None if resume else round_plan(points), ports[0], ports[1], d,
                             resume=resume, seed=seed, extra=extra, handle_sigint=stop is None,
-                            stop=stop, rig_clock=rig_clock, rig_time_limit_s=limit_s,
-                            progress=progress)
+                            stop=halt, rig_clock=rig_clock, rig_time_limit_s=limit_s,
+                            progress=prog)
     finally:
         if progress is not None:
             progress.close()
     if stopping.requested():
-        return RunStatus.INTERRUPTED, None
+        return RunStatus.INTERRUPTED, None, None
     stopped = (read_stop(d) or {}).get("stopped")
     if res.status == RunStatus.INTERRUPTED and stopped == "budget":
-        return res.status, "budget"
-    return res.status, None
+        return res.status, "budget", None
+    if res.status == RunStatus.INTERRUPTED and watch is not None and watch.decision:
+        return res.status, "thinned", watch.decision
+    return res.status, None, None
 
 
 def _provenance(o: dict) -> dict:
@@ -395,6 +421,34 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
     out = opts.out
     extra = {"calibrate": {"design": DESIGN}}
 
+    def measure(k, rnd, ports, rig_clock):
+        """Round ``k`` measured (resumed): its status and why it stopped. Round 0 is watched
+        by checkpoints and, when the pace projects it past the budget, what is left of it is
+        thinned into a part of its own (``lab.round0``), recorded before it is measured."""
+        while True:
+            parts = rnd.get("parts", [])
+            part = parts[-1] if parts else rnd
+            watch = (kin, budget) if k == 0 and len(parts) + 1 < round0.MAX_PARTS else None
+            limit = budget - rig_time_s(out, k + 1)     # this round's earlier sessions too
+            status, cut, decision = _measure(
+                out, k, part["points"], ports=ports, resume=True, log=log, seed=o.get("seed"),
+                extra=extra, rig_clock=rig_clock, limit_s=limit, progress=progress,
+                rel=part["run"] if parts else None, checkpoint=watch)
+            if cut != "thinned":
+                return status, ("budget" if parts and status == RunStatus.COMPLETE else cut)
+            nxt = round0.next_part(kin, out, k, rnd, decision,
+                                   budget_left_s=budget - rig_time_s(out, k + 1))
+            _say(f"calibrate: round {k}: at {decision['pace']:.1f}x its dry run's time "
+                 f"({decision['s_per_point']:.1f} s a point) the round would end at "
+                 f"{format_duration(decision['projected_s'])}, past the budget "
+                 f"({format_duration(budget)}): the {nxt['of']} positions left are thinned to "
+                 f"{len(nxt['points'])} (every kind kept), about "
+                 f"{format_duration(nxt['predicted_rig_s'])}", log)
+            if not nxt["points"]:
+                return status, "budget"
+            rnd["parts"] = parts + [nxt]
+            _save(out, journal)                 # the decision, before measuring it
+
     def run(ports, rig_clock=None):
         state, report = None, None
         k = 0
@@ -413,15 +467,14 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
                 _save(out, journal)            # the decisions, before measuring them
                 _say(f"calibrate: round {k}: {rnd['positions']} positions, {rnd['matrices']} "
                      f"matrices, about {format_duration(rnd['predicted_rig_s'])} of rig time", log)
-            limit = budget - rig_time_s(out, k + 1)     # this round's earlier sessions too
-            status, cut = _measure(out, k, rnd["points"], ports=ports, resume=True, log=log,
-                                   seed=o.get("seed"), extra=extra, rig_clock=rig_clock,
-                                   limit_s=limit, progress=progress)
+            status, cut = measure(k, rnd, ports, rig_clock)
             if cut == "budget":
                 journal["stopped"] = "budget"
-                _say(f"calibrate: round {k}: stopped before a point that would cross the "
-                     f"budget ({format_duration(budget)})", log)
-                if not len(load_run(out / _rel(k))):
+                how = ("thinned to the budget" if status == RunStatus.COMPLETE else
+                       "stopped before a point that would cross the budget")
+                _say(f"calibrate: round {k}: {how} ({format_duration(budget)}): "
+                     f"{_round_rows(out, k)} of its {rnd['matrices']} matrices measured", log)
+                if not _round_rows(out, k):
                     journal["rounds"] = rounds[:k]      # nothing measured: not a round
                     _save(out, journal)
                     break
@@ -489,16 +542,24 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
                "rig_time_s": rig_time_s(out), "budget_s": budget, "target": target,
                "rounds": n, "matrices": sum(r["matrices"] for r in journal["rounds"]),
                "positions": sum(r["positions"] for r in journal["rounds"]),
-               **achieved(final, state)}
+               "measured_matrices": measured_rows(out), **achieved(final, state)}
     summary["predicted"] = journal["rounds"][-1].get("predicted")
     summary["target_met"] = None if target is None else bool(summary["precision"] <= target)
     warning = None
     if journal.get("stopped") == "budget" and any(r.get("status") == "cut by the budget"
                                                    for r in journal["rounds"]):
-        cut = next(r["round"] for r in journal["rounds"] if r.get("status") == "cut by the budget")
-        warning = (f"the budget ran out during round {cut}: it was stopped before a point that "
-                   "would cross it" + (" (round 0 is the coarse design: the fit rests on part "
-                                       "of it)" if cut == 0 else ""))
+        r = next(r for r in journal["rounds"] if r.get("status") == "cut by the budget")
+        cut = r["round"]
+        part = (r.get("parts") or [None])[-1]
+        how = (f"at {part['pace']:.1f}x its dry run's time it would have ended at "
+               f"{format_duration(part['projected_s'])}, so the {part['of']} positions left "
+               f"were thinned to {part['positions']} (every kind kept, sized to the budget left)"
+               if part else
+               "it was stopped before a point that would cross it")
+        warning = (f"the budget ran out during round {cut}: {how}; {_round_rows(out, cut)} of "
+                   f"its {r['matrices']} matrices were measured"
+                   + (" (round 0 is the coarse design: the fit rests on part of it)"
+                      if cut == 0 else ""))
     if summary["target_met"] is False:
         warning = (f"the budget ran out before the target: precision "
                    f"{100 * summary['precision']:.3f} % of the peak, target "
@@ -511,39 +572,3 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
     write_page(out, journal, summary)
     return summary
 
-
-def dry_run_budget(*, budget_s: float, target: float | None, kin: Kinematics) -> dict:
-    """What a budget buys under the published models as the prior: the rounds' rig time and
-    predicted standard errors (no refit between rounds: the prior stays the published models)."""
-    state = prior_state(*candidate_positions(kin))
-    rounds = []
-    pts0 = round_points(kin, first_round())
-    est0 = dry_run(round_plan(pts0), kin).total_s
-    if est0 > budget_s:
-        raise InputError(f"--budget {format_duration(budget_s)} is below the first round's "
-                         f"{format_duration(est0)}")
-    M0, n0 = round_information(state, pts0)
-    state.held = state.held + M0
-    state.noise_held += n0
-    rounds.append({"round": 0, "predicted_rig_s": est0, "positions": len(pts0),
-                   "predicted": predicted(state)})
-    spent = est0
-    k = 1
-    while k <= MAX_ROUNDS:
-        spend = round_spend(k, budget_s - spent, budget_s)
-        if spend < MIN_ROUND_S:
-            break
-        ch = choose(state, budget_s=spend, kin=kin, target=target)
-        if not ch["points"]:
-            break
-        Madd, nadd = round_information(state, ch["points"])
-        state.held = state.held + Madd
-        state.noise_held += nadd
-        spent += ch["predicted_rig_s"]
-        rounds.append({"round": k, "predicted_rig_s": ch["predicted_rig_s"],
-                       "positions": ch["positions"], "why": ch["why"], "predicted": predicted(state)})
-        k += 1
-        if target is not None and rounds[-1]["predicted"]["precision"] <= target:
-            break
-    return {"budget_s": budget_s, "rig_time_s": spent, "rounds": rounds,
-            "predicted": rounds[-1]["predicted"]}

@@ -425,10 +425,10 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
             user_progress = progress
 
             def progress(tally: Tally) -> None:
+                if user_progress is not None:   # first: it may set the event itself
+                    user_progress(tally)
                 if stop.is_set():
                     engine.request_stop()
-                if user_progress is not None:
-                    user_progress(tally)
         engine = Engine(gantry=gantry, droplet=droplet, store=store, config=config, kin=kin,
                         progress=progress, on_row=on_row, rig_clock=rig_clock,
                         rig_time_limit_s=rig_time_limit_s)

@@ -68,6 +68,7 @@ def _pct(x) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from lab import calibrate as dp
+    from lab.calibrate_dry import dry_run_budget
     from lab.rigs import check_rig_options
     from rig.config import RigConfig
     from rig.kinematics import Kinematics
@@ -79,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     if args.dry_run:
         paper = dp.paper_protocol_s(kin)
         b = budget if budget is not None else paper / 10.0
-        res = dp.dry_run_budget(budget_s=b, target=target, kin=kin)
+        res = dry_run_budget(budget_s=b, target=target, kin=kin)
         print(f"budget: {format_duration(b)} (the paper's calibration plans: {format_duration(paper)})")
         for r in res["rounds"]:
             pr = r["predicted"]

@@ -155,6 +155,17 @@ class Information:
             self._F = np.matmul(self.U.transpose(0, 2, 1), self.U)
         return self._F
 
+    def rows(self) -> np.ndarray:
+        """U_c without its zero rows (C, R, P), R the most nonzero rows of any candidate, zero
+        rows padding the rest: still F_c = W_c^T W_c. The entries the cuts drop carry nothing,
+        so R is a few (the entries a matrix has in range), far below P. Computed once."""
+        if getattr(self, "_rows", None) is None:
+            nz = np.any(self.U != 0, axis=2)
+            R = max(int(nz.sum(axis=1).max()) if nz.size else 0, 1)
+            order = np.argsort(~nz, axis=1, kind="stable")[:, :R]
+            self._rows = np.take_along_axis(self.U, order[:, :, None], axis=1)
+        return self._rows
+
 
 def noise_slopes(observation, lam):
     """d mean / d sigma and d sd / d sigma of the observation model (central differences)."""
@@ -431,10 +442,12 @@ def greedy(*, prior: np.ndarray, info: Information, preds: Predictions, budget_s
             active = shortlists[key]
         else:
             active = _shortlist(M, F_all, active, preds, scale, block * seconds_per_matrix
-                                + move_from(None, active), block, max_candidates)
+                                + move_from(None, active), block, max_candidates,
+                                rows=info.rows())
             if shortlists is not None:
                 shortlists[key] = active
     F = F_all[active] / np.outer(scale, scale)   # equilibrated
+    W = info.rows()[active] * (np.sqrt(block) / scale)     # block * F_c = W_c^T W_c
     near = np.asarray(move_from(None, active), dtype=float)
     repeats = np.zeros(len(info.U), dtype=int)
     chosen_here = np.zeros(active.size, dtype=bool)
@@ -451,7 +464,7 @@ def greedy(*, prior: np.ndarray, info: Information, preds: Predictions, budget_s
         if balance and picks and len(picks) % reweight_every == 0:
             Bs = weighted(M * np.outer(scale, scale)) / np.outer(scale, scale)
         Minv = np.linalg.inv(M)
-        gains = _gains(M, F * block, Bs, Minv)
+        gains = _gains_low_rank(Minv, W, Bs[None])[0]
         cost = block * seconds_per_matrix + np.where(chosen_here, 0.0, near)
         fits = spent + cost <= budget_s
         if not fits.any():
@@ -478,12 +491,13 @@ def greedy(*, prior: np.ndarray, info: Information, preds: Predictions, budget_s
 
 
 def _shortlist(M, F, active, preds: Predictions, scale, cost, block: int, size: int,
-               chunk: int = 2000) -> np.ndarray:
+               chunk: int = 2000, rows: np.ndarray | None = None) -> np.ndarray:
     """The candidates the greedy choice considers: for each predicted curve in turn, the most
     informative per second about that curve alone, until ``size`` are kept. One list ranked
     under the round's first weights would hold only what the worst curve needs then, and a
     curve that becomes the worst later in the round would find none of its candidates.
-    ``F``: the candidates' unscaled F_c; each (M + F_c)^-1 is formed once for every curve."""
+    ``F``: the candidates' unscaled F_c; each (M + F_c)^-1 is formed once for every curve
+    (``rows``: the candidates' ``Information.rows``, when given: through ``_gains_low_rank``)."""
     groups = preds.groups
     Bs = np.stack([preds.weight({h: float(h == g) for h in groups}) / np.outer(scale, scale)
                    for g in groups])
@@ -492,6 +506,10 @@ def _shortlist(M, F, active, preds: Predictions, scale, cost, block: int, size: 
     gains = np.empty((len(groups), active.size))
     ss = np.outer(scale, scale)
     for a in range(0, active.size, chunk):
+        if rows is not None:
+            W = rows[active[a:a + chunk]] * (np.sqrt(block) / scale)
+            gains[:, a:a + chunk] = _gains_low_rank(Minv, W, Bs)
+            continue
         Fc = F[active[a:a + chunk]] * (block / ss)
         X = np.linalg.inv(M[None] + Fc)
         gains[:, a:a + chunk] = base[:, None] - _traces(X, Bs)
@@ -513,6 +531,27 @@ def _traces(X, Bs) -> np.ndarray:
     """trace(X_c B_g) for every c, g (G, C): one matmul over the flattened matrices."""
     P = X.shape[-1]
     return Bs.transpose(0, 2, 1).reshape(len(Bs), P * P) @ X.reshape(len(X), P * P).T
+
+
+def _low_rank_parts(Minv, W):
+    """For candidates of rows ``W`` (C, R, P): V_c = W_c M^-1 and (I + V_c W_c^T)^-1 (C, R, R),
+    so that (M + W_c^T W_c)^-1 = M^-1 - V_c^T (I + V_c W_c^T)^-1 V_c (Woodbury)."""
+    V = W @ Minv
+    S = np.eye(W.shape[1])[None] + V @ W.transpose(0, 2, 1)
+    return V, np.linalg.inv(S)
+
+
+def _gains_low_rank(Minv, W, Bs, chunk: int = 4000) -> np.ndarray:
+    """``_gains`` through the candidates' rows (``Information.rows``): trace(M^-1 B) -
+    trace((M + W_c^T W_c)^-1 B) = trace((I + V_c W_c^T)^-1 V_c B V_c^T), an R x R inverse a
+    candidate instead of a P x P one. ``Bs``: (G, P, P) weights; the gains (G, C)."""
+    out = np.empty((len(Bs), len(W)))
+    for a in range(0, len(W), chunk):
+        V, Sinv = _low_rank_parts(Minv, W[a:a + chunk])
+        for g, B in enumerate(Bs):
+            T = V @ B @ V.transpose(0, 2, 1)
+            out[g, a:a + chunk] = np.einsum("cij,cji->c", Sinv, T)
+    return out
 
 
 def _gains(M, F, B, Minv, chunk: int = 2000) -> np.ndarray:

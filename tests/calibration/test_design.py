@@ -332,3 +332,23 @@ def test_information_products_match_their_definitions():
     F = info.per_candidate()
     want = [np.trace(np.linalg.inv(M) @ B) - np.trace(np.linalg.inv(M + f) @ B) for f in F]
     assert np.allclose(design._gains(M, F, B, np.linalg.inv(M), chunk=3), want)
+
+
+def test_the_low_rank_gains_are_the_full_inverses_gains():
+    # a candidate's entries the cuts drop are zero rows of U_c: Woodbury through the others
+    rng = np.random.default_rng(5)
+    U = rng.normal(size=(9, 6, 4))
+    U[rng.random((9, 6)) < 0.5] = 0.0
+    U[2] = 0.0                                                  # a candidate with nothing
+    info = design.Information(U, np.zeros(9), np.zeros((9, 6)), np.ones((9, 6), bool))
+    W = info.rows()
+    assert W.shape[1] == int(np.any(U != 0, axis=2).sum(axis=1).max())
+    assert np.allclose(np.einsum("crp,crq->cpq", W, W), info.per_candidate())
+    A = rng.normal(size=(4, 4))
+    M = A @ A.T + np.eye(4)
+    Bs = np.stack([(lambda G: G.T @ G)(rng.normal(size=(3, 4))) for _ in range(2)])
+    Minv = np.linalg.inv(M)
+    got = design._gains_low_rank(Minv, W, Bs, chunk=4)
+    for g, B in enumerate(Bs):
+        assert np.allclose(got[g], design._gains(M, info.per_candidate(), B, Minv))
+    assert got[:, 2] == pytest.approx([0.0, 0.0])

@@ -14,6 +14,8 @@ Each round is a run directory ``DIR/runs/round-NN`` of the ``points`` plan, meas
 engine, so it is journaled and resumable; its decisions are written to ``DIR/design.json``
 (atomically) before it is measured. It stops at the budget (rig time,
 from the run directories' records) or when the fit's predicted precision reaches the target.
+Round 0 on a rig too slow for it is thinned at a checkpoint into a part of its own
+(``lab.round0``: ``DIR/runs/round-00-part-01``, recorded in the journal before it is measured).
 """
 
 from __future__ import annotations

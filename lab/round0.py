@@ -32,14 +32,14 @@ import numpy as np
 import pandas as pd
 
 from rig.kinematics import Kinematics, MachinePos
-from rig.runstore import load_run
 from rig.plans import PSI_DEG, dry_run
 from rig.poses import SECONDS_PER_MATRIX_WITH_RETRIES, round_plan, round_points
+from rig.runstore import load_run
 
 #: Points measured in a session between checkpoints.
 CHECK_EVERY = 8
-#: The thinned rest is sized to this share of the budget left, at the cost a matrix measured
-#: (it wanders; the engine's own limit stops a part before a point that would cross the budget).
+#: The thinned rest is sized to this share of the budget left, at the pace measured (it
+#: wanders; the engine's own limit stops a part before a point that would cross the budget).
 THIN_SHARE = 1.0
 #: A thinned part is toured in tiers of this many points of its priority, one after the other
 #: (three of each kind a tier, about).

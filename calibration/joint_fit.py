@@ -120,7 +120,9 @@ def _initial_components(s: Samples, keep: np.ndarray):
         good = sel & keep & (se > 0.3)
         if good.sum() < 10:
             good = sel & keep & (se > 0.05)
-        if good.sum() < 3:
+        if good.sum() < 3:       # a round cut short: whatever this power has, to start from
+            good = sel & keep & (se > 0)
+        if not good.any():
             raise InputError(f"power {p}: too few usable entries to fit an amplitude model")
         scale = float(np.median(s.y[good] * s.r[good] ** 2 / se[good]))
         amps[p] = amplitude_component(p, r_max_cm=float(s.r[sel].max()), scale=scale,

@@ -11,8 +11,9 @@ start (its homing) where one is needed. When that end is past the budget the
 session stops after the point, and the points not yet measured are thinned (``thin``) to a
 subset that keeps every kind (and so both powers), every kind at each of its distances, then
 the kinds in the design's proportions, spread over their ranges and angles (farthest point
-first), sized to ``THIN_SHARE`` of the budget left at that cost, and toured in tiers of
-``TIER_POINTS`` by that priority, one after the other: the rig's time a matrix wanders
+first; a kind with nothing yet from its nearest pose), sized to ``THIN_SHARE`` of the budget
+left at that cost, and toured in tiers by that priority, one after the other (the first of
+about one point a kind, then ``TIER_POINTS``): the rig's time a matrix wanders
 (homings after alarms, reconnects), and when the engine's limit stops the part before a point
 that would cross the budget, what was measured is still every kind in proportion, spread.
 That subset is a part of round 0 of its own (``part_run``: a run directory of its own,
@@ -117,6 +118,7 @@ class Checkpoint:
             self.decision = {"after_points": done, "pace": float(pace), "start_s": float(start),
                              "s_per_point": took / (len(self._costs) - 1),
                              "spent_s": float(spent), "projected_s": float(projected)}
+            self.halt.reason = "thinned"      # stop.json "stopped": the rest is another part
             self.halt.set()
 
 
@@ -147,10 +149,11 @@ def _distance(a: list, B: list[list], span_cm: float) -> np.ndarray:
 def priority(design: list, measured: list, rest: list) -> list[int]:
     """The points of ``rest`` (indices) in the order they are worth keeping. First every
     (kind, distance) of ``design`` that ``measured`` lacks, once (an amplitude curve's three
-    constants need three distances, a sensor's two ranges pin its gain); then the rest. The
-    next is of the kind furthest below its share of ``design`` (counting ``measured`` and those
-    already taken; every kind has a share, so a kind not yet measured comes first), and of that
-    kind the point furthest from the kind's measured and taken points."""
+    constants need three distances, a sensor's two ranges pin its gain), of the kind with the
+    smallest share of its distances met; then the rest, of the kind furthest below its share
+    of ``design`` (counting ``measured`` and those already taken; every kind has a share, so a
+    kind not yet measured comes first). Of that kind, the point furthest from the kind's
+    measured and taken points."""
     kinds = sorted({p[5] for p in design})
     share = {k: sum(1 for p in design if p[5] == k) / len(design) for k in kinds}
     have: dict[str, list] = {k: [p for p in measured if p[5] == k] for k in kinds}
@@ -160,17 +163,23 @@ def priority(design: list, measured: list, rest: list) -> list[int]:
         rs = [p[0] for p in design if p[5] == k]
         span[k] = max(max(rs) - min(rs), 1.0)
     met = {(p[5], p[0]) for p in measured}
+    dists = {k: {p[0] for p in design if p[5] == k} for k in kinds}
     order: list[int] = []
     while any(left.values()):
         lack = {k: [i for i in left[k] if (k, rest[i][0]) not in met] for k in kinds}
-        pool = lack if any(lack.values()) else left
-        kind = min((k for k in kinds if pool[k]), key=lambda k: (len(have[k]) / share[k], k))
+        if any(lack.values()):  # the kind with the least of its distances met, then as below
+            pool = lack
+            key = lambda k: (1.0 - len({rest[i][0] for i in lack[k]}) / len(dists[k]),  # noqa: E731
+                             len(have[k]) / share[k], k)
+        else:
+            pool, key = left, lambda k: (len(have[k]) / share[k], k)                          # noqa: E731
+        kind = min((k for k in kinds if pool[k]), key=key)
         cands = pool[kind]
         if have[kind]:
             far = [float(np.min(_distance(rest[i], have[kind], span[kind]))) for i in cands]
             pick = cands[int(np.argmax(far))]
-        else:
-            pick = cands[0]
+        else:                   # nothing of the kind yet: its nearest pose, the most counts
+            pick = min(cands, key=lambda i: (rest[i][0], i))
         order.append(pick)
         left[kind].remove(pick)
         have[kind].append(rest[pick])
@@ -184,11 +193,14 @@ def _toured(kin: Kinematics, pts: list) -> list:
     return round_points(kin, table)
 
 
-def tiered(kin: Kinematics, rest: list, order: list[int]) -> list:
-    """``rest``'s points ``order`` (by priority) in tiers of ``TIER_POINTS``, each toured."""
+def tiered(kin: Kinematics, rest: list, order: list[int], first: int = TIER_POINTS) -> list:
+    """``rest``'s points ``order`` (by priority) in tiers, each toured: the first of ``first``
+    points, the others of ``TIER_POINTS``."""
+    cuts = [0] + list(range(min(first, len(order)), len(order), TIER_POINTS)) + [len(order)]
     out: list = []
-    for a in range(0, len(order), TIER_POINTS):
-        out += _toured(kin, [rest[i] for i in sorted(order[a:a + TIER_POINTS])])
+    for a, b in zip(cuts, cuts[1:]):
+        if b > a:
+            out += _toured(kin, [rest[i] for i in sorted(order[a:b])])
     return out
 
 
@@ -198,10 +210,11 @@ def thin(kin: Kinematics, design: list, measured: list, rest: list, *, budget_s:
     (``tiered``) at ``pace`` times its dry-run cost holds in ``budget_s``, in that order;
     empty when not one point fits."""
     order = priority(design, measured, rest)
+    kinds = len({p[5] for p in design})         # the first tier: one point a kind, about
     lo, hi, best = 1, len(order), []
     while lo <= hi:             # the time grows with the points kept: bisect their count
         m = (lo + hi) // 2
-        pts = tiered(kin, rest, order[:m])
+        pts = tiered(kin, rest, order[:m], first=kinds)
         if start_s + pace * float(point_costs(kin, pts).sum()) <= budget_s:
             best, lo = pts, m + 1
         else:

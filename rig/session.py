@@ -332,7 +332,8 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
     `emulator`: what run_emulated records (world, seed, speedup, faults). `store`: the run,
     already opened (locked) by the caller, for a resume; run_sweep closes it. `stop`: an
     event the caller sets to stop after the current point (the command line's SIGINT and
-    SIGTERM, ``lab.stopping``); give ``handle_sigint=False`` with it.
+    SIGTERM, ``lab.stopping``; its ``reason`` attribute, when it has one, is stop.json
+    ``stopped``); give ``handle_sigint=False`` with it.
     """
     out = Path(out_dir)
     if resume:
@@ -428,6 +429,7 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
                 if user_progress is not None:   # first: it may set the event itself
                     user_progress(tally)
                 if stop.is_set():
+                    engine.stopped_by = engine.stopped_by or getattr(stop, "reason", None)
                     engine.request_stop()
         engine = Engine(gantry=gantry, droplet=droplet, store=store, config=config, kin=kin,
                         progress=progress, on_row=on_row, rig_clock=rig_clock,

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from lab.cli import main
-from rig.runstore import load_run, summarize
+from rig.runstore import load_run, read_stop, summarize
 
 ROOT = Path(__file__).resolve().parents[2]
 WORLD = ROOT / "data" / "worlds" / "droplet-2013.toml"
@@ -56,6 +56,7 @@ def test_calibrate_at_every_fault_1e2_completes_within_its_budget(tmp_path, caps
     journal = json.loads((out / "design.json").read_text())
     r0 = journal["rounds"][0]
     assert r0["status"] == "cut by the budget" and len(r0["parts"]) == 1    # thinned once
+    assert read_stop(out / r0["run"])["stopped"] == "thinned"
     dirs = [out / r0["run"]] + [out / p["run"] for p in r0["parts"]]
     assert sum(summarize(d)["rig_time_s"] for d in dirs) == pytest.approx(summary["rig_time_s"])
     kinds = set()

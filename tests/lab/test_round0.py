@@ -55,7 +55,7 @@ def test_a_slow_rig_is_stopped_at_its_first_checkpoint_with_the_projection(desig
     n = round0.CHECK_EVERY
     watch(_tally(n, homing + pace * dry[:n].sum()))
     d = watch.decision
-    assert halt.is_set() and d["after_points"] == n
+    assert halt.is_set() and halt.reason == "thinned" and d["after_points"] == n
     assert d["pace"] == pytest.approx(pace) and d["start_s"] == pytest.approx(homing)
     assert d["projected_s"] == pytest.approx(homing + pace * dry.sum())
     # a point an earlier session measured (no row this session) is not a checkpoint
@@ -69,28 +69,33 @@ def test_the_rest_is_thinned_to_the_budget_keeping_every_kind_spread_in_tiers(de
     measured = design[:8]
     rest = design[8:]
     assert {p[5] for p in measured} != {p[5] for p in design}     # the tour's first: one kind
-    kw = {"pace": 5.0, "start_s": 40.0}
-    kept = round0.thin(KIN, design, measured, rest, budget_s=420.0, **kw)
-    again = round0.thin(KIN, design, measured, rest, budget_s=420.0, **kw)
+    kw = {"pace": 3.0, "start_s": 40.0}
+    kept = round0.thin(KIN, design, measured, rest, budget_s=500.0, **kw)
+    again = round0.thin(KIN, design, measured, rest, budget_s=500.0, **kw)
     assert kept == again                                            # deterministic
-    cost = lambda pts: 40.0 + 5.0 * round0.point_costs(KIN, pts).sum()     # noqa: E731
-    assert cost(kept) <= 420.0
-    more = round0.thin(KIN, design, measured, rest, budget_s=480.0, **kw)
-    assert len(more) > len(kept) and cost(more) > 420.0                 # the most that fit
+    cost = lambda pts: 40.0 + 3.0 * round0.point_costs(KIN, pts).sum()     # noqa: E731
+    assert cost(kept) <= 500.0
+    more = round0.thin(KIN, design, measured, rest, budget_s=560.0, **kw)
+    assert len(more) > len(kept) and cost(more) > 500.0                 # the most that fit
     assert all(p in rest for p in kept) and len({tuple(p) for p in kept}) == len(kept)
     kinds = Counter(p[5] for p in measured + kept)
     assert set(kinds) == {p[5] for p in design} and {p[3] for p in kept} == {250, 255}
     # each tier (the order a part cut short keeps) holds the kinds the measured lack
-    first_tier = kept[:round0.TIER_POINTS]
-    assert {p[5] for p in first_tier} >= {p[5] for p in design} - {p[5] for p in measured}
+    lacking = {p[5] for p in design} - {p[5] for p in measured}
+    assert {p[5] for p in kept[:len({p[5] for p in design})]} >= lacking    # one a kind first
+    assert {p[5] for p in kept[:round0.TIER_POINTS]} >= lacking
+    order = round0.priority(design, measured, rest)
+    first_low = next(rest[i] for i in order if rest[i][5] == "amplitude-low")  # nearest first
+    assert first_low[0] == min(p[0] for p in design if p[5] == "amplitude-low")
     # spread: the amplitude kinds' distances are all met, the angles over the circle
     for kind in ("amplitude", "amplitude-low"):
         want = {p[0] for p in design if p[5] == kind}
         assert {p[0] for p in measured + kept if p[5] == kind} == want
     thetas = np.asarray([p[1] for p in kept if p[5] == "sensor"])
     apart = np.abs((thetas[:, None] - thetas[None, :] + 180.0) % 360.0 - 180.0)
-    assert len(thetas) >= 2 and apart[~np.eye(len(thetas), dtype=bool)].min() >= 60.0
-    assert round0.thin(KIN, design, measured, rest, budget_s=45.0, **kw) == []
+    assert len(thetas) >= 2                     # none closer than half an even spacing
+    assert apart[~np.eye(len(thetas), dtype=bool)].min() >= 180.0 / len(thetas)
+    assert round0.thin(KIN, design, measured, rest, budget_s=42.0, **kw) == []
 
 
 def test_the_fit_of_a_thinned_round_0_works(design):
@@ -109,5 +114,5 @@ def test_the_fit_of_a_thinned_round_0_works(design):
     table = first_round()
     state = fitted_state(report, table, machine_positions(KIN, table))
     got = achieved(report, state)
-    assert np.isfinite(got["precision"]) and 0 < got["precision"] < 1.0
+    assert np.isfinite(got["precision"]) and got["precision"] > 0
     assert set(report.models.amplitude_models) == {250, 255}

@@ -370,9 +370,10 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
     `emulator`: what run_emulated records (world, seed, speedup, faults). `store`: the run,
     already opened (locked) by the caller, for a resume; run_sweep closes it. `stop`: an
     event the caller sets to stop after the current point (the command line's SIGINT and
-    SIGTERM, ``lab.stopping``); give ``handle_sigint=False`` with it. `keep`: the gantry port
-    kept open from the last run of this process (``KeptGantry``): the run does not home when
-    the machine is where that run left it.
+    SIGTERM, ``lab.stopping``; its ``reason`` attribute, when it has one, is stop.json
+    ``stopped``); give ``handle_sigint=False`` with it. `keep`: the gantry port kept open from
+    the last run of this process (``KeptGantry``): the run does not home when the machine is
+    where that run left it.
     """
     out = Path(out_dir)
     if resume:
@@ -470,10 +471,11 @@ def run_sweep(plan: Plan | None, gantry_port: str, droplet_port: str, out_dir: s
             user_progress = progress
 
             def progress(tally: Tally) -> None:
-                if stop.is_set():
-                    engine.request_stop()
-                if user_progress is not None:
+                if user_progress is not None:   # first: it may set the event itself
                     user_progress(tally)
+                if stop.is_set():
+                    engine.stopped_by = engine.stopped_by or getattr(stop, "reason", None)
+                    engine.request_stop()
         engine = Engine(gantry=gantry, droplet=droplet, store=store, config=config, kin=kin,
                         progress=progress, on_row=on_row, rig_clock=rig_clock,
                         rig_time_limit_s=rig_time_limit_s, start_at=start_at)

@@ -122,10 +122,9 @@ def ml_against_bound(fleet_json: str | Path, world_path: str | Path, out: Path, 
 
     from analysis.fleet import fleet_bound, load_fleet
     from analysis.table import intensity_columns
-    from firmware_sim.physics import brightness_matrix
-    from firmware_sim.sensing import measure_matrix
     from firmware_sim.world import load_world
     from lab.cli import main as cli
+    from lab.fleet_report import random_pair_readings
 
     world = load_world(world_path)
     fleet = load_fleet(fleet_json)
@@ -134,13 +133,7 @@ def ml_against_bound(fleet_json: str | Path, world_path: str | Path, out: Path, 
     n = world.platform.n
     frames = []
     for _ in range(pairs):
-        rx, tx = (int(v) for v in rng.choice(ids, 2, replace=False))
-        w = world.mounted(rx, tx)
-        R = rng.uniform(10.0, 30.0, poses)
-        th = rng.uniform(-math.pi, math.pi, poses)
-        ph = rng.uniform(-math.pi, math.pi, poses)
-        L = brightness_matrix(w, R, th, ph, 255)
-        M = np.stack([measure_matrix(w, rng, L[k])[0] for k in range(poses)]).astype(float)
+        rx, tx, R, th, ph, M = random_pair_readings(world, ids, rng, poses)
         f = pd.DataFrame(M.reshape(poses, n * n), columns=intensity_columns(n))
         frames.append(f.assign(range_cm=R, theta_deg=np.degrees(th), phi_deg=np.degrees(ph),
                                power=255, rx_robot=rx, tx_robot=tx))

@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import html
 import json
 import math
@@ -23,9 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from analysis.errors import InputError
+from analysis.estimators import ESTIMATORS
 from analysis.files import write_atomic
 from analysis.fleet import FACTOR_KEYS, Fleet, load_fleet
 from analysis.platform import wrap_angle
+from firmware_sim.physics import brightness_matrix
+from firmware_sim.sensing import measure_matrix
+from firmware_sim.world import WorldError, load_world
 
 REPORT = "report"
 OUTLIER_SD = 3.0
@@ -90,17 +95,25 @@ def channel_figures(fleet: Fleet):
     return figs
 
 
+def random_pair_readings(world, ids, rng, poses: int):
+    """One random pair (RX != TX) of the robots ``ids`` mounted on ``world`` and ``poses``
+    fresh full-power readings of it through the world's pipeline at random poses (R 10-30 cm,
+    bearing and heading uniform): (rx, tx, R cm, theta rad, phi rad, readings (poses, n, n))."""
+    rx, tx = (int(v) for v in rng.choice(ids, 2, replace=False))
+    w = world.mounted(rx, tx)
+    R = rng.uniform(10.0, 30.0, poses)
+    th = rng.uniform(-math.pi, math.pi, poses)
+    ph = rng.uniform(-math.pi, math.pi, poses)
+    L = brightness_matrix(w, R, th, ph, 255)
+    M = np.stack([measure_matrix(w, rng, L[k])[0] for k in range(poses)]).astype(float)
+    return rx, tx, R, th, ph, M
+
+
 def pair_errors(fleet: Fleet, world_path: str, seed: int = 0, pairs: int = SAMPLE_PAIRS,
                 poses: int = POSES_PER_PAIR) -> dict:
     """RMS errors (range cm, bearing deg, heading deg) of the paper estimator and ML with the
     fleet's factors and with shared ones, on fresh readings of sample pairs of ``world_path``'s
     robots the fleet lists."""
-    import dataclasses
-    from analysis.estimators import ESTIMATORS
-    from firmware_sim.physics import brightness_matrix
-    from firmware_sim.sensing import measure_matrix
-    from firmware_sim.world import WorldError, load_world
-
     try:
         world = load_world(world_path)
     except (WorldError, OSError) as exc:
@@ -117,14 +130,8 @@ def pair_errors(fleet: Fleet, world_path: str, seed: int = 0, pairs: int = SAMPL
     res = {m: {f: [] for f in ("fleet", "shared")} for m in ("paper", "ml")}
     sample = []
     for _ in range(pairs):
-        rx, tx = (int(v) for v in rng.choice(ids, 2, replace=False))
+        rx, tx, R, th, ph, M = random_pair_readings(world, ids, rng, poses)
         sample.append((rx, tx))
-        w = world.mounted(rx, tx)
-        R = rng.uniform(10.0, 30.0, poses)
-        th = rng.uniform(-math.pi, math.pi, poses)
-        ph = rng.uniform(-math.pi, math.pi, poses)
-        L = brightness_matrix(w, R, th, ph, 255)
-        M = np.stack([measure_matrix(w, rng, L[k])[0] for k in range(poses)]).astype(float)
         own, _ = fleet.pair_models(rx, tx)
         for method in res:
             for label, models in (("fleet", own), ("shared", shared)):

@@ -441,13 +441,17 @@ def greedy(*, prior: np.ndarray, info: Information, preds: Predictions, budget_s
         if shortlists is not None and key in shortlists:
             active = shortlists[key]
         else:
+            rows = info.rows()
             active = _shortlist(M, F_all, active, preds, scale, block * seconds_per_matrix
                                 + move_from(None, active), block, max_candidates,
-                                rows=info.rows())
+                                rows=rows if rows.shape[1] < P else None)
             if shortlists is not None:
                 shortlists[key] = active
     F = F_all[active] / np.outer(scale, scale)   # equilibrated
     W = info.rows()[active] * (np.sqrt(block) / scale)     # block * F_c = W_c^T W_c
+    # Woodbury pays where a candidate has fewer informative rows than parameters (the
+    # designed calibration: 8 of 33); a fleet phase's 12 factors see up to 36 rows
+    low_rank = W.shape[1] < P
     near = np.asarray(move_from(None, active), dtype=float)
     repeats = np.zeros(len(info.U), dtype=int)
     chosen_here = np.zeros(active.size, dtype=bool)
@@ -464,7 +468,8 @@ def greedy(*, prior: np.ndarray, info: Information, preds: Predictions, budget_s
         if balance and picks and len(picks) % reweight_every == 0:
             Bs = weighted(M * np.outer(scale, scale)) / np.outer(scale, scale)
         Minv = np.linalg.inv(M)
-        gains = _gains_low_rank(Minv, W, Bs[None])[0]
+        gains = (_gains_low_rank(Minv, W, Bs[None])[0] if low_rank
+                 else _gains(M, F * block, Bs, Minv))
         cost = block * seconds_per_matrix + np.where(chosen_here, 0.0, near)
         fits = spent + cost <= budget_s
         if not fits.any():

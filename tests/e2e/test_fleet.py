@@ -36,7 +36,7 @@ def fleet_setup(tmp_path_factory):
     out = d / "out"
     argv = ["fleet", "calibrate", "--emulate", "--world", str(world), "--seed", "3",
             "--models", str(d / "models.json"), "--robots", "3,1", "--out", str(out),
-            "--budget-per-robot", "3m"]
+            "--budget-per-robot", "90s"]
     assert main(argv) == 0
     return d, world, out, tf, argv
 
@@ -47,10 +47,10 @@ def test_fleet_json_holds_the_robot_within_its_budget(fleet_setup):
     assert doc["kind"] == "droplet-fleet" and doc["reference"] == {"rx": 1, "tx": 2}
     assert "units" not in doc["shapes"]
     r = doc["robots"]["3"]
-    assert 0 < r["rig_time_s"] <= 180.0
+    assert 0 < r["rig_time_s"] <= 90.0
     g = np.r_[r["sensor_gain"], r["emitter_gain"]]
     gt = np.r_[tf[3][0], tf[3][2]]
-    assert np.sqrt(np.mean((g / gt - 1) ** 2)) < 0.05       # 3 minutes: a few per cent
+    assert np.sqrt(np.mean((g / gt - 1) ** 2)) < 0.05       # 90 s: a few per cent
     gse = np.r_[r["sensor_gain_se"], r["emitter_gain_se"]]
     assert np.all(np.abs(g - gt) < 5 * gse)                  # the errors the fit reports
     s = np.r_[r["sensor_offset_deg"], r["emitter_skew_deg"]]

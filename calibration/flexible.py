@@ -37,6 +37,8 @@ FOLD_SEED = 25
 #: one at their breakpoint) it crawls on for tens at no gain the held-out error would show.
 FLEX_MAX_NFEV = 20
 FOLD_MAX_NFEV = 12         # each fold starts at the full fit's solution: a few steps suffice
+#: The curves' first fit (``_curves_on_their_entries``) on every k-th row, about this many entries
+FIRST_CURVES_ENTRIES = 60000
 #: The folds fit and score every k-th position's entries, about this many (all when fewer).
 CV_ENTRIES = 20000
 COMPONENT_SWEEPS = {"sensor": ("sensor",), "emitter": ("emitter",),
@@ -183,6 +185,9 @@ def _curves_on_their_entries(fit, samples, used, eligible, sd, family_joint, fam
     measured value, and the curves once more from there, their free knots where those entries
     are. Returns (entries, components, joint, result)."""
     seen = used | (eligible & (samples.y >= cuts.SD_MARGIN * sd))
+    # the first fit only places the second's cuts: every k-th row's entries suffice
+    stride = max(1, int(np.ceil(int(seen.sum()) / FIRST_CURVES_ENTRIES)))
+    seen &= samples.row % stride == 0
     comps = flexible_components(family_joint, family_res, samples, seen)
     joint, res = fit(comps, seen, by_name(family_joint, family_res), FLEX_MAX_NFEV)
     lam = joint.predict(res.values, samples)

@@ -41,6 +41,7 @@ from calibration import design
 from calibration.design_state import State, achieved, fitted_state, predicted, table_for
 from calibration import fit_runs, save_models
 from lab import round0, stopping
+from lab.budget_account import AccountCut, round_charge_s
 from lab.design_page import write_page
 from lab.outputs import locked_output_dir
 from lab.rigs import open_rig
@@ -219,6 +220,13 @@ def _too_little(budget: float, k: int, out: Path, exc: BaseException) -> EngineE
                        f"({type(exc).__name__}: {exc})")
 
 
+def _dirs_before(out: Path, k: int, rel: str | None = None) -> list[Path]:
+    """The run directories measured before round ``k`` (its part ``rel``), in order."""
+    mine = round_dirs(out, k)
+    cut = mine.index(out / rel) if rel and out / rel in mine else len(mine) if rel else 0
+    return [d for i in range(k) for d in round_dirs(out, i)] + mine[:cut]
+
+
 def _round_rows(out: Path, k: int) -> int:
     return sum(len(load_run(d)) for d in round_dirs(out, k))
 
@@ -240,7 +248,8 @@ def measured_rows(out: Path) -> int:
 
 def _measure(out: Path, k: int, points, *, ports, resume: bool, log, seed, extra,
              rig_clock=None, limit_s: float | None = None, progress=None, rel: str | None = None,
-             checkpoint: tuple[Kinematics, float] | None = None):
+             checkpoint: tuple[Kinematics, float] | None = None,
+             account: tuple[Kinematics, float] | None = None):
     """Measure round ``k`` (or resume it; ``rel``: one of its parts) within ``limit_s`` rig
     seconds: its status, why it stopped ("budget" when the limit stopped it, "thinned" when
     a checkpoint did, else None), and the checkpoint's decision. ``checkpoint``: (the rig's
@@ -268,6 +277,13 @@ def _measure(out: Path, k: int, points, *, ports, resume: bool, log, seed, extra
                     checkpoint[0], points, budget_s=checkpoint[1], halt=halt, signal_stop=stop,
                     spent_before_s=rig_time_s(out, k + 1), progress=progress)
                 prog = watch
+            if account is not None:     # (kinematics, budget): the account's cut
+                halt = threading.Event() if halt is stop else halt
+                prog = AccountCut(d, account[0], points, before=_dirs_before(out, k, rel),
+                                  budget_s=account[1], halt=halt, signal_stop=stop,
+                                  progress=prog)
+                if resume and prog.crosses():       # decided before a kill: cut again
+                    return RunStatus.INTERRUPTED, "budget", None
             res = run_sweep(None if resume else round_plan(points), ports[0], ports[1], d,
                             resume=resume, seed=seed, extra=extra, handle_sigint=stop is None,
                             stop=halt, rig_clock=rig_clock, rig_time_limit_s=limit_s,
@@ -329,11 +345,17 @@ def pace(rounds: list[dict]) -> float:
     retries for unheard requests and the firmware's diagnostics cost what the estimate cannot
     know; a later round's dry run is held to its share of the budget over this. Clipped to
     0.5-2."""
-    done = [r for r in rounds if r.get("rig_time_s") and r.get("predicted_rig_s")]
+    done = [r for r in rounds if _charged(r) and r.get("predicted_rig_s")]
     if not done:
         return 1.0
-    ratio = sum(r["rig_time_s"] for r in done) / sum(r["predicted_rig_s"] for r in done)
+    ratio = sum(_charged(r) for r in done) / sum(r["predicted_rig_s"] for r in done)
     return float(np.clip(ratio, 0.5, 2.0))
+
+
+def _charged(r: dict) -> float | None:
+    """A fitted round's charge for planning (``charged_s``; a journal from before the account:
+    its real ``rig_time_s``)."""
+    return r.get("charged_s", r.get("rig_time_s"))
 
 
 def round_spend(k: int, budget_left: float, budget: float) -> float:
@@ -435,7 +457,7 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
             status, cut, decision = _measure(
                 out, k, part["points"], ports=ports, resume=True, log=log, seed=o.get("seed"),
                 extra=extra, rig_clock=rig_clock, limit_s=limit, progress=progress,
-                rel=part["run"] if parts else None, checkpoint=watch)
+                rel=part["run"] if parts else None, checkpoint=watch, account=(kin, budget))
             if cut != "thinned":
                 return status, ("budget" if parts and status == RunStatus.COMPLETE else cut)
             nxt = round0.next_part(kin, out, k, rnd, decision,
@@ -459,7 +481,7 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
             if k < len(rounds):
                 rnd = rounds[k]
             else:
-                spent = rig_time_s(out, k)
+                spent = sum(_charged(r) or 0.0 for r in rounds[:k])   # the account, not real
                 rnd = _plan_round(k, state, budget_left=budget - spent, budget=budget,
                                   kin=kin, target=target, rig_pace=pace(rounds))
                 if rnd is None:
@@ -493,6 +515,7 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
                 raise _too_little(budget, k, out, exc) from exc
             rnd["achieved"] = achieved(report, state)
             rnd["rig_time_s"] = rig_time_s(out, k + 1) - rig_time_s(out, k)
+            rnd["charged_s"] = round_charge_s(_dirs_before(out, k), round_dirs(out, k), kin)
             rnd["status"] = "cut by the budget" if cut == "budget" else "measured"
             _save(out, journal)
             _say(f"calibrate: round {k}: precision {100 * rnd['achieved']['precision']:.3f} % of "

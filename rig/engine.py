@@ -471,6 +471,9 @@ class Engine:
             clk = self._guard(-1, self._read_clock)
             if clk is not None:
                 tally.rig_time_s = clk - clock0
+                # from here on the session's rig time does not depend on where the gantry
+                # began (lab.budget_account)
+                self.store.event("rig_ready", session=self.store.session, clock_s=clk)
         rcfg = self.config.run
         for pt in plan.points():
             if self.stop_requested:

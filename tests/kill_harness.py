@@ -123,11 +123,13 @@ def rounds_done(out: Path) -> int:
 
 def run_with_kills(first: list[str], again: list[str], out: Path, kills: int, seed: int,
                    *, cwd: Path, window_s: tuple[float, float] = (0.0, 1.5),
-                   timeout_s: float = 600.0, moment=_sessions) -> int:
+                   timeout_s: float = 600.0, moment=_sessions, finish: bool = True) -> int:
     """Run ``first`` (then ``again``, the resume, once ``out`` exists) and SIGKILL it
     ``kills`` times at seeded random moments, each within ``window_s`` after ``moment(out)``
-    grew (by default: after a sweep session began), then run it to the end. Returns the number of kills that landed (a run that finishes first is not
-    killed: the next kill goes to the next run). The command must end in ENDED."""
+    grew (by default: after a sweep session began), then run it to the end (``finish``;
+    False: leave it killed, for more kills at other moments). Returns the number of kills
+    that landed (a run that finishes first is not killed: the next kill goes to the next
+    run). The command must end in ENDED."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     rng = np.random.default_rng(seed)
     landed = 0
@@ -153,6 +155,8 @@ def run_with_kills(first: list[str], again: list[str], out: Path, kills: int, se
                 proc.kill()
                 proc.wait()
             proc.stderr.close()
+    if not finish:
+        return landed
     done = subprocess.run(again, capture_output=True, env=env, cwd=cwd, timeout=timeout_s)
     if done.returncode not in ENDED:
         raise AssertionError(f"{again} failed: {done.stderr.decode()}")

@@ -10,6 +10,7 @@ The 20-kill versions: ``python -m tests.kill_harness sweep|calibrate|reproduce -
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 
@@ -48,6 +49,32 @@ def test_calibrate_killed_in_its_first_round_and_resumed_is_bit_identical(tmp_pa
     out = _killed("calibrate", tmp_path, 5, 2, 3, window_s=(0.0, 1.5))
     assert [p.name for p in (out / "runs").iterdir()] and rounds_done(out) == rounds_done(ref)
     assert differences(ref, out) == []
+
+
+@pytest.mark.heavy
+def test_calibrate_killed_after_its_first_round_and_in_the_next_is_bit_identical(tmp_path):
+    """A kill just after round 0 was measured (its fit running), then one in round 1: the
+    resumed process starts from a fresh emulator that homes from elsewhere, and a killed
+    session's unwritten rows are lost with their rig time, yet every later round is planned
+    and cut by the budget account (lab.budget_account), which is the same with or without
+    kills: rows, models.json, summary.json and design.json are the uninterrupted run's."""
+    ref = _straight("calibrate", tmp_path, 5)
+    out = tmp_path / "killed"
+    first, again = commands("calibrate", out, tmp_path, 5, [])
+    landed = run_with_kills(first, again, out, 1, 3, cwd=tmp_path, window_s=(0.0, 0.3),
+                            moment=rounds_done, finish=False)
+    assert landed == 1 and rounds_done(out) == 1
+    assert not (out / "runs" / "round-01" / "start.json").exists()    # round 1 not begun
+    assert run_with_kills(first, again, out, 1, 4, cwd=tmp_path, window_s=(0.2, 0.6)) == 1
+    events = (out / "runs" / "round-01" / "events.jsonl").read_text()
+    assert events.count('"session_start"') == 2                       # killed in round 1
+    assert rounds_done(out) == rounds_done(ref)
+    assert differences(ref, out) == []
+    # the rig time really spent differs (a fresh emulator's homing, the killed session's
+    # lost rows); what the rounds were charged does not
+    charged = [[r["charged_s"] for r in json.loads((d / "design.json").read_text())["rounds"]]
+               for d in (ref, out)]
+    assert charged[0] == charged[1] and len(charged[0]) >= 3
 
 
 @pytest.mark.heavy

@@ -17,8 +17,8 @@ end of j's last row, prev is that point (or home), pred(j) is j's predecessor in
 (or home for the first point), and move() is the kinematic rapid-move time. Between points a
 session measured in plan order the moves cancel and the point costs its measured dt; a
 session's first point costs its measured matrices and the move from its plan predecessor,
-as in an uninterrupted session. A point with no clock (given up) costs the dry run's move
-and matrices. A run directory with no ``rig_ready`` event (a rig without a clock: hardware)
+as in an uninterrupted session. A point with no clock (given up) and the one after it cost
+the dry run's move and matrices. A run directory with no ``rig_ready`` event (a rig without a clock: hardware)
 has no account: the caller charges its real rig time.
 
 This account is only for deciding (the budget left, the pace); the hard limit on the rig
@@ -126,7 +126,7 @@ def _costs(plan: dict[int, tuple[MachinePos, int]], ends: dict[str, dict[int, fl
     for session, times in ends.items():
         prev_t = ready.get(session)
         prev_pos = kin.home
-        for j, t in sorted(times.items(), key=lambda it: (math.isnan(it[1]), it[1], it[0])):
+        for j, t in sorted(times.items()):     # a session measures in plan order
             pos, reps = plan[j]
             own = kin.move_time(pred[j], pos)
             if prev_t is None or math.isnan(t):
@@ -153,6 +153,12 @@ def run_account_s(run_dir: str | Path, kin: Kinematics,
     costs = _costs(plan_positions(run_dir, kin), ends, ready, kin)
     home = homing_time_s(run_settings(run_dir, kin), kin.home if start_from is None else start_from)
     return float(home + sum(c for _, c in costs))
+
+
+def charged(r: dict) -> float | None:
+    """A fitted round's charge for planning (``charged_s``; a journal from before the account:
+    its real ``rig_time_s``)."""
+    return r.get("charged_s", r.get("rig_time_s"))
 
 
 def chain_s(dirs: list[Path], kin: Kinematics, start_from: MachinePos | None = None

@@ -12,8 +12,12 @@ its matrices (the firmware's time a matrix and its retries) plus the gantry's mo
 ``calibration.design_state``.
 Each round is a run directory ``DIR/runs/round-NN`` of the ``points`` plan, measured by the run
 engine, so it is journaled and resumable; its decisions are written to ``DIR/design.json``
-(atomically) before it is measured. It stops at the budget (rig time,
-from the run directories' records) or when the fit's predicted precision reaches the target.
+(atomically) before it is measured. It stops at the budget or when the fit's predicted
+precision reaches the target. The budget is a hard limit on the rig time really spent (every
+session's, killed ones included: each round's engine limit); rounds are planned and cut by an
+account of it that is the same with or without kills (``lab.budget_account``: each measured
+point's cost from its rows' own clock, in the plan's order, the homing an uninterrupted
+process makes, rounded to 5 s), so a resumed calibrate decides as an uninterrupted one.
 Round 0 on a rig too slow for it is thinned at a checkpoint into a part of its own
 (``lab.round0``: ``DIR/runs/round-00-part-01``, recorded in the journal before it is measured).
 """
@@ -41,7 +45,7 @@ from calibration import design
 from calibration.design_state import State, achieved, fitted_state, predicted, table_for
 from calibration import fit_runs, save_models
 from lab import round0, stopping
-from lab.budget_account import AccountCut, round_charge_s
+from lab.budget_account import AccountCut, charged, round_charge_s
 from lab.design_page import write_page
 from lab.outputs import locked_output_dir
 from lab.rigs import open_rig
@@ -341,21 +345,16 @@ def prepare(opts: Options) -> dict:
 
 
 def pace(rounds: list[dict]) -> float:
-    """The rig's time over the dry run's estimate on the rounds measured so far (1 before any):
+    """The rounds' charges (``lab.budget_account``: their rig time, the same with or without
+    kills) over the dry run's estimate on the rounds measured so far (1 before any):
     retries for unheard requests and the firmware's diagnostics cost what the estimate cannot
     know; a later round's dry run is held to its share of the budget over this. Clipped to
     0.5-2."""
-    done = [r for r in rounds if _charged(r) and r.get("predicted_rig_s")]
+    done = [r for r in rounds if charged(r) and r.get("predicted_rig_s")]
     if not done:
         return 1.0
-    ratio = sum(_charged(r) for r in done) / sum(r["predicted_rig_s"] for r in done)
+    ratio = sum(charged(r) for r in done) / sum(r["predicted_rig_s"] for r in done)
     return float(np.clip(ratio, 0.5, 2.0))
-
-
-def _charged(r: dict) -> float | None:
-    """A fitted round's charge for planning (``charged_s``; a journal from before the account:
-    its real ``rig_time_s``)."""
-    return r.get("charged_s", r.get("rig_time_s"))
 
 
 def round_spend(k: int, budget_left: float, budget: float) -> float:
@@ -481,7 +480,7 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
             if k < len(rounds):
                 rnd = rounds[k]
             else:
-                spent = sum(_charged(r) or 0.0 for r in rounds[:k])   # the account, not real
+                spent = sum(charged(r) or 0.0 for r in rounds[:k])   # the account, not real
                 rnd = _plan_round(k, state, budget_left=budget - spent, budget=budget,
                                   kin=kin, target=target, rig_pace=pace(rounds))
                 if rnd is None:

@@ -208,9 +208,10 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
     """The flexible fit, the held-out comparison and (when a factor changes) the mixture's fit.
     sd: per-entry weights (counts) of the family fit's last pass; observation: its observation
     model when that pass fitted the mean of a reported entry (None: lambda itself).
-    eligible: the entries a fit may use at all (clean, not saturated, off the pole); given,
-    with lambda itself fitted, the curves choose their own entries (``_curves_on_their_entries``)
-    and the comparison and the mixture use those (``Choice.used``)."""
+    eligible: the entries a fit may use at all (clean, not saturated, off the pole, no
+    outlier); given, with lambda itself fitted, the curves choose their own entries
+    (``_curves_on_their_entries``) and the mixture is fitted on those (``Choice.used``); the
+    held-out comparison stays on the family's entries, where both were judged before."""
     t0 = time.perf_counter()
     sd = np.broadcast_to(np.asarray(sd, dtype=float), samples.y.shape)
 
@@ -228,8 +229,9 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
 
     fam_comps = (family_joint.sensor, family_joint.emitter, family_joint.amplitudes)
     fam_values = by_name(family_joint, family_res)
+    own = used      # the entries of the curves' fits; the comparison stays on the family's
     if eligible is not None and observation is None:
-        used, flex_comps, flex_joint, flex_res = _curves_on_their_entries(
+        own, flex_comps, flex_joint, flex_res = _curves_on_their_entries(
             fit, samples, used, eligible, sd, family_joint, family_res)
     else:
         flex_comps = flexible_components(family_joint, family_res, samples, used)
@@ -262,7 +264,7 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
             f"{rec['flexible_mean_z2']:.3f} per entry ({rec['z']:+.1f} se) -> {chosen[label]}")
 
     choice = Choice(chosen, heldout, flex_joint, flex_res)
-    choice.used = used
+    choice.used = own
     choice.family_models = family_joint.models(family_res.values)
     u = family_joint.units(family_res.values)
     choice.family_units = {"sensor_gain": u.sensor_gain, "emitter_gain": u.emitter_gain,
@@ -274,7 +276,7 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
         A = {p: (flex_comps[2][p] if chosen[f"amplitude.{p}"] == "flexible" else c)
              for p, c in fam_comps[2].items()}
         start = {**fam_values, **flex_values}
-        choice.joint, choice.result = fit((S, E, A), used, start)
+        choice.joint, choice.result = fit((S, E, A), own, start)
         log(f"fit: the chosen models: chi2/dof {choice.result.reduced_chi2:.3f}, "
             f"{choice.result.nfev} evaluations")
     choice.residual_maps = residual_maps(samples, used, sd, observation,

@@ -43,7 +43,8 @@ from calibration.flexible import choose as choose_model
 from calibration.joint import JointModel, Units
 from calibration.noise import NoiseFit, fit_noise
 from calibration.passes import (COMMON_PASSES, MEMBER_PASSES, OUTLIER_ROW_FRACTION, OUTLIER_SD,
-                                FitState, by_name, first_entries, row_stride, run_passes)
+                                FitState, background_level, by_name, first_entries, row_stride,
+                                run_passes)
 from calibration.samples import Samples, build_samples
 from calibration.stand_ins import StandIn, fit_stand_ins
 
@@ -111,6 +112,11 @@ class FitReport:
 
 
 # -- helpers ------------------------------------------------------------------------------
+
+#: Counts below which the entries the fit expects no light in read nothing (their median): 0
+#: for clipped Gaussian readings, 2-5 for the 2013 firmware's statistic.
+NO_LIGHT_READS_BELOW = 1.0
+
 
 def _initial_components(s: Samples, keep: np.ndarray):
     S, E = sensor_component(), emitter_component()
@@ -287,13 +293,15 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
         if stand_ins else []
     model_choice = None
     if flexible:
+        eligible = None
+        if not firmware and _reads_zero_at_no_light(state):
+            eligible = state.clean & ~state.sat & ~state.pole & ~state.outlier_entries
         model_choice = choose_model(samples=samples, used=used,
                                     sd=state.obs_sd if firmware else state.sd,
                                     observation=state.observation if firmware else None,
                                     family_joint=joint, family_res=res, fit_units=fit_units,
                                     offset_gauge=offset_gauge, row_weight=state.heard,
-                                    progress=progress,
-                                    eligible=state.clean & ~state.sat & ~state.pole)
+                                    progress=progress, eligible=eligible)
         if model_choice.changed:
             used = model_choice.used
             noise, state.observation, _ = refit_noise(
@@ -356,6 +364,15 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
                      cut=cut, outlier_rows=state.bad_rows, ceiling=ceiling, stand_ins=stand,
                      derived=derived, provenance=prov, seconds=seconds, observation_choice=choice,
                      model_choice=model_choice)
+
+
+def _reads_zero_at_no_light(state: FitState) -> bool:
+    """Whether an entry reads nothing where the fit expects no light: clipped Gaussian readings
+    have a median of 0 there (half of them clip), so faint entries are unbiased enough for the
+    curves to choose their own (``flexible._curves_on_their_entries``); the 2013 firmware's
+    max - min reads 2-5 counts there, and its faint entries are the firmware statistic's."""
+    lam = state.joint.predict(state.result.values, state.samples)
+    return background_level(state.samples.y, lam) < NO_LIGHT_READS_BELOW
 
 
 def _members_on_curves(gaussian: FitState, family_choice: dict) -> tuple[FitState, dict]:

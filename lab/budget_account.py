@@ -75,11 +75,15 @@ def run_settings(run_dir: Path, kin: Kinematics) -> dict[int, float]:
     return out
 
 
-def plan_positions(run_dir: Path, kin: Kinematics) -> dict[int, tuple[MachinePos, int]]:
-    """Each plan point's machine position and repeats, in plan order."""
-    start = read_start(run_dir)
-    plan = plan_from_params(start["plan"]["name"], start["plan"]["params"])
+def _positions(plan, kin: Kinematics) -> dict[int, tuple[MachinePos, int]]:
+    """Each point of ``plan``: its machine position and repeats, in plan order."""
     return {pt.index: (kin.place(pt.pose).machine, pt.repeats) for pt in plan.points()}
+
+
+def plan_positions(run_dir: Path, kin: Kinematics) -> dict[int, tuple[MachinePos, int]]:
+    """Each point of the plan ``run_dir`` recorded: its machine position and repeats."""
+    start = read_start(run_dir)
+    return _positions(plan_from_params(start["plan"]["name"], start["plan"]["params"]), kin)
 
 
 def last_position(run_dir: str | Path, kin: Kinematics) -> MachinePos | None:
@@ -211,14 +215,14 @@ class AccountCut:
         self.run_dir, self.kin, self.halt, self.progress = Path(run_dir), kin, halt, progress
         self.signal_stop = signal_stop
         self.limit_s = budget_s - ACCOUNT_MARGIN_S
-        self.plan = {pt.index: (kin.place(pt.pose).machine, pt.repeats)
-                     for pt in round_plan(points).points()}
+        self.plan = _positions(round_plan(points), kin)
         self.before_s, self.start_from = chain_s(before, kin)
         started = (self.run_dir / "start.json").is_file()
         self.ends = _point_ends(self.run_dir) if started else {}   # earlier sessions' points
         self.ready = _ready_clocks(self.run_dir) if started else {}
         self.session: str | None = None
         self.clock0: float | None = None
+        self.home_s = 0.0           # the homing charged the run directory (at session start)
         self._rows = 0
 
     def _session_start(self) -> None:
@@ -231,6 +235,8 @@ class AccountCut:
                 self.ready[self.session] = float(e["clock_s"])
         self.clock0 = clock0
         self.ends.setdefault(self.session or "", {})
+        self.home_s = homing_time_s(run_settings(self.run_dir, self.kin),
+                                    self.kin.home if self.start_from is None else self.start_from)
 
     def crosses(self) -> bool:
         """Whether the next plan point not measured would take the account past the limit."""
@@ -243,9 +249,7 @@ class AccountCut:
         prev = max((i for i in done if i < j), default=None)
         at = self.kin.home if prev is None else self.plan[prev][0]
         nxt = next_cost_s(costs, self.kin.move_time(at, self.plan[j][0]), self.plan[j][1])
-        home = homing_time_s(run_settings(self.run_dir, self.kin),
-                             self.kin.home if self.start_from is None else self.start_from)
-        spent = self.before_s + home + sum(c for _, c in costs)
+        spent = self.before_s + self.home_s + sum(c for _, c in costs)
         return spent + nxt > self.limit_s
 
     def __call__(self, tally) -> None:

@@ -11,6 +11,7 @@ import pytest
 
 from benchmarks.fleet import fleet_world_text, truth_factors
 from benchmarks.observation import world_models
+from calibration import fleet as cf
 from calibration.modelfile import save_models
 from firmware_sim.world import load_world
 from lab import fleet as lf
@@ -85,7 +86,15 @@ def test_resume_skips_and_a_rerun_refines_that_robot_only(fleet_setup, capsys):
     assert doc["robots"]["1"] == before["robots"]["1"]
     after = doc["robots"]["3"]
     assert after["rig_time_s"] > before["robots"]["3"]["rig_time_s"]
-    assert max(after["sensor_gain_se"]) < max(before["robots"]["3"]["sensor_gain_se"])
+    # the refinement is designed to cut the summed variance of the criterion (gains' relative
+    # errors, offsets' over OFFSET_PER_GAIN): that sum falls, and no factor's error grows beyond
+    # what the misfit's scale of the covariance can add
+    def errors(r):
+        off = np.radians(np.r_[r["sensor_offset_se_deg"], r["emitter_skew_se_deg"]])
+        return np.r_[r["sensor_gain_se"], r["emitter_gain_se"], off / cf.OFFSET_PER_GAIN]
+    now, was = errors(after), errors(before["robots"]["3"])
+    assert np.sum(now ** 2) < 0.9 * np.sum(was ** 2)
+    assert np.all(now < 1.05 * was)
 
 
 def test_estimate_with_the_fleet_and_the_report(fleet_setup, tmp_path):

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lab.fleet_report import truth_factors, truth_fleet
+
 GAIN_SD = 0.08
 SKEW_SD_DEG = 2.0
 SKEW_MAX_DEG = 5.0
@@ -37,17 +39,6 @@ def fleet_world_text(base: str | Path, robots: int, seed: int, n: int = 6) -> st
         text += (f"\n[[robot]]\nid = {rid}\nsensor_gain = {_fmt(sg)}\nemitter_gain = {_fmt(eg)}\n"
                  f"sensor_skew_deg = {_fmt(ss)}\nemitter_skew_deg = {_fmt(es)}\n")
     return text
-
-
-def truth_factors(world) -> dict:
-    """id -> (sensor gain, sensor skew deg, emitter gain, emitter skew deg) of a world's robots."""
-    out = {}
-    for r in world.robots:
-        u = r.units
-        out[int(r.id)] = tuple(np.broadcast_to(np.asarray(v, float), (world.platform.n,)).copy()
-                               for v in (u.sensor_gain, u.sensor_skew_deg, u.emitter_gain,
-                                         u.emitter_skew_deg))
-    return out
 
 
 def reference_models(world_path: str | Path, rx: int, tx: int, out: Path) -> Path:
@@ -93,17 +84,6 @@ def score(fleet_json: Path, world_path: str | Path) -> dict:
                     "skew_rms_deg": float(np.sqrt(np.mean(s ** 2))),
                     "rig_time_s": f["rig_time_s"]}
     return out
-
-
-def truth_fleet(fleet, world):
-    """``fleet`` (an ``analysis.fleet.Fleet``) with every robot's factors the world's truth (the
-    shapes kept): what the bound under the truth is computed with."""
-    import dataclasses
-    robots = {}
-    for rid, (sg, ss, eg, es) in truth_factors(world).items():
-        robots[rid] = {"sensor_gain": sg.tolist(), "sensor_offset_deg": ss.tolist(),
-                       "emitter_gain": eg.tolist(), "emitter_skew_deg": es.tolist()}
-    return dataclasses.replace(fleet, robots=robots)
 
 
 def ml_against_bound(fleet_json: str | Path, world_path: str | Path, out: Path, *,

@@ -9,8 +9,11 @@
   (n - 1) / sqrt(n) sd, 2.5 for 8 robots: the outlier inflates it);
 - with ``--world`` (the emulated fleet): for sample pairs of robots, fresh readings at random
   poses through the world's own pipeline, estimated by the paper estimator and ML with the
-  fleet's factors and with shared factors (the fleet's median for every robot): the RMS error
-  of range, bearing and heading of each, and ``pair-errors.png``.
+  fleet's factors, with shared factors (the fleet's median for every robot) and with the
+  world's truth factors: the RMS error of range, bearing and heading of each, and
+  ``pair-errors.png``. The truth column separates what the calibration leaves from what the
+  estimator does with perfect factors (the paper's eq. 5 bearing, a weighted sum of unit
+  directions, errs in a sawtooth that exact factors move but do not remove).
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ REPORT = "report"
 OUTLIER_SD = 3.0
 SAMPLE_PAIRS = 6
 POSES_PER_PAIR = 40
+#: The factors each sample pair is estimated with (``pair_errors``).
+FACTOR_SOURCES = ("fleet", "shared", "truth")
 LABELS = {"sensor_gain": "sensor gain", "sensor_offset_deg": "sensor offset (deg)",
           "emitter_gain": "emitter gain", "emitter_skew_deg": "emitter skew (deg)"}
 SE_KEYS = {"sensor_gain": "sensor_gain_se", "sensor_offset_deg": "sensor_offset_se_deg",
@@ -95,6 +100,27 @@ def channel_figures(fleet: Fleet):
     return figs
 
 
+def truth_factors(world) -> dict:
+    """id -> (sensor gain, sensor skew deg, emitter gain, emitter skew deg) of a world's robots."""
+    out = {}
+    for r in world.robots:
+        u = r.units
+        out[int(r.id)] = tuple(np.broadcast_to(np.asarray(v, float), (world.platform.n,)).copy()
+                               for v in (u.sensor_gain, u.sensor_skew_deg, u.emitter_gain,
+                                         u.emitter_skew_deg))
+    return out
+
+
+def truth_fleet(fleet: Fleet, world) -> Fleet:
+    """``fleet`` with every robot's factors the world's truth (the shapes kept): what the
+    bound under the truth and the report's truth column are computed with."""
+    robots = {}
+    for rid, (sg, ss, eg, es) in truth_factors(world).items():
+        robots[rid] = {"sensor_gain": sg.tolist(), "sensor_offset_deg": ss.tolist(),
+                       "emitter_gain": eg.tolist(), "emitter_skew_deg": es.tolist()}
+    return dataclasses.replace(fleet, robots=robots)
+
+
 def random_pair_readings(world, ids, rng, poses: int):
     """One random pair (RX != TX) of the robots ``ids`` mounted on ``world`` and ``poses``
     fresh full-power readings of it through the world's pipeline at random poses (R 10-30 cm,
@@ -127,14 +153,16 @@ def pair_errors(fleet: Fleet, world_path: str, seed: int = 0, pairs: int = SAMPL
         sensor_offset_rad=np.radians(np.asarray(fleet.median["sensor_offset_deg"], float)),
         emitter_gain=np.asarray(fleet.median["emitter_gain"], float),
         emitter_offset_rad=np.radians(np.asarray(fleet.median["emitter_skew_deg"], float)))
-    res = {m: {f: [] for f in ("fleet", "shared")} for m in ("paper", "ml")}
+    truth = truth_fleet(fleet, world)
+    res = {m: {f: [] for f in FACTOR_SOURCES} for m in ("paper", "ml")}
     sample = []
     for _ in range(pairs):
         rx, tx, R, th, ph, M = random_pair_readings(world, ids, rng, poses)
         sample.append((rx, tx))
-        own, _ = fleet.pair_models(rx, tx)
+        sources = {"fleet": fleet.pair_models(rx, tx)[0], "shared": shared,
+                   "truth": truth.pair_models(rx, tx)[0]}
         for method in res:
-            for label, models in (("fleet", own), ("shared", shared)):
+            for label, models in sources.items():
                 e = ESTIMATORS[method](M, models, power=255)
                 res[method][label].append(np.stack([
                     e.range_cm - R, np.degrees(wrap_angle(e.bearing - th)),
@@ -161,12 +189,13 @@ def _pair_figure(errs: dict):
     methods = list(errs["rms"])
     x = np.arange(len(methods))
     for ax, (key, label) in zip(axes, names):
-        for o, fl in ((-0.2, "fleet"), (0.2, "shared")):
-            ax.bar(x + o, [errs["rms"][m][fl][key] for m in methods], 0.4, label=fl)
+        for k, fl in enumerate(FACTOR_SOURCES):
+            ax.bar(x + 0.27 * (k - 1), [errs["rms"][m][fl][key] for m in methods], 0.27,
+                   label=f"{fl} factors")
         ax.set_xticks(x, methods)
         ax.set_ylabel(f"RMS error, {label}")
     axes[0].legend()
-    fig.suptitle("sample pairs: fleet factors against shared (median) factors")
+    fig.suptitle("sample pairs: fleet factors, shared (median) factors, the truth's factors")
     return fig
 
 
@@ -189,12 +218,13 @@ def report_text(fleet: Fleet, outl: list[dict], errs: dict | None) -> str:
               f"{o['value']:.4g} ({o['z']:+.1f} sd)" for o in outl] or ["  none"]
     if errs is not None:
         lines += ["", f"sample pairs (rx, tx): {errs['pairs']}, {errs['poses_per_pair']} random "
-                      "poses each (R 10-30 cm): fleet factors / shared factors"]
+                      "poses each (R 10-30 cm): fleet factors / shared factors / the truth's "
+                      "factors"]
         for stat, title in (("rms", "RMS error"), ("median_abs", "median |error|")):
             lines.append(f" {title}:")
             for m, d in errs[stat].items():
                 lines.append(f"  {m:6s} " + ", ".join(
-                    f"{k} {d['fleet'][k]:.3f} / {d['shared'][k]:.3f}"
+                    f"{k} " + " / ".join(f"{d[f][k]:.3f}" for f in FACTOR_SOURCES)
                     for k in ("range_cm", "bearing_deg", "heading_deg")))
     return "\n".join(lines) + "\n"
 

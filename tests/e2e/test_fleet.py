@@ -9,13 +9,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from benchmarks.fleet import fleet_world_text, truth_factors
+from benchmarks.fleet import fleet_world_text
 from benchmarks.observation import world_models
 from calibration import fleet as cf
 from calibration.modelfile import save_models
 from firmware_sim.world import load_world
 from lab import fleet as lf
 from lab.cli import main
+from lab.fleet_report import pair_errors, truth_factors, truth_fleet
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -111,7 +112,20 @@ def test_estimate_with_the_fleet_and_the_report(fleet_setup, tmp_path):
     assert {p.name for p in rep.glob("*.png")} == {f"channel-{k}.png" for k in range(6)} | {
         "pair-errors.png"}
     text = (rep / "report.txt").read_text()
-    assert "fleet factors / shared factors" in text and "outliers" in text
+    assert "fleet factors / shared factors / the truth's factors" in text and "outliers" in text
+
+
+def test_the_reports_truth_column_is_the_worlds_factors(fleet_setup):
+    d, world, out, tf, _ = fleet_setup
+    from analysis.fleet import load_fleet
+    truth = truth_fleet(load_fleet(out / "fleet.json"), load_world(world))
+    m, _ = truth.pair_models(3, 1)
+    np.testing.assert_allclose(m.sensor_gain, tf[3][0])
+    np.testing.assert_allclose(np.degrees(m.emitter_offset_rad), tf[1][3])
+    errs = pair_errors(truth, str(world), seed=2, pairs=2, poses=10)
+    for method in ("paper", "ml"):
+        rms = errs["rms"][method]
+        assert rms["fleet"] == rms["truth"] != rms["shared"]      # a fleet of the truth's factors
 
 
 def test_bad_input_is_one_line(fleet_setup, capsys):

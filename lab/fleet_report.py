@@ -194,8 +194,11 @@ def _pair_figure(errs: dict):
                    label=f"{fl} factors")
         ax.set_xticks(x, methods)
         ax.set_ylabel(f"RMS error, {label}")
-    axes[0].legend()
+    # one legend above the panels, where no bar can be under it
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="upper center", ncol=len(FACTOR_SOURCES),
+               bbox_to_anchor=(0.5, 0.93), frameon=False)
     fig.suptitle("sample pairs: fleet factors, shared (median) factors, the truth's factors")
+    fig.get_layout_engine().set(rect=(0, 0, 1, 0.86))
     return fig
 
 

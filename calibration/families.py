@@ -173,12 +173,16 @@ AMPLITUDE_STAND_INS = ("inverse-square", "exp")
 
 # --- the flexible kind: monotone cubic curves through free knot values ------------------------
 
-#: Where the flexible S and E place their knots (deg): every 7.5 deg to 90, every 2.5 deg from
-#: 82.5 to 95 (a bare LED's or phototransistor's pattern falls fastest towards the package's
-#: edge at 90 deg: cos^m with m < 1 has an infinite slope there), every 15 deg behind (all on
-#: one 2.5-deg grid, so evaluation needs no search: analysis.curves).
-ANGLE_KNOTS_DEG = tuple(sorted({7.5 * k for k in range(13)} | {85.0, 87.5, 92.5, 95.0}
-                               | {105.0, 120.0, 135.0, 150.0, 165.0, 180.0}))
+#: Where the flexible S and E place their knots (deg): every 7.5 deg to 75, every 2.5 deg from
+#: 77.5 to 105 and every 15 deg behind, all on one 2.5-deg grid, so evaluation needs no search
+#: (analysis.curves). A part's pattern falls fastest where it ends: a bare LED's or
+#: phototransistor's cos^m with m < 1 has an infinite slope at the package's edge at 90 deg, and
+#: a lens or the shell in front moves that edge by several degrees either way.
+ANGLE_KNOTS_DEG = tuple(sorted({7.5 * k for k in range(11)} | {77.5 + 2.5 * k for k in range(12)}
+                               | {120.0, 135.0, 150.0, 165.0, 180.0}))
+#: The value (over the curve's value at 0) above which a pattern still shines at the last knot
+#: the fitted entries see, so that the knot past it is free (``curve_component_like``).
+EDGE_LIGHT = 0.02
 #: A knot's value (an amplitude decrement) is a free parameter only where at least this many
 #: fitted entries lie within one knot spacing of its knot; elsewhere it is held at its start,
 #: the family fit's (beyond the entries the family's form is the better guess than a straight
@@ -354,7 +358,14 @@ def curve_component_like(model, role: str, x, power: int | None = None) -> Curve
             # branches may rise there). The sweeps turn each unit through the full circle, so
             # an angle no fitted entry sees is one where every entry was cut, tiny or far
             # below the family: no light is held there, not the family's tail.
-            values[int(np.flatnonzero(free)[-1]) + 1:] = 0.0
+            # Where the pattern still shines at the last knot the entries see, the next knot
+            # is where it ends, its light below what the cuts keep: free, set by the roughness
+            # prior's continuation of the curve from 0 (calibration.flexible). Where it is dark
+            # already, a free knot there would only take up the misfit of no light.
+            last = int(np.flatnonzero(free)[-1])
+            lit = values[last] >= EDGE_LIGHT * at_zero
+            values[last + 1:] = 0.0
+            free[last + 1:last + 2] = lit
         return CurveComponent(role, ANGLE_KNOTS_DEG, tuple(float(v) for v in values),
                               tuple(bool(f) for f in free), at_zero)
     knots = amplitude_knots(float(x.min()), float(np.quantile(x, AMPLITUDE_LAST_KNOT_QUANTILE)))

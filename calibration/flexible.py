@@ -39,6 +39,11 @@ FLEX_MAX_NFEV = 20
 FOLD_MAX_NFEV = 12         # each fold starts at the full fit's solution: a few steps suffice
 #: The curves' first fit (``_curves_on_their_entries``) on every k-th row, about this many entries
 FIRST_CURVES_ENTRIES = 60000
+#: The curves' own tiny cut (``_curves_on_their_entries``), in sd of their residuals: a reading
+#: clipped at zero has its mean raised by sum_k Phi((1/2 - k - lambda) / sd), k >= 1: 0.08 sd at
+#: lambda = 1 sd, 0.4 sd at no light; the family's 3 sd left the last few degrees of a
+#: pattern's tail to no entry (a lensed S at 1-2 % there read as 0).
+CURVES_TINY_SD = 1.0
 #: The folds fit and score every k-th position's entries, about this many (all when fewer).
 CV_ENTRIES = 20000
 COMPONENT_SWEEPS = {"sensor": ("sensor",), "emitter": ("emitter",),
@@ -181,7 +186,7 @@ def _curves_on_their_entries(fit, samples, used, eligible, sd, family_joint, fam
     far from it) left out every entry the family mispredicts, and so the light a wrong family
     says is not there. First the family's entries and every eligible one measured at least
     SD_MARGIN sd (light seen); then the cuts again at the curves' own lambda (tiny below
-    SD_MARGIN sd, an outlier beyond OUTLIER_SD), which is free of the selection on the
+    CURVES_TINY_SD sd, an outlier beyond OUTLIER_SD), which is free of the selection on the
     measured value, and the curves once more from there, their free knots where those entries
     are. Returns (entries, components, joint, result)."""
     seen = used | (eligible & (samples.y >= cuts.SD_MARGIN * sd))
@@ -195,7 +200,7 @@ def _curves_on_their_entries(fit, samples, used, eligible, sd, family_joint, fam
     # datasheet world 5.7 counts of shot-like sd for the pipeline's 1.1)
     resid = (samples.y - lam)[seen]
     sd_curves = max(1.4826 * float(np.median(np.abs(resid - np.median(resid)))), 1e-3)
-    keep = eligible & (lam >= cuts.SD_MARGIN * sd_curves) \
+    keep = eligible & (lam >= CURVES_TINY_SD * sd_curves) \
         & (np.abs(samples.y - lam) <= OUTLIER_SD * sd_curves)
     comps = flexible_components(joint, res, samples, keep)
     joint, res = fit(comps, keep, by_name(joint, res), FLEX_MAX_NFEV)

@@ -38,7 +38,7 @@ from analysis.platform import Platform
 from calibration import cuts, observation_fit
 from calibration.families import amplitude_component, emitter_component, sensor_component
 from calibration.fitting import FitResult
-from calibration.flexible import RoughnessPrior, refit_noise
+from calibration.flexible import RoughnessPrior, flexible_components, refit_noise
 from calibration.flexible import choose as choose_model
 from calibration.joint import JointModel, Units
 from calibration.noise import NoiseFit, fit_noise
@@ -381,7 +381,10 @@ def _members_on_curves(gaussian: FitState, family_choice: dict) -> tuple[FitStat
     statistic's passes there, and the Gaussian member then bends the curves' tails to follow
     that floor. The firmware passes are run from the curves' solution, with their roughness
     prior, and the member with the lower AIC on the entries both fit is the fit's."""
-    curves = (gaussian.joint.sensor, gaussian.joint.emitter, gaussian.joint.amplitudes)
+    # the curves again from their own fit: the knot past a pattern's end is free only where
+    # the fitted curve still shines at the last knot the entries see (the family's tail, which
+    # the first curves started from, may shine where the parts are dark)
+    curves = flexible_components(gaussian.joint, gaussian.result, gaussian.samples, gaussian.used)
     firmware = dataclasses.replace(gaussian, comps=curves, observation=None, obs_sd=None,
                                    observed=None, observed_start=None, prior=RoughnessPrior,
                                    values=by_name(gaussian.joint, gaussian.result), forced=False)

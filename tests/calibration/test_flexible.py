@@ -162,20 +162,36 @@ def test_amplitude_knots_end_at_or_below_the_data():
     assert amplitude_knots(8.2, 8.3) == (8.0, 8.5, 9.0, 9.5)          # four knots at least
 
 
+def test_the_angle_knots_follow_a_pattern_that_ends_past_90_degrees():
+    """A lens or the shell moves a pattern's edge past the package's 90 deg: the curves' knots
+    resolve its last degrees (a lensed S at 10 % at 90 deg and 0 from 100 deg)."""
+    table = AngularCurve([0, 30, 60, 85, 90, 100, 120, 180], [1.0, 0.83, 0.39, 0.13, 0.10, 0, 0, 0])
+    a = np.random.default_rng(4).uniform(-np.radians(100), np.radians(100), 20000)
+    s = curve_component_like(table, "sensor", a).build(curve_component_like(table, "sensor", a).start)
+    x = np.radians(np.linspace(85, 110, 101))
+    assert np.abs(s(x) - table(x)).max() < 2e-3
+
+
 def test_held_angles_past_the_data_hold_no_light():
     """A family's branch past the angles the entries see was never fitted: a curve started from
-    it holds 0 there, and the family's values where the entries are."""
+    it holds 0 there, and the family's values where the entries are; where the pattern still
+    shines at the last knot the entries see, the knot past it is free, from 0 (the roughness
+    prior carries the curve there), and where it is dark there, held."""
     m = ModelSet.published()
     a = np.random.default_rng(3).uniform(-np.radians(70), np.radians(70), 4000)
     s = curve_component_like(m.sensor_model, "sensor", a)
-    free = np.asarray(s.free_mask)
-    held_past = np.arange(free.size) > np.flatnonzero(free)[-1]
-    assert held_past.any() and free[:8].all()
-    values = np.asarray(s.params)
-    assert np.all(values[held_past] == 0.0)
-    knots = np.radians(ANGLE_KNOTS_DEG[1:])
-    np.testing.assert_allclose(values[free], m.sensor_model(knots[free]), rtol=1e-12)
-    assert np.any(m.sensor_model(knots[held_past]) > 0)      # the family's tail is not zero
+    knots = np.radians(s.knots[1:])
+    supported = knot_support(np.radians(s.knots), np.abs(a))[1:] >= 20
+    edge = int(np.flatnonzero(supported)[-1]) + 1          # the first knot no entry set sees
+    free, values = np.asarray(s.free_mask), np.asarray(s.params)
+    assert supported[:8].all() and m.sensor_model(knots[edge - 1]) > 0.02     # still lit there
+    assert free[:edge + 1].all() and not free[edge + 1:].any()
+    assert np.all(values[edge:] == 0.0)
+    np.testing.assert_allclose(values[:edge], m.sensor_model(knots[:edge]), rtol=1e-12)
+    assert np.any(m.sensor_model(knots[edge:]) > 0)       # the family's tail is not zero
+    dark = AngularCurve([0, 30, 60, 67.5, 75, 180], [1.0, 0.5, 0.05, 0.01, 0.0, 0.0])
+    d = curve_component_like(dark, "sensor", a)
+    assert not np.asarray(d.free_mask)[edge:].any()       # dark at the last knot seen: held
 
 
 def test_roughness_is_zero_on_a_straight_line():

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calibration import cuts
+from calibration import cuts, observation_fit
 from calibration.families import curve_component_like
 from calibration.fitting import FitResult
 from calibration.joint import JointModel
@@ -39,11 +39,12 @@ FLEX_MAX_NFEV = 20
 FOLD_MAX_NFEV = 12         # each fold starts at the full fit's solution: a few steps suffice
 #: The curves' first fit (``_curves_on_their_entries``) on every k-th row, about this many entries
 FIRST_CURVES_ENTRIES = 60000
-#: The curves' own tiny cut (``_curves_on_their_entries``), in sd of their residuals: a reading
-#: clipped at zero has its mean raised by sum_k Phi((1/2 - k - lambda) / sd), k >= 1: 0.08 sd at
-#: lambda = 1 sd, 0.4 sd at no light; the family's 3 sd left the last few degrees of a
-#: pattern's tail to no entry (a lensed S at 1-2 % there read as 0).
-CURVES_TINY_SD = 1.0
+#: The curves' own tiny cut (``_curves_on_their_entries``), in sd of their residuals. Their fits
+#: take the mean of a reading clipped at zero (``observation_fit.ClippedReading``), so the cut
+#: sets which faint entries inform them, not a bias; at 3 sd (the family's) the last degrees
+#: of a lensed S's tail (1-2 % of S) had no entry and read as 0; at 1 sd the first round of a
+#: designed calibration (168 positions) chose a curve for the family's own A_255.
+CURVES_TINY_SD = 1.5
 #: The folds fit and score every k-th position's entries, about this many (all when fewer).
 CV_ENTRIES = 20000
 COMPONENT_SWEEPS = {"sensor": ("sensor",), "emitter": ("emitter",),
@@ -70,6 +71,7 @@ class Choice:
     seconds: float = 0.0
     family_models: tuple = ()       # (S, E, {p: A_p}) of the family fit compared (its tolerant
     family_units: dict = field(default_factory=dict)   # models) and its per-unit factors
+    reading: object = None          # the curves' own entries: the clipped reading's mean fitted
 
     @property
     def changed(self) -> bool:
@@ -188,7 +190,9 @@ def _curves_on_their_entries(fit, samples, used, eligible, sd, family_joint, fam
     SD_MARGIN sd (light seen); then the cuts again at the curves' own lambda (tiny below
     CURVES_TINY_SD sd, an outlier beyond OUTLIER_SD), which is free of the selection on the
     measured value, and the curves once more from there, their free knots where those entries
-    are. Returns (entries, components, joint, result)."""
+    are, fitting the mean of a reading clipped at zero (``observation_fit.ClippedReading`` at
+    the curves' noise): the faint entries read high by up to 0.4 sd. Returns (entries,
+    components, joint, result, the clipped reading)."""
     seen = used | (eligible & (samples.y >= cuts.SD_MARGIN * sd))
     # the first fit only places the second's cuts: every k-th row's entries suffice
     stride = max(1, int(np.ceil(int(seen.sum()) / FIRST_CURVES_ENTRIES)))
@@ -202,9 +206,10 @@ def _curves_on_their_entries(fit, samples, used, eligible, sd, family_joint, fam
     sd_curves = max(1.4826 * float(np.median(np.abs(resid - np.median(resid)))), 1e-3)
     keep = eligible & (lam >= CURVES_TINY_SD * sd_curves) \
         & (np.abs(samples.y - lam) <= OUTLIER_SD * sd_curves)
+    reading = observation_fit.ClippedReading(sd_curves)
     comps = flexible_components(joint, res, samples, keep)
-    joint, res = fit(comps, keep, by_name(joint, res), FLEX_MAX_NFEV)
-    return keep, comps, joint, res
+    joint, res = fit(comps, keep, by_name(joint, res), FLEX_MAX_NFEV, mean=reading)
+    return keep, comps, joint, res, reading
 
 
 def choose(*, samples, used, sd, observation, family_joint: JointModel, family_res: FitResult,
@@ -224,19 +229,21 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
         if progress is not None:
             progress(msg)
 
-    def fit(comps, keep, start, max_nfev=200):
+    def fit(comps, keep, start, max_nfev=200, mean=None):
         # the normal equations (lean) at every size: the curves' many columns make trf's SVD
         # of the Jacobian the cost of the whole comparison
         return fit_pass(samples=samples, keep=keep, comps=comps, sd=sd, start=start, loss="linear",
                         f_scale=1.0, fit_units=fit_units, fixed_units=None,
-                        offset_gauge=offset_gauge, observation=observation, max_nfev=max_nfev,
-                        row_weight=row_weight, lean=True, prior=RoughnessPrior)
+                        offset_gauge=offset_gauge,
+                        observation=mean if mean is not None else observation,
+                        max_nfev=max_nfev, row_weight=row_weight, lean=True, prior=RoughnessPrior)
 
     fam_comps = (family_joint.sensor, family_joint.emitter, family_joint.amplitudes)
     fam_values = by_name(family_joint, family_res)
     own = used      # the entries of the curves' fits; the comparison stays on the family's
+    reading = None
     if eligible is not None and observation is None:
-        own, flex_comps, flex_joint, flex_res = _curves_on_their_entries(
+        own, flex_comps, flex_joint, flex_res, reading = _curves_on_their_entries(
             fit, samples, used, eligible, sd, family_joint, family_res)
     else:
         flex_comps = flexible_components(family_joint, family_res, samples, used)
@@ -270,18 +277,24 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
 
     choice = Choice(chosen, heldout, flex_joint, flex_res)
     choice.used = own
+    choice.reading = reading
     choice.family_models = family_joint.models(family_res.values)
     u = family_joint.units(family_res.values)
     choice.family_units = {"sensor_gain": u.sensor_gain, "emitter_gain": u.emitter_gain,
                            "sensor_offset_rad": u.sensor_offset_rad,
                            "emitter_offset_rad": u.emitter_offset_rad}
-    if choice.changed:
+    if all(v == "flexible" for v in chosen.values()):
+        # the mixture is the curves, fitted on these entries already: refit_noise goes on
+        # from their solution at the weights of their own noise
+        choice.joint, choice.result = flex_joint, flex_res
+        log("fit: the chosen models are the curves: every factor flexible")
+    elif choice.changed:
         S = flex_comps[0] if chosen["sensor"] == "flexible" else fam_comps[0]
         E = flex_comps[1] if chosen["emitter"] == "flexible" else fam_comps[1]
         A = {p: (flex_comps[2][p] if chosen[f"amplitude.{p}"] == "flexible" else c)
              for p, c in fam_comps[2].items()}
         start = {**fam_values, **flex_values}
-        choice.joint, choice.result = fit((S, E, A), own, start)
+        choice.joint, choice.result = fit((S, E, A), own, start, mean=reading)
         log(f"fit: the chosen models: chi2/dof {choice.result.reduced_chi2:.3f}, "
             f"{choice.result.nfev} evaluations")
     choice.residual_maps = residual_maps(samples, used, sd, observation,
@@ -297,14 +310,17 @@ def refit_noise(choice: Choice, *, samples, used, observation, noise_fitter, fit
     family's misfit had inflated it), and the chosen models refitted at those weights.
     Returns (noise fit, observation model, per-entry sd): the Gaussian member's noise refitted
     (``noise_fitter``), or the firmware statistic's conversion sigma by maximum likelihood."""
-    from calibration import observation_fit as observe
     lam = choice.joint.predict(choice.result.values, samples)
     if observation is None:
-        noise = noise_fitter((samples.y - lam)[used], lam[used])
-        obs, sd, mean_obs = observe.gaussian_of(noise), noise.sd_at(lam), None
+        mean = lam if choice.reading is None else choice.reading.mean(lam)
+        noise = noise_fitter((samples.y - mean)[used], lam[used])
+        obs, sd = observation_fit.gaussian_of(noise), noise.sd_at(lam)
+        # the curves' own entries: the clipped reading's mean at the noise refitted
+        mean_obs = None if choice.reading is None \
+            else observation_fit.ClippedReading(float(np.asarray(noise.sd_at(np.zeros(1)))[0]))
     else:
-        fitted = observe.fit_firmware_sigma(observation, samples.y[used], lam[used])
-        obs = observe.firmware(fitted.sigma, observation.ambient)
+        fitted = observation_fit.fit_firmware_sigma(observation, samples.y[used], lam[used])
+        obs = observation_fit.firmware(fitted.sigma, observation.ambient)
         sd = np.ones_like(lam)
         sd[used] = obs.sd(lam[used])
         mean_obs = obs
@@ -316,7 +332,8 @@ def refit_noise(choice: Choice, *, samples, used, observation, noise_fitter, fit
     lam = choice.joint.predict(choice.result.values, samples)
     resid = samples.y[used] - (lam[used] if mean_obs is None else mean_obs.mean(lam[used]))
     noise = noise_fitter(resid, lam[used])
-    return noise, (observe.gaussian_of(noise) if mean_obs is None else obs), sd
+    gaussian = observation is None
+    return noise, (observation_fit.gaussian_of(noise) if gaussian else obs), sd
 
 
 def _compare(z2_fam: np.ndarray, z2_flex: np.ndarray, position: np.ndarray):

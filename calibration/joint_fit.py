@@ -36,7 +36,8 @@ from analysis.errors import InputError
 from analysis.models import ModelSet
 from analysis.platform import Platform
 from calibration import cuts, observation_fit
-from calibration.families import amplitude_component, emitter_component, sensor_component
+from calibration.families import (CurveComponent, amplitude_component, emitter_component,
+                                  sensor_component)
 from calibration.fitting import FitResult
 from calibration.flexible import RoughnessPrior, flexible_components, refit_noise
 from calibration.flexible import choose as choose_model
@@ -310,7 +311,7 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
                 fit_units=fit_units, offset_gauge=offset_gauge, row_weight=state.heard)
             joint, res = model_choice.joint, model_choice.result
             log(f"fit: the chosen models at their own noise: chi2/dof {res.reduced_chi2:.3f}, "
-                f"{state.observation.name} sd at 50 counts "
+                f"{res.nfev} evaluations, {state.observation.name} sd at 50 counts "
                 f"{float(state.observation.sd(np.array([50.0]))[0]):.3f} counts")
             if observation == "auto" and not firmware:
                 state = dataclasses.replace(state, joint=joint, result=res, noise=noise, used=used)
@@ -384,7 +385,11 @@ def _members_on_curves(gaussian: FitState, family_choice: dict) -> tuple[FitStat
     # the curves again from their own fit: the knot past a pattern's end is free only where
     # the fitted curve still shines at the last knot the entries see (the family's tail, which
     # the first curves started from, may shine where the parts are dark)
-    curves = flexible_components(gaussian.joint, gaussian.result, gaussian.samples, gaussian.used)
+    S, E, A = flexible_components(gaussian.joint, gaussian.result, gaussian.samples, gaussian.used)
+    j = gaussian.joint
+    curves = (S if isinstance(j.sensor, CurveComponent) else j.sensor,
+              E if isinstance(j.emitter, CurveComponent) else j.emitter,
+              {p: (A[p] if isinstance(c, CurveComponent) else c) for p, c in j.amplitudes.items()})
     firmware = dataclasses.replace(gaussian, comps=curves, observation=None, obs_sd=None,
                                    observed=None, observed_start=None, prior=RoughnessPrior,
                                    values=by_name(gaussian.joint, gaussian.result), forced=False)

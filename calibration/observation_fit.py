@@ -25,8 +25,9 @@ import math
 
 import numpy as np
 from scipy import optimize
+from scipy.special import ndtr
 
-from analysis.observation import FirmwareStatistic, Gaussian, ObservationModel
+from analysis.observation import EntryMoments, FirmwareStatistic, Gaussian, ObservationModel
 
 #: ``--observation`` choices: decided from the data, or forced.
 CHOICES = ("auto", "gaussian", "firmware")
@@ -39,6 +40,38 @@ SIGMA_BOUNDS = (0.05, 30.0)
 SIGMA_SEARCH = 0.35          # ML sigma searched within this fraction of its start
 SIGMA_STEP = 0.06            # first round's spacing of the trial sigmas (fraction of the start)
 SIGMA_ROUNDS = 1             # parabolic rounds (each next at a quarter of the spacing)
+
+
+class ClippedReading:
+    """The mean of a Gaussian reading rounded and clipped at zero, entry = max(0, rint(lambda +
+    N(0, sd^2))), as the fitted quantity where readings at no light read nothing (the
+    emulator's Gaussian pipeline, a real ADC with its ambient subtracted):
+
+        mean(lambda) = lambda + sum_{k >= 1} Phi((1/2 - k - lambda) / sd)
+
+    (E[rint(X)] = lambda, and max(0, Z) - Z counts the k >= 1 with Z <= -k); 0.4 sd above
+    lambda at no light, 0.08 sd at lambda = 1 sd, nothing from 4 sd. ``sd``: the noise at no
+    light (counts)."""
+
+    TERMS = 12                       # k beyond 1/2 + 6 sd add nothing a double holds
+
+    def __init__(self, sd: float):
+        self.sd_counts = float(sd)
+
+    def _z(self, lam):
+        k = np.arange(1, max(2, int(np.ceil(self.TERMS * max(self.sd_counts, 1.0)))) + 1)
+        return (0.5 - k - np.asarray(lam, dtype=float)[..., None]) / self.sd_counts
+
+    def mean(self, lam) -> np.ndarray:
+        return np.asarray(lam, dtype=float) + ndtr(self._z(lam)).sum(axis=-1)
+
+    def moments(self, lam) -> EntryMoments:
+        z = self._z(lam)
+        lam = np.asarray(lam, dtype=float)
+        density = np.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
+        sd = np.full_like(lam, self.sd_counts)
+        return EntryMoments(lam + ndtr(z).sum(axis=-1),
+                            1.0 - density.sum(axis=-1) / self.sd_counts, sd, np.zeros_like(lam))
 
 
 class ObservedModel:

@@ -15,6 +15,7 @@ from analysis.models import FirmwareStatistic, Gaussian, ModelSet, OffsetInverse
 from calibration import fit_report_text, fit_runs, load_models
 from calibration.accuracy import curve_errors, unit_errors
 from calibration.noise_figures import noise_data, noise_figures
+from calibration.observation_fit import ClippedReading
 from calibration.synthetic import paper_runs
 from firmware_sim import sensing
 from firmware_sim.world import World
@@ -176,3 +177,15 @@ def test_firmware_readings_of_curves_no_family_fits_choose_the_statistic_on_the_
     assert set(rep.model_choice.chosen.values()) == {"flexible"}
     assert worst_error(rep.models, truth) < 0.02
     assert abs(float(rep.models.noise_sigma(50.0)) / pipeline_sd(WORLD, 50.0) - 1) < 0.10
+
+
+def test_the_clipped_readings_mean_and_slope_are_those_of_the_rounded_clipped_normal():
+    c = ClippedReading(2.0)
+    lam = np.array([0.0, 1.0, 2.0, 3.0, 6.0, 40.0])
+    y = np.maximum(0.0, np.rint(lam[:, None] + np.random.default_rng(9).normal(0, 2.0, (6, 400_000))))
+    m = c.moments(lam)
+    np.testing.assert_allclose(m.mean, y.mean(axis=1), atol=0.01)     # 0.79 at no light
+    assert m.mean[0] > 0.75 and abs(m.mean[-1] - 40.0) < 1e-12
+    h = 1e-5
+    np.testing.assert_allclose(m.mean_slope, (c.mean(lam + h) - c.mean(lam - h)) / (2 * h), atol=1e-7)
+    assert np.all(np.diff(m.mean) > 0) and 0.49 < m.mean_slope[0] < 0.51

@@ -49,6 +49,9 @@ UNHEARD_PRIOR = 0.01
 UNHEARD_EM_STEPS = 25
 SUBSAMPLE_ENTRIES = 60000    # passes 0 and 1 use every k-th row to stay near this many entries
 NEAR_ZERO_ENTRIES = 10000    # the firmware passes use every k-th row's tiny entries, about this many
+#: A member whose first pass stopped unconverged goes on where its reduced chi-square is at most
+#: this (on a wrong model it is far above: 11-55 on the table worlds' families).
+FITS_TO_NOISE_CHI2 = 1.2
                              # (its first pass every k-th row's entries, SUBSAMPLE_ENTRIES or fewer)
 #: The firmware passes stop after this many evaluations: on its own data the statistic converges
 #: in 4-10; where it is the wrong model (Gaussian readings) it would wander for hundreds. A first
@@ -358,8 +361,9 @@ def start_firmware(st: FitState) -> None:
 
 
 def _going_on(st: FitState) -> bool:
-    """A member goes on after its first pass if it converged there or is forced."""
-    return bool(st.result.success) or st.forced
+    """A member goes on after its first pass if it converged there, fits its entries to their
+    noise already (slow there, not the wrong model), or is forced."""
+    return bool(st.result.success) or st.result.reduced_chi2 <= FITS_TO_NOISE_CHI2 or st.forced
 
 
 def refit_firmware(st: FitState) -> None:

@@ -173,12 +173,14 @@ AMPLITUDE_STAND_INS = ("inverse-square", "exp")
 
 # --- the flexible kind: monotone cubic curves through free knot values ------------------------
 
-#: Where the flexible S and E place their knots (deg): every 7.5 deg to 75, every 2.5 deg from
-#: 77.5 to 105 and every 15 deg behind, all on one 2.5-deg grid, so evaluation needs no search
+#: Where the flexible S and E place their knots (deg): every 7.5 deg to 82.5, every 2.5 deg from
+#: 82.5 to 105 and every 15 deg behind, all on one 2.5-deg grid, so evaluation needs no search
 #: (analysis.curves). A part's pattern falls fastest where it ends: a bare LED's or
 #: phototransistor's cos^m with m < 1 has an infinite slope at the package's edge at 90 deg, and
-#: a lens or the shell in front moves that edge by several degrees either way.
-ANGLE_KNOTS_DEG = tuple(sorted({7.5 * k for k in range(11)} | {77.5 + 2.5 * k for k in range(12)}
+#: a lens or the shell in front moves that edge by several degrees. (Fine knots from 77.5 deg
+#: let the curves wiggle between a coarse sweep's angles: 2.6 % against 1.6 % of the peak on
+#: 5.4-deg sweeps of a smooth pattern.)
+ANGLE_KNOTS_DEG = tuple(sorted({7.5 * k for k in range(12)} | {82.5 + 2.5 * k for k in range(10)}
                                | {120.0, 135.0, 150.0, 165.0, 180.0}))
 #: The value (over the curve's value at 0) above which a pattern still shines at the last knot
 #: the fitted entries see, so that the knot past it is free (``curve_component_like``).

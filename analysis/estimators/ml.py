@@ -73,6 +73,13 @@ RETRY_NEAR_DIAMETERS = 1.4
 #: factors replaced by ranges in body diameters (6.6-29 cm on a Droplet)
 RETRY_FAR_GRID = RETRY_GRID.copy()
 RETRY_FAR_GRID[:, 0] = np.repeat([1.5, 2.2, 3.2, 4.6, 6.6], RETRY_GRID.shape[0] // 5)
+#: the third retry's starts, for the fits both left improbable: ranges in body diameters as
+#: the second's, bearings within 30 deg and headings all round the circle about the paper's
+#: (whose heading is 30-35 deg off on average on robots with wide patterns, so a +-30 deg grid
+#: about it can miss the basin: 1 of 300 fits at 10 cm on the datasheet world stopped at
+#: 4.4 cm with a cost of 75,000 against 51 at the truth)
+RETRY_TURN_GRID = np.array([(f, np.deg2rad(a), np.deg2rad(b)) for f in (1.5, 2.2, 3.2, 4.6, 6.6)
+                            for a in (-30, 0, 30) for b in range(0, 360, 60)])
 RETRY_KEPT = 4            # of those, how many take a head start
 RETRY_BLOCK = 128         # matrices retried together (the grid multiplies the working set)
 RETRY_MIN_BATCH = 32      # below this many matrices the batch median says too little
@@ -213,7 +220,9 @@ def _retry_improbable(prob: Problem, fits: lm.Fits, p0, max_iterations: int, tol
     basin: refit them from RETRY_GRID about the paper's estimate p0 (m, 3), keeping a refit
     where it lowers the cost. Those the noise still cannot explain are refitted once more with
     the grid's ranges replaced by RETRY_FAR_RANGES (where the paper's range is itself far off,
-    its factors never reach the true basin); ``fits`` is updated in place."""
+    its factors never reach the true basin), and those still improbable once more with headings
+    all round (RETRY_TURN_GRID: the paper's heading itself far off); ``fits`` is updated in
+    place."""
     threshold = _retry_threshold(fits.cost, prob.L.shape[1])
     finite = np.isfinite(fits.cost)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -222,6 +231,8 @@ def _retry_improbable(prob: Problem, fits: lm.Fits, p0, max_iterations: int, tol
     bad = np.flatnonzero(finite & ((fits.cost > threshold) | off))
     _refit_from(prob, fits, bad, p0, RETRY_GRID, max_iterations, tol, pause_at, chunk)
     _refit_from(prob, fits, bad[fits.cost[bad] > threshold], p0, RETRY_FAR_GRID, max_iterations,
+                tol, pause_at, chunk, absolute=True)
+    _refit_from(prob, fits, bad[fits.cost[bad] > threshold], p0, RETRY_TURN_GRID, max_iterations,
                 tol, pause_at, chunk, absolute=True)
 
 

@@ -25,7 +25,8 @@ DESCRIPTION = (
     "Writes FLEETDIR/fleet.json (shapes, and robots: id -> factors with standard errors and "
     "rig_time_s). --resume continues a killed run; running again on robots already done "
     "refines them only. fleet report FLEETDIR: the spread of the factors, the outliers, and "
-    "range/bearing/heading errors with fleet against shared factors (FLEETDIR/report/)."
+    "range/bearing/heading errors with the fleet's, shared and (--world) the truth's factors "
+    "(FLEETDIR/report/)."
 )
 EXAMPLES = """\
 examples:

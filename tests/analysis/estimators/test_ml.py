@@ -543,6 +543,38 @@ def test_a_wrong_basin_the_paper_start_cannot_leave_is_found_from_far_ranges():
                   <= ml.cost(L[rows], truth, R[rows], th[rows], ph[rows]) + 1e-6)
 
 
+def test_wrong_basins_both_range_retries_miss_are_found_with_headings_all_round(monkeypatch):
+    """Where the paper's heading is far off (robots with wide patterns), neither retry's
+    +-30 deg about it reaches the true basin: fits at 4.4-5.2 cm for 10 and 12 cm, costs
+    40,000-69,000 against 30-50 at the truth. The third retry's headings go all round."""
+    from pathlib import Path
+    from firmware_sim.world import load_world
+    from lab.worlds import readings, world_models
+    world = load_world(Path(__file__).parents[3] / "data" / "worlds" / "droplet-datasheet.toml")
+    truth = world_models(world)
+    cases = []
+    for R0, rows in ((10.0, [226, 305, 1690]), (12.0, [119])):
+        rng = np.random.default_rng([11, int(R0)])
+        th, ph = rng.uniform(-np.pi, np.pi, 2000), rng.uniform(-np.pi, np.pi, 2000)
+        L, _ = readings(world, np.full(2000, R0), th, ph, rng)
+        cases.append((R0, L[rows], th[rows], ph[rows]))
+
+    def errors():
+        out = []
+        for R0, L, th, ph in cases:
+            e = ml.estimate(L, truth)
+            cost = ml.cost(L, truth, e.range_cm, e.bearing, e.heading)
+            at_truth = ml.cost(L, truth, np.full(len(L), R0), th, ph)
+            out.append((np.abs(e.range_cm - R0), cost - at_truth))
+        return np.concatenate([a for a, _ in out]), np.concatenate([b for _, b in out])
+
+    err, excess = errors()
+    assert np.all(err < 0.6) and np.all(excess <= 1e-6)
+    monkeypatch.setattr(ml, "RETRY_TURN_GRID", ml.RETRY_FAR_GRID)     # no third retry
+    err, excess = errors()
+    assert np.sum(err > 2.0) >= 3 and excess.max() > 1e4
+
+
 def test_background_only_matrices_are_flagged_no_signal_and_weak_real_ones_are_not():
     """A background-only matrix (TX never lit; the firmware prints it when noise alone reaches
     its not-heard threshold) is explained no better by any pose than by lambda = 0: the

@@ -30,7 +30,11 @@ from calibration.joint import JointModel
 from calibration.passes import OUTLIER_SD, by_name, fit_pass
 
 FOLDS = 5
-CHOICE_SE = 2.0            # the flexible curve must beat the family by this many standard errors
+#: The flexible curve must beat the family by this many standard errors: at 2, on the paper's
+#: own truth (small sweeps, 12 positions a sweep) a curve won A_250 and A_255 at +2.1 se, and on
+#: a designed calibration's first round one won at +2.8 se; curves that a world needs win by
+#: 7-33 se on every table world measured.
+CHOICE_SE = 3.0
 FOLD_SEED = 25
 #: The full flexible fit's evaluations at most: from the family's solution it converges in 5-10
 #: where the curves fit; where they cannot follow a family's kink (the paper's S and E have

@@ -53,25 +53,26 @@ class ClippedReading:
     lambda at no light, 0.08 sd at lambda = 1 sd, nothing from 4 sd. ``sd``: the noise at no
     light (counts)."""
 
-    TERMS = 12                       # k beyond 1/2 + 6 sd add nothing a double holds
+    #: Phi's terms and the lambdas that need them: beyond 8 sd below zero Phi is below 1e-15
+    REACH_SD = 8.0
 
     def __init__(self, sd: float):
         self.sd_counts = float(sd)
 
-    def _z(self, lam):
-        k = np.arange(1, max(2, int(np.ceil(self.TERMS * max(self.sd_counts, 1.0)))) + 1)
-        return (0.5 - k - np.asarray(lam, dtype=float)[..., None]) / self.sd_counts
+    def moments(self, lam) -> EntryMoments:
+        lam = np.asarray(lam, dtype=float)
+        mean, slope = lam.copy(), np.ones_like(lam)
+        near = lam < self.REACH_SD * self.sd_counts        # elsewhere the clip never bites
+        if near.any():
+            k = np.arange(1, int(np.ceil(self.REACH_SD * self.sd_counts)) + 2)
+            z = (0.5 - k - lam[near][:, None]) / self.sd_counts
+            mean[near] += ndtr(z).sum(axis=-1)
+            slope[near] -= np.exp(-0.5 * z * z).sum(axis=-1) / (math.sqrt(2.0 * math.pi)
+                                                                * self.sd_counts)
+        return EntryMoments(mean, slope, np.full_like(lam, self.sd_counts), np.zeros_like(lam))
 
     def mean(self, lam) -> np.ndarray:
-        return np.asarray(lam, dtype=float) + ndtr(self._z(lam)).sum(axis=-1)
-
-    def moments(self, lam) -> EntryMoments:
-        z = self._z(lam)
-        lam = np.asarray(lam, dtype=float)
-        density = np.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
-        sd = np.full_like(lam, self.sd_counts)
-        return EntryMoments(lam + ndtr(z).sum(axis=-1),
-                            1.0 - density.sum(axis=-1) / self.sd_counts, sd, np.zeros_like(lam))
+        return self.moments(lam).mean
 
 
 class ObservedModel:

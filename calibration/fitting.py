@@ -86,9 +86,9 @@ def covariance(J: np.ndarray, scale: float) -> np.ndarray:
     w, v = np.linalg.eigh(A)
     tol = np.finfo(float).eps * max(J.shape) * max(float(w.max()) if w.size else 0.0, 0.0) * 10
     inv = np.where(w > tol, 1.0 / np.where(w > tol, w, 1.0), np.inf)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"):       # inf x 0 where a direction is singular
         cov = (v * inv) @ v.T
-    cov = cov * d[:, None] * d[None, :]
+        cov = cov * d[:, None] * d[None, :]
     cov[:, norms == 0] = np.inf
     cov[norms == 0, :] = np.inf
     return cov * scale

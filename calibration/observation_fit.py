@@ -59,20 +59,27 @@ class ClippedReading:
     def __init__(self, sd: float):
         self.sd_counts = float(sd)
 
-    def moments(self, lam) -> EntryMoments:
+    def _near(self, lam):
+        """lam as an array, where the clip bites (lambda within REACH_SD sd of zero), and the
+        standardised distances (1/2 - k - lambda) / sd of those entries to each k."""
         lam = np.asarray(lam, dtype=float)
-        mean, slope = lam.copy(), np.ones_like(lam)
         near = lam < self.REACH_SD * self.sd_counts        # elsewhere the clip never bites
-        if near.any():
-            k = np.arange(1, int(np.ceil(self.REACH_SD * self.sd_counts)) + 2)
-            z = (0.5 - k - lam[near][:, None]) / self.sd_counts
-            mean[near] += ndtr(z).sum(axis=-1)
-            slope[near] -= np.exp(-0.5 * z * z).sum(axis=-1) / (math.sqrt(2.0 * math.pi)
-                                                                * self.sd_counts)
-        return EntryMoments(mean, slope, np.full_like(lam, self.sd_counts), np.zeros_like(lam))
+        k = np.arange(1, int(np.ceil(self.REACH_SD * self.sd_counts)) + 2)
+        return lam, near, (0.5 - k - lam[near][:, None]) / self.sd_counts
 
     def mean(self, lam) -> np.ndarray:
-        return self.moments(lam).mean
+        lam, near, z = self._near(lam)
+        mean = lam.copy()
+        mean[near] += ndtr(z).sum(axis=-1)
+        return mean
+
+    def moments(self, lam) -> EntryMoments:
+        lam, near, z = self._near(lam)
+        mean, slope = lam.copy(), np.ones_like(lam)
+        mean[near] += ndtr(z).sum(axis=-1)
+        slope[near] -= np.exp(-0.5 * z * z).sum(axis=-1) / (math.sqrt(2.0 * math.pi)
+                                                            * self.sd_counts)
+        return EntryMoments(mean, slope, np.full_like(lam, self.sd_counts), np.zeros_like(lam))
 
 
 class ObservedModel:

@@ -31,6 +31,11 @@ from .world import World, load_world
 
 _TWO_PI = 2.0 * math.pi
 IDLE_QUANTUM_S = 0.010   # virtual mode: idle wall time is credited in these steps
+#: virtual mode: a shorter idle is the host's own processing and credits nothing; a longer one
+#: credits the nearest whole number of quanta, so a host's deliberate pause of a round length
+#: (20 ms, 0.1 s) lies mid-way between two credits, not on the edge where the scheduler's
+#: jitter would give one run a quantum more than the next
+IDLE_MIN_S = 0.015
 
 
 def wrap_angle(a: float) -> float:
@@ -204,15 +209,15 @@ class Rig:
         nothing is, it would stand still, and a host that paces its commands (the 2013
         console ignores one within 5 RTC ticks of the last) could not be seen pausing.
         So, with a console whose behaviour depends on those gaps (``gap_sensitive``),
-        idle wall time is credited in whole IDLE_QUANTUM_S steps (shorter pauses, the
-        host's own processing, leave virtual time alone and results reproducible). The
-        rig has been idle since its last activity (a feed or an event) if nothing is
-        pending now.
+        idle wall time is credited as the nearest whole number of IDLE_QUANTUM_S steps, and
+        pauses under IDLE_MIN_S (the host's own processing) leave virtual time alone, so
+        that results are reproducible. The rig has been idle since its last activity (a feed
+        or an event) if nothing is pending now.
         """
         if self._active_wall is not None and self.next_event() is None:
-            steps = (time.monotonic() - self._active_wall) // IDLE_QUANTUM_S
-            if steps > 0:
-                self.advance(steps * IDLE_QUANTUM_S)
+            idle = time.monotonic() - self._active_wall
+            if idle >= IDLE_MIN_S:
+                self.advance(round(idle / IDLE_QUANTUM_S) * IDLE_QUANTUM_S)
 
     def _note_active(self) -> None:
         if self._gap_clock:

@@ -221,8 +221,16 @@ class Droplet2013(DropletPair):
 
     # -- handle_serial_command (serial_handler.c) -------------------------------
 
+    def _tick(self) -> int:
+        return int(self._now * T.RTC_HZ + 1e-9) & 0xFFFFFFFF
+
+    def gap_open(self) -> bool:
+        """Whether a command arriving now would be ignored: fewer than 5 ticks since the last
+        accepted one."""
+        return (self._tick() - self._last_cmd_tick) & 0xFFFFFFFF < T.COMMAND_GAP_TICKS
+
     def _command2013(self, line: bytes) -> None:
-        tick = int(self._now * T.RTC_HZ + 1e-9) & 0xFFFFFFFF
+        tick = self._tick()
         if (tick - self._last_cmd_tick) & 0xFFFFFFFF < T.COMMAND_GAP_TICKS:
             self.ignored += 1
             return

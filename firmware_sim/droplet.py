@@ -111,6 +111,11 @@ class DropletPair:
 
     gap_sensitive = False   # True: the console's behaviour depends on the time between commands
 
+    def gap_open(self) -> bool:
+        """Whether a command arriving now could be turned away for following the last too soon
+        (a ``gap_sensitive`` console's rule); never, here."""
+        return False
+
     def __init__(self, world: World, rng: np.random.Generator, pose: PoseFn):
         self.world = world
         self.rng = rng

@@ -185,7 +185,7 @@ class Rig:
         with self.lock:
             if not self._connected[device]:
                 return False
-            if self._gap_clock:
+            if self._gap_clock and device == "droplet":
                 self._credit_idle()
             # line by line: each line meets the faults of the context it arrives in, after
             # the line before it reached the device, however the transport cut the stream
@@ -203,18 +203,22 @@ class Rig:
             return vanish
 
     def _credit_idle(self) -> None:
-        """Virtual mode: wall seconds the rig sat idle pass in virtual time too.
+        """Virtual mode: the wall seconds a host paused before a Droplet command pass in virtual
+        time too, when they decide what the console does with it.
 
         While something is pending, virtual time jumps ahead of the wall clock; while
         nothing is, it would stand still, and a host that paces its commands (the 2013
-        console ignores one within 5 RTC ticks of the last) could not be seen pausing.
-        So, with a console whose behaviour depends on those gaps (``gap_sensitive``),
-        idle wall time is credited as the nearest whole number of IDLE_QUANTUM_S steps, and
-        pauses under IDLE_MIN_S (the host's own processing) leave virtual time alone, so
-        that results are reproducible. The rig has been idle since its last activity (a feed
-        or an event) if nothing is pending now.
+        console ignores one within 5 RTC ticks of the last) could not be seen pausing. So,
+        with a console whose behaviour depends on those gaps (``gap_sensitive``), a command
+        that would now be turned away (``gap_open``: an instant reply came just before) is
+        preceded by the wall time the rig sat idle since its last activity (a feed or an
+        event), as the nearest whole number of IDLE_QUANTUM_S steps; a pause under
+        IDLE_MIN_S is the host's own processing and credits nothing. Any other pause (a fit
+        between sweeps, a slow write to disk, a drain for quiet) leaves virtual time alone:
+        it changes nothing the rig does, and runs stay reproducible.
         """
-        if self._active_wall is not None and self.next_event() is None:
+        if self._active_wall is not None and self.next_event() is None \
+                and self.droplet.gap_open():
             idle = time.monotonic() - self._active_wall
             if idle >= IDLE_MIN_S:
                 self.advance(round(idle / IDLE_QUANTUM_S) * IDLE_QUANTUM_S)

@@ -206,17 +206,32 @@ class AccountCut:
     The real rig time keeps its own hard limit in the engine; the margin makes this cut come
     first when the account and the real time agree (an uninterrupted process).
 
-    ``charged_before_s``: the account of the calibrate before this run directory."""
+    ``before``: the run directories measured before this one, in order; ``charged``: (the
+    charges of the rounds before this one, as they were planned with (``round_charge_s``,
+    rounded: the same with or without kills), how many rounds, how many of ``before`` they
+    are); the directories after those (earlier parts of this round) count their account, and
+    the limit comes half a ``CHARGE_STEP_S`` earlier for each round charged, so that the
+    rounding cannot take the account's cut past the real time's. None: every directory of
+    ``before`` counts its account."""
 
     def __init__(self, run_dir: Path, kin: Kinematics, points: list, *,
                  before: list[Path], budget_s: float, halt: threading.Event,
                  signal_stop: threading.Event | None = None,
-                 progress: Callable[[Any], None] | None = None) -> None:
+                 progress: Callable[[Any], None] | None = None,
+                 charged: tuple[float, int, int] | None = None) -> None:
         self.run_dir, self.kin, self.halt, self.progress = Path(run_dir), kin, halt, progress
         self.signal_stop = signal_stop
         self.limit_s = budget_s - ACCOUNT_MARGIN_S
         self.plan = _positions(round_plan(points), kin)
-        self.before_s, self.start_from = chain_s(before, kin)
+        if charged is None:
+            self.before_s, self.start_from = chain_s(before, kin)
+        else:
+            rounds_s, rounds, n = charged
+            at = next((p for p in (last_position(d, kin) for d in reversed(before[:n]))
+                       if p is not None), None)
+            own_s, self.start_from = chain_s(before[n:], kin, at)
+            self.before_s = float(rounds_s) + own_s
+            self.limit_s -= rounds * CHARGE_STEP_S / 2
         started = (self.run_dir / "start.json").is_file()
         self.ends = _point_ends(self.run_dir) if started else {}   # earlier sessions' points
         self.ready = _ready_clocks(self.run_dir) if started else {}

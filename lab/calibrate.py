@@ -253,12 +253,14 @@ def measured_rows(out: Path) -> int:
 def _measure(out: Path, k: int, points, *, ports, resume: bool, log, seed, extra,
              rig_clock=None, limit_s: float | None = None, progress=None, rel: str | None = None,
              checkpoint: tuple[Kinematics, float] | None = None,
-             account: tuple[Kinematics, float] | None = None):
+             account: tuple[Kinematics, float, float] | None = None):
     """Measure round ``k`` (or resume it; ``rel``: one of its parts) within ``limit_s`` rig
     seconds: its status, why it stopped ("budget" when the limit stopped it, "thinned" when
     a checkpoint did, else None), and the checkpoint's decision. ``checkpoint``: (the rig's
     kinematics, the budget): project the round's end every few points
-    (``lab.round0.Checkpoint``)."""
+    (``lab.round0.Checkpoint``). ``account``: (the rig's kinematics, the budget, what the
+    rounds before were charged): cut the round where the budget account says
+    (``lab.budget_account.AccountCut``)."""
     d = out / (rel or _rel(k))
     resume = resume and (d / "start.json").is_file()
     if resume:
@@ -283,9 +285,11 @@ def _measure(out: Path, k: int, points, *, ports, resume: bool, log, seed, extra
                 prog = watch
             if account is not None:     # (kinematics, budget): the account's cut
                 halt = threading.Event() if halt is stop else halt
-                prog = AccountCut(d, account[0], points, before=_dirs_before(out, k, rel),
+                before = _dirs_before(out, k, rel)
+                earlier = sum(len(round_dirs(out, i)) for i in range(k))
+                prog = AccountCut(d, account[0], points, before=before,
                                   budget_s=account[1], halt=halt, signal_stop=stop,
-                                  progress=prog)
+                                  progress=prog, charged=(account[2], k, earlier))
                 if resume and prog.crosses():       # decided before a kill: cut again
                     return RunStatus.INTERRUPTED, "budget", None
             res = run_sweep(None if resume else round_plan(points), ports[0], ports[1], d,
@@ -456,7 +460,8 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
             status, cut, decision = _measure(
                 out, k, part["points"], ports=ports, resume=True, log=log, seed=o.get("seed"),
                 extra=extra, rig_clock=rig_clock, limit_s=limit, progress=progress,
-                rel=part["run"] if parts else None, checkpoint=watch, account=(kin, budget))
+                rel=part["run"] if parts else None, checkpoint=watch,
+                account=(kin, budget, sum(charged(r) or 0.0 for r in journal["rounds"][:k])))
             if cut != "thinned":
                 return status, ("budget" if parts and status == RunStatus.COMPLETE else cut)
             nxt = round0.next_part(kin, out, k, rnd, decision,

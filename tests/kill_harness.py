@@ -99,10 +99,21 @@ def differences(a: Path, b: Path,
     return out
 
 
+def _found(out: Path, name: str) -> list[Path]:
+    """Every ``name`` under ``out``, read while the command writes there: a run directory made
+    as a temporary one and renamed can vanish during the walk (walked again then)."""
+    for _ in range(50):
+        try:
+            return list(out.rglob(name))
+        except FileNotFoundError:
+            time.sleep(0.005)
+    return list(out.rglob(name))
+
+
 def _sessions(out: Path) -> int:
     """Sessions started in every run under ``out`` (events.jsonl's session_start lines)."""
     n = 0
-    for ev in out.rglob("events.jsonl"):
+    for ev in _found(out, "events.jsonl"):
         try:
             n += ev.read_text(errors="replace").count('"session_start"')
         except OSError:
@@ -113,7 +124,7 @@ def _sessions(out: Path) -> int:
 def rounds_done(out: Path) -> int:
     """Runs under ``out`` whose stop.json says complete (a calibrate's measured rounds)."""
     n = 0
-    for stop in out.rglob("stop.json"):
+    for stop in _found(out, "stop.json"):
         try:
             n += json.loads(stop.read_text()).get("status") == "complete"
         except (OSError, ValueError):

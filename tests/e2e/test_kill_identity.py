@@ -65,7 +65,9 @@ def test_calibrate_killed_after_its_first_round_and_in_the_next_is_bit_identical
                             moment=rounds_done, finish=False)
     assert landed == 1 and rounds_done(out) == 1
     assert not (out / "runs" / "round-01" / "start.json").exists()    # round 1 not begun
-    assert run_with_kills(first, again, out, 1, 4, cwd=tmp_path, window_s=(0.2, 0.6)) == 1
+    # round 1's session measures its 207 matrices in about 0.9 s of wall time: the kill
+    # comes early enough in it to land there on a fast machine too
+    assert run_with_kills(first, again, out, 1, 4, cwd=tmp_path, window_s=(0.05, 0.25)) == 1
     events = (out / "runs" / "round-01" / "events.jsonl").read_text()
     assert events.count('"session_start"') == 2                       # killed in round 1
     assert rounds_done(out) == rounds_done(ref)

@@ -234,10 +234,22 @@ class _Curve:
         h01 = tt * tt * (3.0 - 2.0 * tt)
         h11 = tt * tt * (tt - 1.0) * h
         D = self._slope_jacobian
-        B = h10[:, None] * D[m] + h11[:, None] * D[m + 1]
+        K = x.size
+        B = np.zeros((u.size, K))
         rows = np.arange(u.size)
-        B[rows, m] += h00
-        B[rows, m + 1] += h01
+        # a knot's slope moves with its own value and its neighbours' only (pchip's rule, its
+        # one-sided ends two knots in), so a point between knots m and m + 1 moves with the
+        # values m - 1 .. m + 2 alone: four gathers, not the (N, K) rows of D
+        for o in range(-1, 3):
+            c = m + o
+            inside = (c >= 0) & (c < K)
+            c = np.clip(c, 0, K - 1)
+            v = h10 * D[m, c] + h11 * D[m + 1, c]
+            if o == 0:
+                v += h00
+            elif o == 1:
+                v += h01
+            B[rows, c] += np.where(inside, v, 0.0)
         return B
 
     # -- the Model interface --------------------------------------------------------------

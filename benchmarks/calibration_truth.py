@@ -25,7 +25,7 @@ R_STEP_CM = 0.4
 REPEATS = 2
 
 
-def _frames(world, truth, rng):
+def calibration_frames(world, truth, rng):
     """The four calibration sweeps of ``truth`` through the world's pipeline (run frames)."""
     from calibration.synthetic import amplitude_poses, emitter_poses, sensor_poses, simulate
     from firmware_sim.sensing import measure_matrix
@@ -100,7 +100,7 @@ def calibration_truth(res: Results, quick: bool = False) -> None:
         world = load_world().with_overrides(over) if over else load_world()
         truth = world_models(world)
         for seed in seeds:
-            frames = _frames(world, truth, np.random.default_rng([seed, k]))
+            frames = calibration_frames(world, truth, np.random.default_rng([seed, k]))
             t0 = time.perf_counter()
             rep = fit_runs(frames, stand_ins=False)
             seconds = time.perf_counter() - t0
@@ -113,7 +113,7 @@ def calibration_truth(res: Results, quick: bool = False) -> None:
         path = resources.files("droplet_data") / "worlds" / name
         world = load_world(path).with_overrides(over) if over else load_world(path)
         truth = world_models(world)
-        frames = _frames(world, truth, np.random.default_rng([seeds[0], 99]))
+        frames = calibration_frames(world, truth, np.random.default_rng([seeds[0], 99]))
         t0 = time.perf_counter()
         rep = fit_runs(frames, stand_ins=False)
         _report(res, f"calibration, {label}", score(rep, truth), None, time.perf_counter() - t0, False)

@@ -339,6 +339,34 @@ def fit(res: Results, quick: bool = False) -> None:
     _scaling(res, "calibration fit", rows, secs, unit="row")
 
 
+def fit_flexible(res: Results, quick: bool = False) -> None:
+    """fit's time with the flexible curves over the paper's families alone (issue 25: at most
+    2x), on the datasheet world's four calibration sweeps through its own firmware pipeline
+    (``benchmarks.calibration_truth.calibration_frames``): the two fits alternated, the median
+    of each over the pairs."""
+    import time
+    from importlib import resources
+
+    from benchmarks.calibration_truth import calibration_frames
+    from benchmarks.observation import world_models
+    from calibration import fit_runs
+    from firmware_sim.world import load_world
+
+    world = load_world(resources.files("droplet_data") / "worlds" / "droplet-datasheet.toml")
+    frames = calibration_frames(world, world_models(world), np.random.default_rng(25))
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(1 if quick else 3):
+        for flexible in (True, False):
+            t0 = time.perf_counter()
+            fit_runs(frames, stand_ins=True, flexible=flexible)
+            times[flexible].append(time.perf_counter() - t0)
+    flex, fam = (float(np.median(times[k])) for k in (True, False))
+    n = sum(len(f) for f in frames)
+    res.add(f"calibration fit with the flexible curves, datasheet world, {n} matrices", flex, "s")
+    res.add(f"calibration fit, the families alone (--no-flexible), same {n} matrices", fam, "s")
+    res.add("calibration fit: flexible / families alone", flex / fam, "x", "<= 2", flex / fam <= 2.0)
+
+
 # --- droplet-rig reproduce at the paper's counts -----------------------------------------------
 
 def _tree_rss_bytes(root: int) -> int:
@@ -470,6 +498,7 @@ SECTIONS = {
     "sweep": sweep,
     "sweep-scaling": sweep_scaling,
     "fit": fit,
+    "fit-flexible": fit_flexible,
     "reproduce": reproduce,
     "observation": observation_targets,
     "calibration-truth": calibration_truth,

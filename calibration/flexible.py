@@ -133,13 +133,15 @@ class RoughnessPrior:
         return out if samples is not None else np.concatenate([out, self._prior(theta)])
 
     def jacobian(self, theta):
-        J = self.model.jacobian(theta)
-        P = np.zeros((self.extra_y.size, J.shape[1]))
+        n = self.extra_y.size
+        J = self.model.jacobian(theta, pad=n)
+        P = J[J.shape[0] - n:]
+        P[...] = 0.0
         k = 0
         for sl, D, _ in self.rows:
             P[k:k + D.shape[0], sl] = D
             k += D.shape[0]
-        return np.vstack([J, P])
+        return J
 
 
 def position_folds(samples, k: int = FOLDS, seed: int = FOLD_SEED):

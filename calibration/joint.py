@@ -57,6 +57,9 @@ class JointModel:
         self.fixed_units = fixed_units or Units.identity(self.n)
         self.offset_gauge = offset_gauge
         self._layout()
+        # the factors at the last parameter vector on the fitted samples: a solver asks for the
+        # residuals and then the Jacobian at one point, and both start from these
+        self._last: tuple[bytes, tuple] | None = None
 
     # -- parameter layout ---------------------------------------------------------------
 
@@ -121,6 +124,18 @@ class JointModel:
     # -- evaluation --------------------------------------------------------------------
 
     def _factors(self, theta, s: Samples):
+        """(S, E, A, alpha, beta, g h, S(alpha), E(beta), A(r)) of every entry of ``s`` at
+        ``theta`` (read-only: those of the fitted samples are kept for the next call)."""
+        if s is self.samples:
+            key = np.asarray(theta, dtype=float).tobytes()
+            if self._last is not None and self._last[0] == key:
+                return self._last[1]
+            out = self._factors_of(theta, s)
+            self._last = (key, out)
+            return out
+        return self._factors_of(theta, s)
+
+    def _factors_of(self, theta, s: Samples):
         S, E, A = self.models(theta)
         u = self.units(theta)
         alpha = wrap_angle(s.alpha0 - u.sensor_offset_rad[s.i])
@@ -143,47 +158,55 @@ class JointModel:
         *_, gh, sv, ev, av = self._factors(theta, s)
         return gh * sv * ev * av
 
-    def jacobian(self, theta) -> np.ndarray:
-        """d lambda / d theta, shape (N, P)."""
+    def jacobian(self, theta, pad: int = 0) -> np.ndarray:
+        """d lambda / d theta, shape (N, P); ``pad`` rows more below, left for the caller to
+        fill (a prior's pseudo-entries), so that the largest array of a fit is made once."""
         th = np.asarray(theta, dtype=float)
         s = self.samples
         S, E, A, alpha, beta, gh, sv, ev, av = self._factors(th, s)
         lam = gh * sv * ev * av
-        J = np.empty((s.y.size, th.size))
+        N = s.y.size
+        J = np.empty((N + pad, th.size), order="F")
+        Jn = J[:N]
 
-        def dfactor(comp, key, x, base, sel=None):
+        def fill(comp, key, x, base, weight, sel=None):
+            """The columns of component ``comp`` (its factor ``base`` at ``x``), times the
+            other factors ``weight``, into J (rows ``sel`` only, the others 0)."""
             sl = self.slices[key]
             vals = th[sl]
             xs = x if sel is None else x[sel]
             if hasattr(comp, "param_jacobian"):      # a flexible curve: every column at once
-                return sl, comp.param_jacobian(vals, xs).T
-            cols = []
-            for k in range(vals.size):
-                h = 1e-6 * max(1.0, abs(vals[k]))
-                v = vals.copy()
-                v[k] += h
-                cols.append((np.real(comp.build(v)(xs)) - base) / h)
-            return sl, cols
+                block = comp.param_jacobian(vals, xs)
+            else:
+                block = np.empty((xs.size, vals.size))
+                for k in range(vals.size):
+                    h = 1e-6 * max(1.0, abs(vals[k]))
+                    v = vals.copy()
+                    v[k] += h
+                    block[:, k] = (np.real(comp.build(v)(xs)) - base) / h
+            if sel is None:
+                np.multiply(block, weight[:, None], out=Jn[:, sl])
+            else:
+                Jn[:, sl] = 0.0
+                Jn[sel, sl] = block * weight[sel][:, None]
 
-        sl, cols = dfactor(self.sensor, "sensor", alpha, sv)
-        for k, c in enumerate(cols):
-            J[:, sl.start + k] = gh * c * ev * av
-        sl, cols = dfactor(self.emitter, "emitter", beta, ev)
-        for k, c in enumerate(cols):
-            J[:, sl.start + k] = gh * sv * c * av
+        fill(self.sensor, "sensor", alpha, sv, gh * ev * av)
+        fill(self.emitter, "emitter", beta, ev, gh * sv * av)
+        gsv = gh * sv * ev
         for p, comp in self.amplitudes.items():
             sel = s.power == p
-            sl, cols = dfactor(comp, f"amplitude.{p}", s.r, av[sel], sel)
-            for k, c in enumerate(cols):
-                J[:, sl.start + k] = 0.0
-                J[sel, sl.start + k] = (gh * sv * ev)[sel] * c
+            fill(comp, f"amplitude.{p}", s.r, av[sel], gsv, sel)
         if self.fit_units:
             m = self.n - 1
             last_i = s.i == m
             last_j = s.j == m
-            for k in range(m):
-                J[:, self.slices["log_g"].start + k] = lam * ((s.i == k) ^ last_i) * np.where(last_i, -1.0, 1.0)
-                J[:, self.slices["log_h"].start + k] = lam * ((s.j == k) ^ last_j) * np.where(last_j, -1.0, 1.0)
+            # d lambda / d log g_k: lambda at sensor k's entries, -lambda at the last sensor's
+            # (whose log gain is minus the others' sum), 0 elsewhere; the same for log h_k
+            for key, unit, last in (("log_g", s.i, last_i), ("log_h", s.j, last_j)):
+                start = self.slices[key].start
+                signed = np.where(last, -lam, lam)
+                for k in range(m):
+                    Jn[:, start + k] = signed * ((unit == k) | last)
             h = 1e-5
             dS = (np.real(S(alpha + h)) - np.real(S(alpha - h))) / (2 * h)
             dE = (np.real(E(beta + h)) - np.real(E(beta - h))) / (2 * h)
@@ -192,9 +215,10 @@ class JointModel:
                                            ("e_offset", -gh * sv * dE * av, s.j, last_j)):
                 start = self.slices[key].start
                 if self.offset_gauge == "mean-zero":
+                    signed = np.where(last, -d_off, d_off)
                     for k in range(m):
-                        J[:, start + k] = d_off * ((unit == k) ^ last) * np.where(last, -1.0, 1.0)
+                        Jn[:, start + k] = signed * ((unit == k) | last)
                 else:
                     for k in range(self.n):
-                        J[:, start + k] = d_off * (unit == k)
+                        Jn[:, start + k] = d_off * (unit == k)
         return J

@@ -94,10 +94,10 @@ class ObservedModel:
     def predict(self, theta, samples=None) -> np.ndarray:
         return self.observation.mean(self.joint.predict(theta, samples))
 
-    def jacobian(self, theta) -> np.ndarray:
+    def jacobian(self, theta, pad: int = 0) -> np.ndarray:
         lam = self.joint.predict(theta)
-        J = self.joint.jacobian(theta)
-        J *= self.observation.moments(lam).mean_slope[:, None]
+        J = self.joint.jacobian(theta, pad)
+        J[:lam.size] *= self.observation.moments(lam).mean_slope[:, None]
         return J
 
     # the joint model's own views, for the code that reads factors and units off a fit

@@ -558,11 +558,13 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
     try:
         final = _fit(out, n, stand_ins=True, observation=observation, log=log)
         state = fitted_state(final, *cands)
+        # written only if it loads back: a family fitted to too little data can have branches
+        # that never meet (no breakpoint), and such a models.json could not be read
+        save_models(final, out / MODELS, force=True)
     except (ValueError, IndexError, ArithmeticError, np.linalg.LinAlgError) as exc:
         if journal.get("stopped") != "budget":
             raise
         raise _too_little(budget, n - 1, out, exc) from exc
-    save_models(final, out / MODELS, force=True)
     if opts.mount is not None:          # which pair this calibration is of (fleet calibrate)
         doc = json.loads((out / MODELS).read_text())
         doc["robots"] = {"rx": int(opts.mount[0]), "tx": int(opts.mount[1])}

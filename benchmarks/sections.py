@@ -364,7 +364,8 @@ def fit_flexible(res: Results, quick: bool = False) -> None:
     n = sum(len(f) for f in frames)
     res.add(f"calibration fit with the flexible curves, datasheet world, {n} matrices", flex, "s")
     res.add(f"calibration fit, the families alone (--no-flexible), same {n} matrices", fam, "s")
-    res.add("calibration fit: flexible / families alone", flex / fam, "x", "<= 2", flex / fam <= 2.0)
+    ratio = flex / fam
+    res.add("calibration fit: flexible / families alone", ratio, "x", "<= 2", ratio <= 2.0)
 
 
 # --- droplet-rig reproduce at the paper's counts -----------------------------------------------

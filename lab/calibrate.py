@@ -283,7 +283,7 @@ def _measure(out: Path, k: int, points, *, ports, resume: bool, log, seed, extra
                     checkpoint[0], points, budget_s=checkpoint[1], halt=halt, signal_stop=stop,
                     spent_before_s=rig_time_s(out, k + 1), progress=progress)
                 prog = watch
-            if account is not None:     # (kinematics, budget): the account's cut
+            if account is not None:     # (kinematics, budget, charged before): the account's cut
                 halt = threading.Event() if halt is stop else halt
                 before = _dirs_before(out, k, rel)
                 earlier = sum(len(round_dirs(out, i)) for i in range(k))

@@ -31,10 +31,10 @@ from .world import World, load_world
 
 _TWO_PI = 2.0 * math.pi
 IDLE_QUANTUM_S = 0.010   # virtual mode: idle wall time is credited in these steps
-#: virtual mode: a shorter idle is the host's own processing and credits nothing; a longer one
-#: credits the nearest whole number of quanta, so a host's deliberate pause of a round length
-#: (20 ms, 0.1 s) lies mid-way between two credits, not on the edge where the scheduler's
-#: jitter would give one run a quantum more than the next
+#: virtual mode: a shorter idle before a command the 5-tick rule would turn away is the host's
+#: own processing and credits nothing; a longer one credits the nearest whole number of quanta,
+#: so a host's deliberate pause of a round length (20 ms) lies mid-way between two credits, not
+#: on the edge where the scheduler's jitter would give one run a quantum more than the next
 IDLE_MIN_S = 0.015
 
 

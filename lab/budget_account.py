@@ -94,6 +94,13 @@ def last_position(run_dir: str | Path, kin: Kinematics) -> MachinePos | None:
     return plan_positions(run_dir, kin)[max(done)][0] if done else None
 
 
+def left_at(dirs: list[Path], kin: Kinematics) -> MachinePos | None:
+    """Where the last of ``dirs`` (measured one after another) to measure anything left the
+    gantry (None: none did)."""
+    return next((p for p in (last_position(d, kin) for d in reversed(dirs)) if p is not None),
+                None)
+
+
 def _ready_clocks(run_dir: Path) -> dict[str, float]:
     out: dict[str, float] = {}
     for e in read_events(run_dir):
@@ -181,8 +188,7 @@ def chain_s(dirs: list[Path], kin: Kinematics, start_from: MachinePos | None = N
 def round_charge_s(before: list[Path], dirs: list[Path], kin: Kinematics) -> float:
     """A round's charge for planning: ``chain_s`` of its run directories ``dirs``, the first
     homing from where ``before`` (every earlier round's directories, in order) left it."""
-    at = next((p for p in (last_position(d, kin) for d in reversed(before)) if p is not None),
-              None)
+    at = left_at(before, kin)
     return CHARGE_STEP_S * round(chain_s(dirs, kin, at)[0] / CHARGE_STEP_S)
 
 
@@ -227,9 +233,7 @@ class AccountCut:
             self.before_s, self.start_from = chain_s(before, kin)
         else:
             rounds_s, rounds, n = charged
-            at = next((p for p in (last_position(d, kin) for d in reversed(before[:n]))
-                       if p is not None), None)
-            own_s, self.start_from = chain_s(before[n:], kin, at)
+            own_s, self.start_from = chain_s(before[n:], kin, left_at(before[:n], kin))
             self.before_s = float(rounds_s) + own_s
             self.limit_s -= rounds * CHARGE_STEP_S / 2
         started = (self.run_dir / "start.json").is_file()

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import threading
 import time
 from dataclasses import dataclass
@@ -77,26 +76,6 @@ GREEDY_STEPS = 100            # picks a round (the block of repeats follows from
 
 
 # -- durations and precisions -----------------------------------------------------------
-
-_DURATION = re.compile(r"^(?:(\d+(?:\.\d+)?)h)?(?:(\d+(?:\.\d+)?)m)?(?:(\d+(?:\.\d+)?)s)?$")
-
-
-def parse_duration(text: str) -> float:
-    """``45m``, ``2h``, ``1h30m``, ``5400s`` (or plain seconds) -> seconds (> 0)."""
-    t = str(text).strip().lower().replace(" ", "")
-    m = _DURATION.match(t)
-    if t and re.fullmatch(r"\d+(?:\.\d+)?", t):
-        v = float(t)
-    elif t and m and any(m.groups()):
-        h, mi, s = (float(g) if g else 0.0 for g in m.groups())
-        v = 3600 * h + 60 * mi + s
-    else:
-        raise InputError(f"--budget: expected a duration such as 45m, 2h, 1h30m or 5400s, "
-                         f"got {text!r}")
-    if not v > 0:
-        raise InputError(f"--budget: must be > 0, got {text!r}")
-    return v
-
 
 def parse_precision(text: str) -> float:
     """``0.25%`` or ``0.0025`` -> a fraction of the peak in (0, 1)."""

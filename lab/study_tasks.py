@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from analysis.durations import parse_duration
+
 NOISE_AT_COUNTS = 50.0
 #: the estimate method's defaults: poses a range, the ranges (cm), the power byte
 ESTIMATE_DEFAULTS = {"n_poses": 200, "ranges_cm": [14.0, 20.0, 26.0], "power": 255}
@@ -39,7 +41,7 @@ def _kinematics():
 
 def budget_seconds(budget: str, kin=None) -> float:
     """``0.1x``: that share of the paper protocol's dry-run rig time; else a duration
-    (``lab.calibrate.parse_duration``: ``90s``, ``6m``, ``1.5h``)."""
+    (``analysis.durations.parse_duration``: ``90s``, ``6m``, ``1.5h``)."""
     from lab import calibrate as dp
 
     text = str(budget).strip()
@@ -48,7 +50,7 @@ def budget_seconds(budget: str, kin=None) -> float:
         if not share > 0:
             raise ValueError(f"budget {budget!r}: the share must be > 0")
         return share * dp.paper_protocol_s(kin or _kinematics())
-    return dp.parse_duration(text)
+    return parse_duration(text)
 
 
 def calibration_errors(report, truth) -> dict:

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from analysis.durations import format_duration
+from analysis.durations import format_duration, parse_duration
 from analysis.errors import InputError
 from lab import stopping
 from lab.outputs import check_writable, refuse_inside_output
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.config import RigConfig
     from rig.kinematics import Kinematics
 
-    budget = dp.parse_duration(args.budget) if args.budget is not None else None
+    budget = parse_duration(args.budget) if args.budget is not None else None
     target = dp.parse_precision(args.target) if args.target is not None else None
     cfg = RigConfig()
     kin = Kinematics(cfg.mount, cfg.gantry.settings)

@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     if args.verb == "report":
         return _report(args)
     from lab import fleet as lf
-    from lab.calibrate import parse_duration
+    from analysis.durations import parse_duration
     from lab.rigs import check_rig_options
     if not args.out:
         raise InputError("give --out FLEETDIR")
@@ -94,10 +94,7 @@ def run(args: argparse.Namespace) -> int:
     if not Path(args.models).is_file():
         raise InputError(f"{args.models}: no such models file")
     robots = parse_robots(args.robots)
-    try:
-        budget = parse_duration(args.budget_per_robot)
-    except InputError as exc:
-        raise InputError(str(exc).replace("--budget", "--budget-per-robot")) from None
+    budget = parse_duration(args.budget_per_robot, "--budget-per-robot")
     check_rig_options(emulate=args.emulate, gantry=args.gantry, droplet=args.droplet,
                       world=args.world, seed=args.seed)
     ref = None

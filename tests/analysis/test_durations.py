@@ -1,11 +1,13 @@
-"""analysis.durations.format_duration: one formatter for every command and the report."""
+"""analysis.durations: one formatter for every command and the report (format_duration), one
+parser for every command-line budget (parse_duration)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from analysis.durations import format_duration
+from analysis.durations import format_duration, parse_duration
+from analysis.errors import InputError
 from rig import plans
 
 
@@ -24,3 +26,20 @@ def test_formats(seconds, text):
 
 def test_the_plans_use_the_same_formatter():
     assert plans.format_duration is format_duration
+
+
+@pytest.mark.parametrize("text,seconds", [("45m", 2700), ("2h", 7200), ("1h30m", 5400),
+                                          ("5400s", 5400), ("90", 90), ("1.5h", 5400)])
+def test_budget_parsing(text, seconds):
+    assert parse_duration(text) == pytest.approx(seconds)
+
+
+@pytest.mark.parametrize("text", ["", "soon", "-5m", "0s", "5x", "m", "1h-3m"])
+def test_bad_budgets_are_input_errors(text):
+    with pytest.raises(InputError, match="--budget"):
+        parse_duration(text)
+
+
+def test_a_bad_duration_names_the_option_it_came_from():
+    with pytest.raises(InputError, match="^--budget-per-robot: expected a duration"):
+        parse_duration("soon", "--budget-per-robot")

@@ -240,19 +240,6 @@ def test_sensor_facing_away_carries_nothing():
     assert s.n_entries == 36
 
 
-@pytest.mark.parametrize("text,seconds", [("45m", 2700), ("2h", 7200), ("1h30m", 5400),
-                                          ("5400s", 5400), ("90", 90), ("1.5h", 5400)])
-def test_budget_parsing(text, seconds):
-    assert dp.parse_duration(text) == pytest.approx(seconds)
-
-
-@pytest.mark.parametrize("text", ["", "soon", "-5m", "0s", "5x", "m", "1h-3m"])
-def test_bad_budgets_are_input_errors(text):
-    from analysis.errors import InputError
-    with pytest.raises(InputError, match="--budget"):
-        dp.parse_duration(text)
-
-
 @pytest.mark.parametrize("text,value", [("0.25%", 0.0025), ("0.01", 0.01)])
 def test_target_parsing(text, value):
     assert dp.parse_precision(text) == pytest.approx(value)

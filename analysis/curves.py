@@ -30,6 +30,16 @@ from analysis.errors import InputError
 MIN_KNOTS = 4
 
 
+def band_dense(c: np.ndarray, V: np.ndarray, K: int) -> np.ndarray:
+    """The (N, K) matrix of a band (a curve's ``value_band``): row n holds V[n] at columns c[n]
+    (a column met twice in a row holds the sum)."""
+    B = np.zeros((c.shape[0], K))
+    rows = np.arange(c.shape[0])
+    for k in range(c.shape[1]):
+        B[rows, c[:, k]] += V[:, k]
+    return B
+
+
 def pchip_slopes(x: np.ndarray, y: np.ndarray, flat_ends: bool) -> np.ndarray:
     """PCHIP's knot slopes (scipy's rule) for values y (..., K) at knots x (K,): the weighted
     harmonic mean of the secants inside, zero at a local extremum; at the ends the one-sided
@@ -222,8 +232,25 @@ class _Curve:
         D = self._slopes(Y)
         return ((D[:K] - D[K:]) / (2.0 * step[:, None])).T
 
-    def _basis(self, u):
-        """(N, K): d f / d value_k at internal abscissae u inside the knots (clipped)."""
+    @cached_property
+    def _band_tables(self):
+        """Per interval m (K - 1 rows): the knots m - 1 .. m + 2 (clipped to the ends) and the
+        rows m and m + 1 of the slopes' Jacobian at them (0 where a knot is off an end).
+
+        A knot's slope moves with its own value and its neighbours' only (pchip's rule, its
+        one-sided ends two knots in), so a point between knots m and m + 1 moves with the values
+        m - 1 .. m + 2 alone, whatever K."""
+        D = self._slope_jacobian
+        K = D.shape[0]
+        m = np.arange(K - 1)[:, None]
+        band = m + np.arange(-1, 3)[None, :]
+        inside = (band >= 0) & (band < K)
+        c = np.clip(band, 0, K - 1)
+        return c, np.where(inside, D[m, c], 0.0), np.where(inside, D[m + 1, c], 0.0)
+
+    def _band(self, u):
+        """(c, V), each (N, 4): the knots c a point at internal abscissa u (clipped to the knots)
+        moves with (``_band_tables``), and d f / d value there (0 where c was clipped)."""
         x = self.x
         m = np.clip(np.searchsorted(x, u, side="right") - 1, 0, x.size - 2)
         t = u - x[m]
@@ -233,24 +260,16 @@ class _Curve:
         h10 = tt * (1.0 - tt) ** 2 * h
         h01 = tt * tt * (3.0 - 2.0 * tt)
         h11 = tt * tt * (tt - 1.0) * h
-        D = self._slope_jacobian
-        K = x.size
-        B = np.zeros((u.size, K))
-        rows = np.arange(u.size)
-        # a knot's slope moves with its own value and its neighbours' only (pchip's rule, its
-        # one-sided ends two knots in), so a point between knots m and m + 1 moves with the
-        # values m - 1 .. m + 2 alone: four gathers, not the (N, K) rows of D
-        for o in range(-1, 3):
-            c = m + o
-            inside = (c >= 0) & (c < K)
-            c = np.clip(c, 0, K - 1)
-            v = h10 * D[m, c] + h11 * D[m + 1, c]
-            if o == 0:
-                v += h00
-            elif o == 1:
-                v += h01
-            B[rows, c] += np.where(inside, v, 0.0)
-        return B
+        c, left, right = self._band_tables      # (take: a row gather, far faster than [m])
+        V = h10[:, None] * left.take(m, axis=0)         # the Hermite slopes' part, then the values'
+        V += h11[:, None] * right.take(m, axis=0)
+        V[:, 1] += h00
+        V[:, 2] += h01
+        return c.take(m, axis=0), V
+
+    def value_jacobian(self, x) -> np.ndarray:
+        """d f(x) / d value_k, shape (N, K), for real x of shape (N,) (``value_band``, dense)."""
+        return band_dense(*self.value_band(x), self.x.size)
 
     # -- the Model interface --------------------------------------------------------------
 
@@ -306,9 +325,10 @@ class AngularCurve(_Curve):
             a = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
         return self._cubic(a)
 
-    def value_jacobian(self, a) -> np.ndarray:
-        """d f(a) / d value_k, shape (N, K), for real a (rad) of shape (N,)."""
-        return self._basis(self._fold(np.asarray(a, dtype=float).reshape(-1)))
+    def value_band(self, a):
+        """d f(a) / d value_k as a band (``_band``: knots c and slopes V, each (N, 4)), for real a
+        (rad) of shape (N,)."""
+        return self._band(self._fold(np.asarray(a, dtype=float).reshape(-1)))
 
 
 class AmplitudeCurve(_Curve):
@@ -354,16 +374,17 @@ class AmplitudeCurve(_Curve):
             s = np.where(beyond, -2.0 * self.y[-1] * q / np.where(beyond, r, 1.0), s)
         return v, s
 
-    def value_jacobian(self, r) -> np.ndarray:
-        """d A(r) / d value_k, shape (N, K), for real r (cm) of shape (N,)."""
+    def value_band(self, r):
+        """d A(r) / d value_k as a band (``_band``: knots c and slopes V, each (N, 4)), for real r
+        (cm) of shape (N,); beyond the last knot, (r_last / r)^2 on the last value alone."""
         r = np.asarray(r, dtype=float).reshape(-1)
         x = self.x
-        B = self._basis(np.clip(r, x[0], x[-1]))
+        c, V = self._band(np.clip(r, x[0], x[-1]))
         beyond = r > x[-1]
         if beyond.any():
-            B[beyond] = 0.0
-            B[beyond, -1] = (x[-1] / r[beyond]) ** 2
-        return B
+            V[beyond] = 0.0
+            V[beyond, 2] = (x[-1] / r[beyond]) ** 2     # the band's third knot: the last one
+        return c, V
 
     def inverse(self, lam):
         """r (cm) for intensity lam: the decreasing curve inverted (bisection on the cubic

@@ -219,6 +219,17 @@ def knot_support(knots, x) -> np.ndarray:
     return np.searchsorted(xs, hi, side="right") - np.searchsorted(xs, lo, side="left")
 
 
+def _column_major(out: np.ndarray) -> tuple[np.ndarray, int]:
+    """(flat, ld): a 1-D view of a column-major block ``out``, its columns ``ld`` elements apart
+    (a block of a larger array's columns), so that out[i, j] is flat[j * ld + i]."""
+    if out.strides[0] != out.itemsize or out.strides[1] % out.itemsize:
+        raise ValueError("the Jacobian block must be column-major")
+    ld = out.strides[1] // out.itemsize
+    n, k = out.shape
+    return np.lib.stride_tricks.as_strided(out, shape=((k - 1) * ld + n,),
+                                           strides=(out.itemsize,)), ld
+
+
 @dataclass(frozen=True)
 class CurveComponent:
     """A factor of eq. 4 as a flexible curve (``analysis.curves``): the knots fixed, their values
@@ -282,9 +293,49 @@ class CurveComponent:
 
     def param_jacobian(self, values, x) -> np.ndarray:
         """d factor(x) / d free parameters, (N, P), for real x (rad or cm) of shape (N,)."""
-        B = self.build(values).value_jacobian(x)
-        B = B[:, 1:] if self.power is None else np.cumsum(B, axis=1)   # value_k: every d_m, m >= k
-        return B[:, np.asarray(self.free_mask, dtype=bool)]
+        x = np.asarray(x, dtype=float).reshape(-1)
+        out = np.zeros((x.size, len(self.free)), order="F")
+        self.jacobian_into(values, x, np.ones(x.size), out)
+        return out
+
+    @cached_property
+    def _free_column(self) -> np.ndarray:
+        """Knot index -> its free parameter's column, -1 where held (S and E: knot 0 too)."""
+        col = np.full(len(self.knots), -1, dtype=np.intp)
+        free = np.flatnonzero(np.asarray(self.free_mask, dtype=bool))
+        col[free + (1 if self.power is None else 0)] = np.arange(free.size)
+        return col
+
+    def jacobian_into(self, values, x, weight, out, rows=None) -> None:
+        """``weight * d factor(x) / d free parameters`` into ``out``, a column-major block (rows
+        by the free parameters: its rows ``rows`` hold x's in order, its other rows 0; all rows
+        when None). Written from the curve's band (``value_band``): S and E move with four knots
+        a point; A_p's value_k is the sum of d_k, d_{k+1}, .., so d A / d d_m is the running sum
+        of the band up to knot m (the whole band's from its last knot on)."""
+        c, V = self.build(values).value_band(x)
+        col = self._free_column
+        rows = np.arange(c.shape[0]) if rows is None else np.asarray(rows)
+        out[...] = 0.0
+        if out.shape[1] == 0:
+            return
+        flat, ld = _column_major(out)
+        if self.power is None:
+            for k in range(c.shape[1]):
+                j = col[c[:, k]]
+                keep = j >= 0
+                if k == c.shape[1] - 1:           # the last knot's clipped repeat (0) stays out
+                    keep &= c[:, k] != c[:, k - 1]
+                flat[j[keep] * ld + rows[keep]] = V[keep, k] * weight[keep]
+            return
+        partial = np.cumsum(V, axis=1)
+        last = c[:, -1]
+        total = partial[:, -1] * weight
+        for m in np.flatnonzero(col >= 0):      # from the band's last knot on: the whole band
+            flat[col[m] * ld + rows] = np.where(last < m, total, 0.0)
+        for k in range(c.shape[1]):             # inside it, in order: its running sum (a knot
+            j = col[c[:, k]]                    # clipped at an end repeats its neighbour's sum)
+            keep = j >= 0
+            flat[j[keep] * ld + rows[keep]] = partial[keep, k] * weight[keep]
 
     def with_start(self, values) -> "CurveComponent":
         return CurveComponent(self.role, self.knots, tuple(self._full(values)), self.free_mask,

@@ -113,16 +113,15 @@ def fit_least_squares(model, y: np.ndarray, weight_sd: np.ndarray, x0=None, loss
         return (y - model.predict(th)) / w
 
     held = []    # one (N, P) buffer for every Jacobian: scipy keeps a reference to the first
+    minus_w = -w[:, None]
 
     def jac(th):
         J = model.jacobian(th)
-        np.divide(J, w[:, None], out=J)        # in place: the Jacobian is the fit's largest array
-        np.negative(J, out=J)
+        if held and held[0].shape == J.shape:     # weighted and negated on its way in: one pass
+            return np.divide(J, minus_w, out=held[0])
+        np.divide(J, minus_w, out=J)            # in place: the Jacobian is the fit's largest array
         if not held:
             held.append(J)
-        elif held[0].shape == J.shape:
-            held[0][...] = J
-            return held[0]
         return J
 
     if (y.size * start.size >= LEAN_ELEMENTS if lean is None else lean) and loss in LOSSES:

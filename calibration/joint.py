@@ -175,15 +175,16 @@ class JointModel:
             sl = self.slices[key]
             vals = th[sl]
             xs = x if sel is None else x[sel]
-            if hasattr(comp, "param_jacobian"):      # a flexible curve: every column at once
-                block = comp.param_jacobian(vals, xs)
-            else:
-                block = np.empty((xs.size, vals.size))
-                for k in range(vals.size):
-                    h = 1e-6 * max(1.0, abs(vals[k]))
-                    v = vals.copy()
-                    v[k] += h
-                    block[:, k] = (np.real(comp.build(v)(xs)) - base) / h
+            if hasattr(comp, "jacobian_into"):       # a flexible curve: straight from its band
+                comp.jacobian_into(vals, xs, weight if sel is None else weight[sel], Jn[:, sl],
+                                   None if sel is None else np.flatnonzero(sel))
+                return
+            block = np.empty((xs.size, vals.size))
+            for k in range(vals.size):
+                h = 1e-6 * max(1.0, abs(vals[k]))
+                v = vals.copy()
+                v[k] += h
+                block[:, k] = (np.real(comp.build(v)(xs)) - base) / h
             if sel is None:
                 np.multiply(block, weight[:, None], out=Jn[:, sl])
             else:

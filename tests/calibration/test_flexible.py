@@ -211,3 +211,31 @@ def test_full_sweeps_predict_within_one_percent_of_the_peak():
     report = fit_runs(frames, stand_ins=False)
     assert set(report.model_choice.chosen.values()) == {"flexible"}
     assert worst_error(report.models, truth, n=4000) < 0.012
+
+
+@pytest.mark.parametrize("role", ["sensor", "amplitude"])
+def test_jacobian_into_writes_the_weighted_block_at_its_rows_only(role):
+    """The block a joint fit writes (rows of one power, inside a padded column-major
+    Jacobian) is param_jacobian's, times the weights, at those rows, and 0 at the others."""
+    m = ModelSet.published()
+    rng = np.random.default_rng(3)
+    if role == "sensor":
+        x = rng.uniform(-np.pi / 2, np.pi / 2, 3000)
+        c = curve_component_like(m.sensor_model, "sensor", x)
+        assert not all(c.free_mask)                   # held knots drop out of the block
+    else:
+        x = rng.uniform(6.0, 34.0, 3000)
+        c = curve_component_like(m.amplitude_models[255], "amplitude", x, 255)
+    v = np.asarray(c.start) * rng.uniform(0.8, 1.2, len(c.start))
+    rows = np.sort(rng.choice(5000, x.size, replace=False))
+    w = rng.uniform(0.5, 2.0, x.size)
+    J = np.full((5000 + 7, len(v) + 3), np.nan, order="F")        # 7 pad rows, 3 other columns
+    c.jacobian_into(v, x, w, J[:5000, 2:2 + len(v)], rows)
+    block = J[:5000, 2:2 + len(v)]
+    assert np.array_equal(block[rows], c.param_jacobian(v, x) * w[:, None])
+    others = np.ones(5000, dtype=bool)
+    others[rows] = False
+    assert np.all(block[others] == 0.0)
+    assert np.isnan(J[5000:]).all() and np.isnan(J[:, :2]).all() and np.isnan(J[:, 2 + len(v):]).all()
+    with pytest.raises(ValueError, match="column-major"):
+        c.jacobian_into(v, x, w, np.zeros((x.size, len(v))), None)

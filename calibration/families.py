@@ -314,12 +314,12 @@ class CurveComponent:
         of the band up to knot m (the whole band's from its last knot on)."""
         c, V = self.build(values).value_band(x)
         col = self._free_column
-        rows = np.arange(c.shape[0]) if rows is None else np.asarray(rows)
-        out[...] = 0.0
         if out.shape[1] == 0:
             return
         flat, ld = _column_major(out)
         if self.power is None:
+            out[...] = 0.0
+            rows = np.arange(c.shape[0]) if rows is None else np.asarray(rows)
             for k in range(c.shape[1]):
                 j = col[c[:, k]]
                 keep = j >= 0
@@ -328,10 +328,17 @@ class CurveComponent:
                 flat[j[keep] * ld + rows[keep]] = V[keep, k] * weight[keep]
             return
         partial = np.cumsum(V, axis=1)
-        last = c[:, -1]
-        total = partial[:, -1] * weight
+        last, total = c[:, -1], partial[:, -1] * weight
+        if rows is None:
+            rows = np.arange(c.shape[0])
+        else:                                   # whole columns: the other rows' total is 0
+            rows = np.asarray(rows)
+            last_all = np.zeros(out.shape[0], dtype=np.intp)
+            total_all = np.zeros(out.shape[0])
+            last_all[rows], total_all[rows] = last, total
+            last, total = last_all, total_all
         for m in np.flatnonzero(col >= 0):      # from the band's last knot on: the whole band
-            flat[col[m] * ld + rows] = np.where(last < m, total, 0.0)
+            np.multiply(total, last < m, out=out[:, col[m]])
         for k in range(c.shape[1]):             # inside it, in order: its running sum (a knot
             j = col[c[:, k]]                    # clipped at an end repeats its neighbour's sum)
             keep = j >= 0

@@ -96,9 +96,11 @@ def covariance(J: np.ndarray, scale: float) -> np.ndarray:
 
 def fit_least_squares(model, y: np.ndarray, weight_sd: np.ndarray, x0=None, loss: str = "linear",
                       f_scale: float = 1.0, max_nfev: int = 200, extra_params: int = 0,
-                      lean: bool | None = None) -> FitResult:
+                      lean: bool | None = None, gain_tol: float = 0.0) -> FitResult:
     """Fit ``model`` (predict, jacobian, names, x0, lower, upper) to counts ``y`` with sd ``weight_sd``;
-    ``lean``: True or False forces the solver (None: by the Jacobian's size, LEAN_ELEMENTS)."""
+    ``lean``: True or False forces the solver (None: by the Jacobian's size, LEAN_ELEMENTS);
+    ``gain_tol``: the lean solver also stops at a step predicted to lower chi2 by less (scipy's
+    trf has no such rule and ignores it)."""
     y = np.asarray(y, dtype=float)
     w = np.asarray(weight_sd, dtype=float)
     start = model.x0 if x0 is None else np.clip(np.asarray(x0, float), model.lower, model.upper)
@@ -126,7 +128,7 @@ def fit_least_squares(model, y: np.ndarray, weight_sd: np.ndarray, x0=None, loss
 
     if (y.size * start.size >= LEAN_ELEMENTS if lean is None else lean) and loss in LOSSES:
         res = lean_least_squares(fun, jac, start, model.lower, model.upper, loss=loss,
-                                 f_scale=f_scale, max_nfev=max_nfev)
+                                 f_scale=f_scale, max_nfev=max_nfev, gain_tol=gain_tol)
     else:
         res = least_squares(fun, start, jac=jac, bounds=(model.lower, model.upper), method="trf",
                             loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=max_nfev,
@@ -231,7 +233,7 @@ class _Tall:
 
 def lean_least_squares(fun, jac, x0, lower, upper, loss: str = "linear", f_scale: float = 1.0,
                        max_nfev: int = 200, ftol: float = 1e-10, xtol: float = 1e-10,
-                       mu0: float = MU0) -> LeanResult:
+                       mu0: float = MU0, gain_tol: float = 0.0) -> LeanResult:
     """Minimise the robust cost of ``fun(x)`` (N residuals) for lower <= x <= upper.
 
     ``analysis.lm.minimise`` on one tall row: Levenberg-Marquardt on the normal equations
@@ -246,15 +248,16 @@ def lean_least_squares(fun, jac, x0, lower, upper, loss: str = "linear", f_scale
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
     row = _Tall(fun, jac, loss, f_scale)
     fit = minimise(row, np.asarray(x0, float)[None, :], max_iterations=max(max_nfev - 1, 0),
-                   ftol=ftol, xtol=xtol, lower=lower, upper=upper, mu0=mu0, mu_max=_MU_MAX)
+                   ftol=ftol, xtol=xtol, gain_tol=gain_tol, lower=lower, upper=upper, mu0=mu0,
+                   mu_max=_MU_MAX)
     nfev = 1 + int(fit.iterations[0])
     status = int(fit.status[0])
     x = fit.x[0]
     if row.x is None or not np.array_equal(row.x, x):
         row.r, row.J, row.sd = fun(x), jac(x), None
     if status == CONVERGED:
-        message = "converged: the cost or the parameters stopped changing (ftol, xtol), or every " \
-                  "parameter is held on a bound"
+        message = "converged: the cost or the parameters stopped changing (ftol, xtol), a step " \
+                  "would gain less than gain_tol, or every parameter is held on a bound"
     elif status == STUCK:
         message = "no step lowers the cost: a minimum"
     elif nfev >= max_nfev:

@@ -41,6 +41,11 @@ FOLD_SEED = 25
 #: one at their breakpoint) it crawls on for tens at no gain the held-out error would show.
 FLEX_MAX_NFEV = 20
 FOLD_MAX_NFEV = 12         # each fold starts at the full fit's solution: a few steps suffice
+#: The refit at the curves' own noise (``refit_noise``) stops at a step predicted to lower chi2
+#: (at unit reduced chi2) by less than this, a twentieth of the unit a standard error spans. It
+#: starts at the curves' solution under the family's weights and is there in a step or two;
+#: after that its steps move knots the entries barely see (where the light is about 0).
+REFIT_GAIN_TOL = 0.05
 #: The curves' first fit (``_curves_on_their_entries``) on every k-th row, about this many entries
 FIRST_CURVES_ENTRIES = 60000
 #: The curves' own tiny cut (``_curves_on_their_entries``), in sd of their residuals. Their fits
@@ -334,7 +339,8 @@ def refit_noise(choice: Choice, *, samples, used, observation, noise_fitter, fit
     choice.joint, choice.result = fit_pass(
         samples=samples, keep=used, comps=comps, sd=sd, start=by_name(choice.joint, choice.result),
         loss="linear", f_scale=1.0, fit_units=fit_units, fixed_units=None, offset_gauge=offset_gauge,
-        observation=mean_obs, row_weight=row_weight, lean=True, prior=RoughnessPrior)
+        observation=mean_obs, row_weight=row_weight, lean=True, prior=RoughnessPrior,
+        gain_tol=REFIT_GAIN_TOL)
     lam = choice.joint.predict(choice.result.values, samples)
     resid = samples.y[used] - (lam[used] if mean_obs is None else mean_obs.mean(lam[used]))
     noise = noise_fitter(resid, lam[used])

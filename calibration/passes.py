@@ -129,12 +129,13 @@ def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | Non
              f_scale: float, fit_units: bool, fixed_units: Units | None, offset_gauge: str,
              extra_params: int = 0, observation=None, max_nfev: int = 200,
              row_weight: np.ndarray | None = None, lean: bool | None = None,
-             prior=None) -> tuple[JointModel, FitResult]:
+             prior=None, gain_tol: float = 0.0) -> tuple[JointModel, FitResult]:
     """One least-squares fit of the joint model to the entries ``keep`` (sd in counts): of
     lambda itself, or of the mean of a reported entry at lambda under ``observation``;
     ``row_weight`` (per row, 0-1) scales each row's weights (its sd by 1 / sqrt(weight));
     ``lean``: the solver (``fitting.fit_least_squares``); ``prior(model, joint)``: a model that
-    appends pseudo-entries (``extra_y``, ``extra_sd``) to the fitted ones (a roughness prior)."""
+    appends pseudo-entries (``extra_y``, ``extra_sd``) to the fitted ones (a roughness prior);
+    ``gain_tol``: stop at a step predicted to lower chi2 by less (``fitting.fit_least_squares``)."""
     S, E, amps = comps
     sub = samples.subset(keep)
     joint = JointModel(sub, S, E, amps, fit_units=fit_units, fixed_units=fixed_units,
@@ -149,7 +150,8 @@ def fit_pass(*, samples: Samples, keep: np.ndarray, comps, sd, start: dict | Non
         model = prior(model, joint)
         y, sd_sub = np.concatenate([y, model.extra_y]), np.concatenate([sd_sub, model.extra_sd])
     res = fit_least_squares(model, y, sd_sub, x0, loss=loss, f_scale=f_scale,
-                            max_nfev=max_nfev, extra_params=extra_params, lean=lean)
+                            max_nfev=max_nfev, extra_params=extra_params, lean=lean,
+                            gain_tol=gain_tol)
     if prior is not None:       # the statistics of the entries alone (the covariance keeps both)
         n = sub.y.size
         r = res.residuals[:n]

@@ -100,3 +100,19 @@ def test_no_step_can_leave_the_box():
     lean = lean_least_squares(fun, jac, model.lower, model.lower, model.upper)
     assert np.all(lean.x >= model.lower) and np.all(lean.x <= model.upper)
     assert lean.success
+
+
+def test_gain_tol_stops_once_a_step_would_gain_less():
+    """With gain_tol the lean solver stops sooner, its chi2 within gain_tol of the full fit's and
+    its parameters well inside their standard errors (the refit at the curves' own noise)."""
+    x, y = _data(4)
+    model = Decay(x)
+    fun, jac = _problem(model, y)
+    start = np.array([700.0, 6.0, 8.0])
+    full = lean_least_squares(fun, jac, start, model.lower, model.upper)
+    early = lean_least_squares(fun, jac, start, model.lower, model.upper, gain_tol=0.5)
+    assert early.success and early.nfev < full.nfev
+    chi2_full, chi2_early = float(full.fun @ full.fun), float(early.fun @ early.fun)
+    assert chi2_full <= chi2_early <= chi2_full + 0.5
+    se = np.sqrt(np.diag(np.linalg.inv(full.jac.T @ full.jac)))
+    assert np.all(np.abs(early.x - full.x) < 0.5 * se)

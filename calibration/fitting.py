@@ -78,20 +78,28 @@ class FitResult:
                 "converged": bool(self.success)}
 
 
+#: A parameter whose share of a singular direction (the eigenvector's component, of unit norm)
+#: is above this is undetermined; below it, a rounding error of the eigenvector.
+SINGULAR_SHARE = 1e-6
+
+
 def covariance(J: np.ndarray, scale: float) -> np.ndarray:
-    """(J^T J)^-1 * scale, column-equilibrated; a singular direction gets infinite variance."""
+    """(J^T J)^-1 * scale, column-equilibrated. The parameters a singular direction moves get
+    infinite variance (their rows and columns inf); the others keep their covariance on the
+    determined directions (the pseudo-inverse), so one unidentified parameter leaves the rest's
+    standard errors finite."""
     norms = np.sqrt(np.einsum("ij,ij->j", J, J))
     d = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
     A = (J.T @ J) * d[:, None] * d[None, :]
     w, v = np.linalg.eigh(A)
     tol = np.finfo(float).eps * max(J.shape) * max(float(w.max()) if w.size else 0.0, 0.0) * 10
-    inv = np.where(w > tol, 1.0 / np.where(w > tol, w, 1.0), np.inf)
-    with np.errstate(invalid="ignore"):       # inf x 0 where a direction is singular
-        cov = (v * inv) @ v.T
-        cov = cov * d[:, None] * d[None, :]
-    cov[:, norms == 0] = np.inf
-    cov[norms == 0, :] = np.inf
-    return cov * scale
+    kept = w > tol
+    cov = (v[:, kept] / w[kept]) @ v[:, kept].T
+    cov = cov * d[:, None] * d[None, :] * scale
+    undetermined = (norms == 0) | np.any(np.abs(v[:, ~kept]) > SINGULAR_SHARE, axis=1)
+    cov[:, undetermined] = np.inf
+    cov[undetermined, :] = np.inf
+    return cov
 
 
 def fit_least_squares(model, y: np.ndarray, weight_sd: np.ndarray, x0=None, loss: str = "linear",

@@ -116,3 +116,18 @@ def test_gain_tol_stops_once_a_step_would_gain_less():
     assert chi2_full <= chi2_early <= chi2_full + 0.5
     se = np.sqrt(np.diag(np.linalg.inv(full.jac.T @ full.jac)))
     assert np.all(np.abs(early.x - full.x) < 0.5 * se)
+
+
+def test_covariance_is_infinite_only_for_the_parameters_a_singular_direction_moves():
+    """Columns 1 and 2 are the same: their variances are infinite, column 0's stays finite and
+    equals the fit's with the pair's sum alone; a zero column is infinite too."""
+    rng = np.random.default_rng(5)
+    a, b = rng.normal(size=500), rng.normal(size=500)
+    cov = fitting.covariance(np.stack([a, b, b, np.zeros(500)], axis=-1), 2.0)
+    alone = fitting.covariance(np.stack([a, b], axis=-1), 2.0)
+    assert np.isfinite(cov[0, 0]) and cov[0, 0] == pytest.approx(alone[0, 0], rel=1e-9)
+    assert np.all(np.isinf(np.diag(cov)[1:]))
+    assert not np.isnan(cov).any()
+    full = fitting.covariance(np.stack([a, b], axis=-1), 2.0)
+    np.testing.assert_allclose(full, 2.0 * np.linalg.inv(np.stack([a, b], -1).T @ np.stack([a, b], -1)),
+                               rtol=1e-10)

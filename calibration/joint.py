@@ -201,25 +201,28 @@ class JointModel:
             m = self.n - 1
             last_i = s.i == m
             last_j = s.j == m
-            # d lambda / d log g_k: lambda at sensor k's entries, -lambda at the last sensor's
-            # (whose log gain is minus the others' sum), 0 elsewhere; the same for log h_k
-            for key, unit, last in (("log_g", s.i, last_i), ("log_h", s.j, last_j)):
+
+            def gauged(key, d, unit, last):
+                """The columns of a parameter set whose last member is minus the others' sum:
+                d at unit k's entries, -d at the last unit's, 0 elsewhere."""
                 start = self.slices[key].start
-                signed = np.where(last, -lam, lam)
+                signed = np.where(last, -d, d)
                 for k in range(m):
                     Jn[:, start + k] = signed * ((unit == k) | last)
+
+            # d lambda / d log g_k (log h_k): lambda itself, gauged (the gains' product is 1)
+            gauged("log_g", lam, s.i, last_i)
+            gauged("log_h", lam, s.j, last_j)
             h = 1e-5
             dS = (np.real(S(alpha + h)) - np.real(S(alpha - h))) / (2 * h)
             dE = (np.real(E(beta + h)) - np.real(E(beta - h))) / (2 * h)
             # d lambda / d o_i (d e_j) for the entry's own sensor i (emitter j)
             for key, d_off, unit, last in (("offset", -gh * dS * ev * av, s.i, last_i),
                                            ("e_offset", -gh * sv * dE * av, s.j, last_j)):
-                start = self.slices[key].start
                 if self.offset_gauge == "mean-zero":
-                    signed = np.where(last, -d_off, d_off)
-                    for k in range(m):
-                        Jn[:, start + k] = signed * ((unit == k) | last)
+                    gauged(key, d_off, unit, last)
                 else:
+                    start = self.slices[key].start
                     for k in range(self.n):
                         Jn[:, start + k] = d_off * (unit == k)
         return J

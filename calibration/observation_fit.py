@@ -67,16 +67,18 @@ class ClippedReading:
         k = np.arange(1, int(np.ceil(self.REACH_SD * self.sd_counts)) + 2)
         return lam, near, (0.5 - k - lam[near][:, None]) / self.sd_counts
 
-    def mean(self, lam) -> np.ndarray:
-        lam, near, z = self._near(lam)
+    @staticmethod
+    def _clipped_mean(lam, near, z) -> np.ndarray:
         mean = lam.copy()
         mean[near] += ndtr(z).sum(axis=-1)
         return mean
 
+    def mean(self, lam) -> np.ndarray:
+        return self._clipped_mean(*self._near(lam))
+
     def moments(self, lam) -> EntryMoments:
         lam, near, z = self._near(lam)
-        mean, slope = lam.copy(), np.ones_like(lam)
-        mean[near] += ndtr(z).sum(axis=-1)
+        mean, slope = self._clipped_mean(lam, near, z), np.ones_like(lam)
         slope[near] -= np.exp(-0.5 * z * z).sum(axis=-1) / (math.sqrt(2.0 * math.pi)
                                                             * self.sd_counts)
         return EntryMoments(mean, slope, np.full_like(lam, self.sd_counts), np.zeros_like(lam))

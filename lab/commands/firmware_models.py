@@ -47,5 +47,6 @@ def run(args) -> int:
     except OSError as exc:
         raise InputError(f"{out}: cannot write: {exc.strerror or exc}") from None
     powers = ", ".join(str(p) for p in models.powers)
-    print(f"wrote {out} (powers {powers}): {LEFT_OUT_NOTE}", file=sys.stderr)
+    if not getattr(args, "quiet", 0):
+        print(f"wrote {out} (powers {powers}): {LEFT_OUT_NOTE}", file=sys.stderr)
     return 0

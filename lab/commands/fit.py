@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from threadpoolctl import threadpool_limits
 
 from analysis.errors import InputError
 from analysis.files import check_output_file, write_atomic
+from lab.progress import Progress
 
 NAME = "fit"
 HELP = "fit the sensor, emitter, amplitude and noise models (and per-unit gains) to sweep runs"
@@ -68,8 +68,7 @@ def run(args) -> int:
     if args.adc_ceiling is not None and not args.adc_ceiling > 0:
         raise InputError(f"--adc-ceiling must be > 0, got {args.adc_ceiling:g}")
 
-    def progress(msg):
-        print(msg, file=sys.stderr, flush=True)
+    progress = Progress(quiet=bool(getattr(args, "quiet", 0))).line     # -q: errors only
 
     frames = load_runs(args.runs, reader=load_run)
     _check_sweeps(frames)

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import re
-import sys
 from pathlib import Path
 
 from analysis.durations import format_duration
 from analysis.errors import InputError
+from lab.progress import Progress
 from rig.recovery import EngineError
 from rig.status import RunStatus
 
@@ -109,8 +109,7 @@ def run(args: argparse.Namespace) -> int:
                       world=args.world, seed=args.seed, gantry=args.gantry, droplet=args.droplet,
                       mount_command=args.mount_command, reference=ref)
 
-    def log(msg):
-        print(msg, file=sys.stderr, flush=True)
+    log = Progress(quiet=bool(getattr(args, "quiet", 0))).line          # -q: errors only
 
     try:
         doc = lf.fleet_calibrate(opts, log=log)

@@ -68,5 +68,6 @@ def run(args) -> int:
         write_table(out, args.output)
     except OSError as exc:
         raise InputError(f"{args.output}: cannot write: {exc.strerror or exc}") from None
-    print(f"wrote {len(out)} rows to {args.output}", file=sys.stderr)
+    if not getattr(args, "quiet", 0):
+        print(f"wrote {len(out)} rows to {args.output}", file=sys.stderr)
     return 0

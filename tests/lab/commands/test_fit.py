@@ -233,3 +233,13 @@ def test_cli_nan_models_file_is_one_line_error(tmp_path, capsys):
     table.write_text(",".join(f"l_s{i}_e{j}" for i in range(6) for j in range(6)) + "\n" + ",".join(["5"] * 36) + "\n")
     rc = main(["estimate", str(table), "--models", str(bad)])
     assert "NaN" in _one_line_error(capsys, rc)
+
+
+def test_cli_fit_quiet_prints_errors_only(tmp_path, run_dirs, capsys):
+    """-q: the fit's stage lines are not printed; the file is written all the same."""
+    out = tmp_path / "m.json"
+    assert main(["-q", "fit", *map(str, run_dirs), "-o", str(out)]) == 0
+    assert out.is_file()
+    assert capsys.readouterr().err == ""
+    rc = main(["-q", "fit", *map(str, run_dirs), "-o", str(out)])
+    assert rc != 0 and "already exists" in capsys.readouterr().err    # errors still print

@@ -203,11 +203,12 @@ def _too_little(budget: float, k: int, out: Path, exc: BaseException) -> EngineE
                        f"({type(exc).__name__}: {exc})")
 
 
-def _dirs_before(out: Path, k: int, rel: str | None = None) -> list[Path]:
-    """The run directories measured before round ``k`` (its part ``rel``), in order."""
+def _dirs_before(out: Path, k: int, rel: str | None = None) -> tuple[list[Path], list[Path]]:
+    """The run directories measured before round ``k`` (its part ``rel``), in order: the
+    earlier rounds', and round ``k``'s own before ``rel``."""
     mine = round_dirs(out, k)
     cut = mine.index(out / rel) if rel and out / rel in mine else len(mine) if rel else 0
-    return [d for i in range(k) for d in round_dirs(out, i)] + mine[:cut]
+    return [d for i in range(k) for d in round_dirs(out, i)], mine[:cut]
 
 
 def _round_rows(out: Path, k: int) -> int:
@@ -264,11 +265,10 @@ def _measure(out: Path, k: int, points, *, ports, resume: bool, log, seed, extra
                 prog = watch
             if account is not None:     # (kinematics, budget, charged before): the account's cut
                 halt = threading.Event() if halt is stop else halt
-                before = _dirs_before(out, k, rel)
-                earlier = sum(len(round_dirs(out, i)) for i in range(k))
-                prog = AccountCut(d, account[0], points, before=before,
+                earlier, mine = _dirs_before(out, k, rel)
+                prog = AccountCut(d, account[0], points, before=earlier + mine,
                                   budget_s=account[1], halt=halt, signal_stop=stop,
-                                  progress=prog, charged=(account[2], k, earlier))
+                                  progress=prog, charged=(account[2], k, len(earlier)))
                 if resume and prog.crosses():       # decided before a kill: cut again
                     return RunStatus.INTERRUPTED, "budget", None
             res = run_sweep(None if resume else round_plan(points), ports[0], ports[1], d,
@@ -498,7 +498,7 @@ def _calibrate(opts: Options, *, log: Callable[[str], None] | None = None,
                 raise _too_little(budget, k, out, exc) from exc
             rnd["achieved"] = achieved(report, state)
             rnd["rig_time_s"] = rig_time_s(out, k + 1) - rig_time_s(out, k)
-            rnd["charged_s"] = round_charge_s(_dirs_before(out, k), round_dirs(out, k), kin)
+            rnd["charged_s"] = round_charge_s(_dirs_before(out, k)[0], round_dirs(out, k), kin)
             rnd["status"] = "cut by the budget" if cut == "budget" else "measured"
             _save(out, journal)
             _say(f"calibrate: round {k}: precision {100 * rnd['achieved']['precision']:.3f} % of "

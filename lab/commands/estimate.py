@@ -221,7 +221,9 @@ def run(args) -> int:
         from calibration.firmware_export import LEFT_OUT_NOTE
         functions_for(models, "models")      # a model the robot cannot carry: one line, first
         options["functions"] = "models"
-        print(f"note: firmware-2013 with {Path(args.models).name}: {LEFT_OUT_NOTE}", file=sys.stderr)
+        if not getattr(args, "quiet", 0):
+            print(f"note: firmware-2013 with {Path(args.models).name}: {LEFT_OUT_NOTE}",
+                  file=sys.stderr)
     # a table holds reported counts: with no ceiling in the models, a result line's byte
     top = args.adc_ceiling if args.adc_ceiling is not None else (
         REPORTABLE_MAX if models.adc_ceiling is None else models.adc_ceiling)

@@ -177,7 +177,9 @@ def test_cli_writes_refuses_to_overwrite_and_notes_the_left_out_factors(tmp_path
     assert out.read_text() == c_source(model_sets()["fitted"], "models.json")
     assert main(["firmware-models", str(mfile), "-o", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err
-    assert main(["firmware-models", str(mfile), "-o", str(out), "--force"]) == 0
+    capsys.readouterr()
+    assert main(["-q", "firmware-models", str(mfile), "-o", str(out), "--force"]) == 0
+    assert capsys.readouterr().err == ""                      # -q: errors only
     assert main(["firmware-models", str(tmp_path / "none.json"), "-o", str(tmp_path / "x.c")]) == 2
 
 

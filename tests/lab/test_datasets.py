@@ -1,6 +1,6 @@
 """`estimate` on a partitioned Parquet dataset (lab.datasets): one process partition by partition,
-and --dask on a LocalCluster of 2 workers, bitwise equal to each other and row for row to the
-whole table estimated at once."""
+and --dask on a LocalCluster of 2 workers, bitwise equal to each other, and row for row to the
+whole table estimated at once to 1e-6 relative."""
 
 from __future__ import annotations
 
@@ -64,14 +64,15 @@ def test_one_process_and_dask_on_two_workers_write_the_same_bytes(hive, tmp_path
     got_a, got_b = _read(a), _read(b)
     assert list(got_a) == ["robot=0/part-0.parquet", "robot=0/part-1.parquet", "robot=1/part-0.parquet"]
     assert got_a == got_b                                   # bitwise, file by file
-    # and row for row what the whole table gives in one piece
+    # and row for row what the whole table gives in one piece, to the last few digits: ML's
+    # sums over a batch's rows round as the batch falls (one row of 39 here, 2.6e-8 cm off)
     single = tmp_path / "whole.parquet"
     whole.to_parquet(single, index=False)
     assert main(["estimate", str(single), "--method", "ml", "--crlb", "-o",
                  str(tmp_path / "whole-est.parquet")]) == 0
     ref = pd.read_parquet(tmp_path / "whole-est.parquet")
     parted = pd.concat([pd.read_parquet(a / k) for k in got_a], ignore_index=True)
-    pd.testing.assert_frame_equal(parted, ref, check_exact=True)
+    pd.testing.assert_frame_equal(parted, ref, check_exact=False, rtol=1e-6, atol=1e-9)
     assert (parted["est_flag"] == "ok").mean() > 0.8
     # a hive reader gets the key back from the paths
     import pyarrow.dataset as ds

@@ -116,16 +116,19 @@ def estimate_dataset(args: argparse.Namespace, run_one) -> int:
         d.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     if args.dask:
-        results = _on_cluster(run_one, options, files, dsts, args.scheduler, args.workers)
+        results = _on_cluster(run_one, options, files, dsts, args.scheduler, args.workers,
+                              quiet=bool(getattr(args, "quiet", 0)))
     else:
         results = []
         for k, (f, d) in enumerate(zip(files, dsts)):
             results.append(estimate_partition(run_one, options, str(f), str(d)))
-            _progress(k + 1, len(files), results[-1])
+            if not getattr(args, "quiet", 0):
+                _progress(k + 1, len(files), results[-1])
     wall = time.perf_counter() - t0
     rows, ok = sum(r["rows"] for r in results), sum(r["ok"] for r in results)
-    print(f"wrote {rows} rows in {len(files)} partitions to {out} ({ok} ok, {rows - ok} flagged; "
-          f"{rows / wall:.0f} rows/s)", file=sys.stderr)
+    if not getattr(args, "quiet", 0):
+        print(f"wrote {rows} rows in {len(files)} partitions to {out} ({ok} ok, {rows - ok} "
+              f"flagged; {rows / wall:.0f} rows/s)", file=sys.stderr)
     return 0
 
 
@@ -134,7 +137,8 @@ def _progress(k: int, n: int, r: dict) -> None:
           file=sys.stderr, flush=True)
 
 
-def _on_cluster(run_one, options: dict, files, dsts, scheduler, workers) -> list[dict]:
+def _on_cluster(run_one, options: dict, files, dsts, scheduler, workers,
+                quiet: bool = False) -> list[dict]:
     from lab.study import connect
 
     client, cluster = connect(scheduler, workers)
@@ -152,7 +156,8 @@ def _on_cluster(run_one, options: dict, files, dsts, scheduler, workers) -> list
                 for f in futs:
                     f.cancel()
                 raise
-            _progress(len(results), len(files), results[-1])
+            if not quiet:
+                _progress(len(results), len(files), results[-1])
         return results
     finally:
         client.close()

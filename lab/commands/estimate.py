@@ -247,7 +247,8 @@ def run(args) -> int:
         except OSError as exc:
             raise InputError(f"{args.output}: cannot write: {exc.strerror or exc}") from None
         counts = out["est_flag"].value_counts()
-        print(f"wrote {len(out)} rows to {args.output} "
-              f"({int(counts.get('ok', 0))} ok, {len(out) - int(counts.get('ok', 0))} flagged)",
-              file=sys.stderr)
+        if not getattr(args, "quiet", 0):
+            print(f"wrote {len(out)} rows to {args.output} "
+                  f"({int(counts.get('ok', 0))} ok, {len(out) - int(counts.get('ok', 0))} "
+                  "flagged)", file=sys.stderr)
     return 0

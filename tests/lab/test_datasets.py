@@ -99,3 +99,16 @@ def test_a_dataset_needs_an_output_directory_and_a_sane_one(hive, tmp_path, caps
     assert main(["estimate", str(bad), "-o", str(tmp_path / "bad-out")]) == 2
     err = capsys.readouterr().err
     assert "partition" in err and "missing intensity column" in err
+
+
+def test_quiet_prints_errors_only(hive, tmp_path, capsys):
+    """-q: no partition lines and no summary; the partitions are written all the same."""
+    root, _ = hive
+    out = tmp_path / "q"
+    assert main(["-q", "estimate", str(root), "--method", "paper", "-o", str(out)]) == 0
+    assert capsys.readouterr().err == ""
+    assert len(list(out.rglob("*.parquet"))) == 3
+    one = tmp_path / "one.parquet"
+    assert main(["-q", "estimate", str(root / "robot=0" / "part-0.parquet"), "--method", "paper",
+                 "-o", str(one)]) == 0
+    assert capsys.readouterr().err == "" and one.is_file()

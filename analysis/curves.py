@@ -11,8 +11,9 @@ non-negative values give a non-negative curve, decreasing values a decreasing on
   knot, and falling as value_last * (r_last / r)^2 beyond the last.
 
 The interpolant is evaluated from per-interval polynomial coefficients (``np.searchsorted``
-over the knots), and ``value_jacobian`` gives d f(x) / d value_k for every knot at once, from
-the Hermite basis and the slopes' own derivatives (K x K): one pass over x, whatever K.
+over the knots), and ``value_band`` gives d f(x) / d value_k at the four knots each x moves
+with, from the Hermite basis and the slopes' own derivatives (K x K): one pass over x, whatever
+K (``value_jacobian``: the same as an (N, K) array).
 PCHIP is invariant under a rescaling of its abscissa, so knots in degrees or radians give
 the same curve. Angles in rad (knots stored in degrees), distances in cm, values in the
 factor's units (S, E dimensionless; A in counts).

@@ -238,7 +238,8 @@ class CurveComponent:
     + ...), so A is non-negative and non-increasing for any parameters in the bounds.
     ``params`` holds every parameter's value, ``free`` flags the fitted ones (the others held).
     The same interface as ``Component`` (names, start, bounds, build, with_start) plus
-    ``param_jacobian``: d factor / d free parameters in one evaluation."""
+    ``jacobian_into``: d factor / d free parameters in one evaluation, written into the fit's
+    Jacobian (``param_jacobian``: the same as an array of its own)."""
 
     role: str
     knots: tuple[float, ...]

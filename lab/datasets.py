@@ -15,11 +15,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import sys
 import time
 from pathlib import Path
 
 from analysis.errors import InputError
+from lab.progress import Progress
 
 #: files in a dataset directory that are not partitions (Spark/Hadoop markers, metadata)
 _SKIP_PREFIXES = (".", "_")
@@ -114,31 +114,27 @@ def estimate_dataset(args: argparse.Namespace, run_one) -> int:
     dsts = [out / f.relative_to(root) for f in files]
     for d in dsts:
         d.parent.mkdir(parents=True, exist_ok=True)
+    say = Progress.for_args(args).line
     t0 = time.perf_counter()
     if args.dask:
-        results = _on_cluster(run_one, options, files, dsts, args.scheduler, args.workers,
-                              quiet=bool(getattr(args, "quiet", 0)))
+        results = _on_cluster(run_one, options, files, dsts, args.scheduler, args.workers, say)
     else:
         results = []
         for k, (f, d) in enumerate(zip(files, dsts)):
             results.append(estimate_partition(run_one, options, str(f), str(d)))
-            if not getattr(args, "quiet", 0):
-                _progress(k + 1, len(files), results[-1])
+            _progress(say, k + 1, len(files), results[-1])
     wall = time.perf_counter() - t0
     rows, ok = sum(r["rows"] for r in results), sum(r["ok"] for r in results)
-    if not getattr(args, "quiet", 0):
-        print(f"wrote {rows} rows in {len(files)} partitions to {out} ({ok} ok, {rows - ok} "
-              f"flagged; {rows / wall:.0f} rows/s)", file=sys.stderr)
+    say(f"wrote {rows} rows in {len(files)} partitions to {out} ({ok} ok, {rows - ok} flagged; "
+        f"{rows / wall:.0f} rows/s)")
     return 0
 
 
-def _progress(k: int, n: int, r: dict) -> None:
-    print(f"estimate: [{k}/{n}] {r['src']}: {r['rows']} rows, {r['wall_s']:.1f} s",
-          file=sys.stderr, flush=True)
+def _progress(say, k: int, n: int, r: dict) -> None:
+    say(f"estimate: [{k}/{n}] {r['src']}: {r['rows']} rows, {r['wall_s']:.1f} s")
 
 
-def _on_cluster(run_one, options: dict, files, dsts, scheduler, workers,
-                quiet: bool = False) -> list[dict]:
+def _on_cluster(run_one, options: dict, files, dsts, scheduler, workers, say) -> list[dict]:
     from lab.study import connect
 
     client, cluster = connect(scheduler, workers)
@@ -156,8 +152,7 @@ def _on_cluster(run_one, options: dict, files, dsts, scheduler, workers,
                 for f in futs:
                     f.cancel()
                 raise
-            if not quiet:
-                _progress(len(results), len(files), results[-1])
+            _progress(say, len(results), len(files), results[-1])
         return results
     finally:
         client.close()

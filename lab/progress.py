@@ -55,6 +55,12 @@ class Progress:
         self._measured = 0          # this session's measurements the bar has shown
         self._started = False
 
+    @classmethod
+    def for_args(cls, args, **kwargs) -> "Progress":
+        """The reporter of a command run with the CLI's parsed ``args``: quiet under ``-q``
+        (errors only on stderr), the one place that rule is read."""
+        return cls(quiet=bool(getattr(args, "quiet", 0)), **kwargs)
+
     # -- stage messages ------------------------------------------------------------------
 
     def line(self, msg: str) -> None:

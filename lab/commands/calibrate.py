@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
                       seed=args.seed, gantry=args.gantry, droplet=args.droplet,
                       resume=args.resume, observation=args.observation, mount=mount)
 
-    progress = Progress(quiet=bool(getattr(args, "quiet", 0)))
+    progress = Progress.for_args(args)
     try:
         summary = dp.calibrate(opts, log=progress.line, progress=progress)
     except EngineError as exc:

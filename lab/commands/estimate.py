@@ -18,6 +18,7 @@ from analysis.fleet import models_and_fleet
 from analysis.table import (intensity_columns, matrices_from_frame, read_table, table_format,
                             write_table)
 from lab.argtypes import add_fleet_option
+from lab.progress import Progress
 
 NAME = "estimate"
 HELP = "estimate range, bearing and heading from brightness matrices (CSV, Parquet or a run)"
@@ -221,9 +222,8 @@ def run(args) -> int:
         from calibration.firmware_export import LEFT_OUT_NOTE
         functions_for(models, "models")      # a model the robot cannot carry: one line, first
         options["functions"] = "models"
-        if not getattr(args, "quiet", 0):
-            print(f"note: firmware-2013 with {Path(args.models).name}: {LEFT_OUT_NOTE}",
-                  file=sys.stderr)
+        Progress.for_args(args).line(
+            f"note: firmware-2013 with {Path(args.models).name}: {LEFT_OUT_NOTE}")
     # a table holds reported counts: with no ceiling in the models, a result line's byte
     top = args.adc_ceiling if args.adc_ceiling is not None else (
         REPORTABLE_MAX if models.adc_ceiling is None else models.adc_ceiling)
@@ -247,8 +247,7 @@ def run(args) -> int:
         except OSError as exc:
             raise InputError(f"{args.output}: cannot write: {exc.strerror or exc}") from None
         counts = out["est_flag"].value_counts()
-        if not getattr(args, "quiet", 0):
-            print(f"wrote {len(out)} rows to {args.output} "
-                  f"({int(counts.get('ok', 0))} ok, {len(out) - int(counts.get('ok', 0))} "
-                  "flagged)", file=sys.stderr)
+        ok = int(counts.get("ok", 0))
+        Progress.for_args(args).line(
+            f"wrote {len(out)} rows to {args.output} ({ok} ok, {len(out) - ok} flagged)")
     return 0

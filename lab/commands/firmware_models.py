@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from analysis.errors import InputError
 from analysis.files import check_output_file, write_atomic
+from lab.progress import Progress
 
 NAME = "firmware-models"
 HELP = "write a models.json as C: the model functions of the 2013 firmware's Range_Algorithms.c"
@@ -47,6 +47,5 @@ def run(args) -> int:
     except OSError as exc:
         raise InputError(f"{out}: cannot write: {exc.strerror or exc}") from None
     powers = ", ".join(str(p) for p in models.powers)
-    if not getattr(args, "quiet", 0):
-        print(f"wrote {out} (powers {powers}): {LEFT_OUT_NOTE}", file=sys.stderr)
+    Progress.for_args(args).line(f"wrote {out} (powers {powers}): {LEFT_OUT_NOTE}")
     return 0

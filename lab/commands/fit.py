@@ -68,7 +68,7 @@ def run(args) -> int:
     if args.adc_ceiling is not None and not args.adc_ceiling > 0:
         raise InputError(f"--adc-ceiling must be > 0, got {args.adc_ceiling:g}")
 
-    progress = Progress(quiet=bool(getattr(args, "quiet", 0))).line     # -q: errors only
+    progress = Progress.for_args(args).line
 
     frames = load_runs(args.runs, reader=load_run)
     _check_sweeps(frames)

@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
                       world=args.world, seed=args.seed, gantry=args.gantry, droplet=args.droplet,
                       mount_command=args.mount_command, reference=ref)
 
-    log = Progress(quiet=bool(getattr(args, "quiet", 0))).line          # -q: errors only
+    log = Progress.for_args(args).line
 
     try:
         doc = lf.fleet_calibrate(opts, log=log)

@@ -10,6 +10,7 @@ from analysis.files import check_output_file
 from analysis.fleet import models_and_fleet
 from analysis.table import read_table, table_format, write_table
 from lab.argtypes import add_fleet_option
+from lab.progress import Progress
 
 NAME = "predict"
 HELP = "the noise-free brightness matrix (and the expected reading) at each pose of a table"
@@ -68,6 +69,5 @@ def run(args) -> int:
         write_table(out, args.output)
     except OSError as exc:
         raise InputError(f"{args.output}: cannot write: {exc.strerror or exc}") from None
-    if not getattr(args, "quiet", 0):
-        print(f"wrote {len(out)} rows to {args.output}", file=sys.stderr)
+    Progress.for_args(args).line(f"wrote {len(out)} rows to {args.output}")
     return 0

@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     opts = Options(out=Path(args.out), world=args.world, quick=args.quick, seed=args.seed,
                    gantry=args.gantry, droplet=args.droplet, force=args.force,
                    calibration=args.calibration)
-    res = reproduce(opts, reporter=Progress(quiet=bool(getattr(args, "quiet", 0))))
+    res = reproduce(opts, reporter=Progress.for_args(args))
     if res.status != RunStatus.COMPLETE:
         print(f"droplet-rig: reproduce {res.status}: {res.message}", flush=True)
         return stopping.exit_code() if res.status == RunStatus.INTERRUPTED else 1

@@ -226,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
     check_writable(out)
     cfg = None if args.resume and not args.config else config
     md = parse_meta(args.meta)
-    bar = Progress(quiet=bool(getattr(args, "quiet", 0)))
+    bar = Progress.for_args(args)
     if args.resume and md:
         raise InputError("--meta cannot change a resumed run (its metadata is in start.json)")
     live = _live_view(args, plan, out) if args.live else None

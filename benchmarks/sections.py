@@ -347,6 +347,7 @@ def fit_flexible(res: Results, quick: bool = False) -> None:
     import time
     from importlib import resources
 
+    from analysis.errors import InputError
     from benchmarks.calibration_truth import calibration_frames
     from benchmarks.observation import world_models
     from calibration import fit_runs
@@ -358,7 +359,13 @@ def fit_flexible(res: Results, quick: bool = False) -> None:
     for _ in range(1 if quick else 3):
         for flexible in (True, False):
             t0 = time.perf_counter()
-            fit_runs(frames, stand_ins=True, flexible=flexible)
+            try:
+                fit_runs(frames, stand_ins=True, flexible=flexible)
+            except InputError:
+                # the families alone fit to their end and then refuse this world's paper
+                # sensor, whose branches never meet: the time is the fit's all the same
+                if flexible:
+                    raise
             times[flexible].append(time.perf_counter() - t0)
     flex, fam = (float(np.median(times[k])) for k in (True, False))
     n = sum(len(f) for f in frames)

@@ -17,6 +17,7 @@ from functools import cached_property
 import numpy as np
 
 from analysis.curves import AmplitudeCurve, AngularCurve, amplitude_curve_of, angular_curve_of
+from analysis.errors import InputError
 from analysis.models import (FAMILIES, Cosine, CosinePower, Exponential, InverseSquare, Model,
                              OffsetInverseSquare, PaperEmitter, PaperSensor, SqrtCosine,
                              smallest_positive_root)
@@ -42,6 +43,20 @@ def emitter_breakpoint(c0: float, c2: float, c4: float, k: float) -> float:
     if v is None:
         v = smallest_positive_root([2.0 * c4, -c2, 0.0, 0.0, -2.0 * k])  # d/dv of the gap = 0
     return float(np.sqrt(v)) if v is not None else 1.0
+
+
+def branches_meet(component, values) -> bool:
+    """Whether the family ``component`` at ``values`` is a model of its family: the paper's S
+    and E are two branches that meet at a breakpoint, and a fit (which evaluates them
+    tolerantly) can end where they never meet; models.json refuses such a model. Other
+    families and the curves always are."""
+    if getattr(component, "cls", None) not in (PaperSensor, PaperEmitter):
+        return True
+    try:
+        component.build(values, tolerant=False).breakpoint
+    except InputError:
+        return False
+    return True
 
 
 class _FitSensor(PaperSensor):

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calibration import cuts, observation_fit
-from calibration.families import curve_component_like
+from calibration.families import branches_meet, curve_component_like
 from calibration.fitting import FitResult
 from calibration.joint import JointModel
 from calibration.passes import OUTLIER_SD, by_name, fit_pass
@@ -137,9 +137,8 @@ class RoughnessPrior:
         out = self.model.predict(theta, samples)
         return out if samples is not None else np.concatenate([out, self._prior(theta)])
 
-    def jacobian(self, theta):
+    def _fill(self, J):
         n = self.extra_y.size
-        J = self.model.jacobian(theta, pad=n)
         P = J[J.shape[0] - n:]
         P[...] = 0.0
         k = 0
@@ -147,6 +146,17 @@ class RoughnessPrior:
             P[k:k + D.shape[0], sl] = D
             k += D.shape[0]
         return J
+
+    def jacobian(self, theta):
+        return self._fill(self.model.jacobian(theta, pad=self.extra_y.size))
+
+    def grouped_jacobian(self, theta):
+        """The model's ``grouped_jacobian`` with the pseudo-entries' rows below, each its own."""
+        n = self.extra_y.size
+        G, inv = self.model.grouped_jacobian(theta, pad=n)
+        if inv is not None:
+            inv = np.concatenate([inv, G.shape[0] - n + np.arange(n)])
+        return self._fill(G), inv
 
 
 def position_folds(samples, k: int = FOLDS, seed: int = FOLD_SEED):
@@ -283,8 +293,15 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
             & np.isfinite(z2["flexible"])
         heldout[label], chosen[label] = _compare(z2["family"][sel], z2["flexible"][sel], position[sel])
         rec = heldout[label]
+        comp = getattr(family_joint, label, None)
+        if chosen[label] == "family" and comp is not None \
+                and not branches_meet(comp, family_res.values[family_joint.slices[label]]):
+            # no model of the family at all (models.json refuses it): the curve stands in
+            chosen[label] = rec["winner"] = "flexible"
+            rec["note"] = "the family's two branches never meet (no breakpoint)"
         log(f"fit: held-out {label}: families {rec['family_mean_z2']:.3f}, flexible "
-            f"{rec['flexible_mean_z2']:.3f} per entry ({rec['z']:+.1f} se) -> {chosen[label]}")
+            f"{rec['flexible_mean_z2']:.3f} per entry ({rec['z']:+.1f} se) -> {chosen[label]}"
+            + (f" ({rec['note']})" if "note" in rec and rec["winner"] == "flexible" else ""))
 
     choice = Choice(chosen, heldout, flex_joint, flex_res)
     choice.used = own

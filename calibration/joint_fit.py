@@ -36,8 +36,8 @@ from analysis.errors import InputError
 from analysis.models import ModelSet
 from analysis.platform import Platform
 from calibration import cuts, observation_fit
-from calibration.families import (CurveComponent, amplitude_component, emitter_component,
-                                  sensor_component)
+from calibration.families import (CurveComponent, amplitude_component, branches_meet,
+                                  emitter_component, sensor_component)
 from calibration.fitting import FitResult
 from calibration.flexible import RoughnessPrior, flexible_components, refit_noise
 from calibration.flexible import choose as choose_model
@@ -318,6 +318,14 @@ def fit_runs(frames: list[pd.DataFrame], *, platform: Platform | None = None,
                 state, choice = _members_on_curves(state, choice)
                 firmware = choice["chosen"] == "firmware"
                 joint, res, noise, used = state.joint, state.result, state.noise, state.used
+    for what in ("sensor", "emitter"):
+        if not branches_meet(getattr(joint, what), res.values[joint.slices[what]]):
+            raise InputError(
+                f"fit: the paper's {what} family fitted to these runs has two branches that "
+                f"never meet (no breakpoint), so it is no model of that family: the runs do not "
+                f"follow the paper's {what} curve"
+                + ("; fit them with the flexible curves (leave out --no-flexible)"
+                   if not flexible else ""))
     final_units = joint.units(res.values)
     S_model, E_model, A_models = joint.models(res.values, tolerant=False)
     derived = _derived(joint, res)

@@ -10,8 +10,10 @@ from analysis.curves import AmplitudeCurve, AngularCurve
 from analysis.forward import brightness
 from analysis.models import ModelSet
 from calibration import fit_report_text, fit_runs, save_models
-from calibration.families import (ANGLE_KNOTS_DEG, CurveComponent, amplitude_knots,
-                                  curve_component_like, knot_support)
+from analysis.errors import InputError
+from calibration.families import (ANGLE_KNOTS_DEG, CurveComponent, amplitude_component,
+                                  amplitude_knots, branches_meet, curve_component_like,
+                                  emitter_component, knot_support, sensor_component)
 from calibration.flexible import position_folds
 from calibration.synthetic import paper_runs
 
@@ -84,6 +86,26 @@ def test_the_family_misses_that_world(curve_fit):
     family = dataclasses.replace(report.models, sensor_model=S, emitter_model=E, amplitude_models=A,
                                  **report.model_choice.family_units)
     assert worst_error(family, truth) > 2 * worst_error(report.models, truth)
+
+
+def test_the_families_alone_refuse_a_family_whose_branches_never_meet():
+    # that world's best paper sensor has c0^2 < 4 c4 k: no breakpoint, which models.json
+    # refuses; the fit says so (and what to do) instead of returning a model it cannot write
+    with pytest.raises(InputError, match="sensor family .* never meet.*--no-flexible"):
+        fit_runs(small_runs(curve_truth(), 11), stand_ins=False, observation="gaussian",
+                 flexible=False)
+
+
+def test_branches_meet_tells_a_model_of_the_family_from_one_that_is_none():
+    S, E = sensor_component(), emitter_component()
+    assert branches_meet(S, S.start) and branches_meet(E, E.start)
+    c4 = 1.0
+    assert branches_meet(S, [c4, 0.25 * (1 - 1e-6)])        # c0^2 = 4 c4 k: they touch
+    assert not branches_meet(S, [c4, 0.25 * (1 + 1e-6)])
+    A = amplitude_component(255)
+    assert branches_meet(A, A.start)                         # no branches to meet
+    curve = curve_component_like(S.build(S.start), "sensor", np.linspace(0, np.pi, 50))
+    assert branches_meet(curve, curve.start)
 
 
 def test_the_family_stays_on_family_data():

@@ -26,8 +26,18 @@ def wrap_angle(a, *, half_turn: float = np.pi):
         w = (float(a) + half_turn) % (2.0 * half_turn) - half_turn
         return half_turn if w == -half_turn else w
     a = np.asarray(a, dtype=float)
-    w = np.mod(a + half_turn, 2.0 * half_turn) - half_turn
-    return np.where(w == -half_turn, half_turn, w)
+    turn = 2.0 * half_turn
+    if a.ndim == 0:
+        w = np.mod(a + half_turn, turn) - half_turn
+        return np.where(w == -half_turn, half_turn, w)
+    # np.mod(t, turn) is t itself for 0 <= t < turn: only the others pay for the remainder
+    # (a fit wraps 2e5 angles an evaluation, nearly all of them inside already)
+    t = a + half_turn
+    out = (t < 0.0) | (t >= turn)
+    if out.any():
+        t[out] = np.mod(t[out], turn)
+    t -= half_turn
+    return np.where(t == -half_turn, half_turn, t)
 
 
 @dataclass(frozen=True)

@@ -52,3 +52,15 @@ def test_the_rig_wraps_with_it_and_returns_floats():
     assert wrap_deg(-180.0) == 180.0 and isinstance(wrap_deg(10.0), float)
     assert wrap_rad(-math.pi) == math.pi and isinstance(wrap_rad(0.5), float)
     assert wrap_deg(370.0) == 10.0 and wrap_deg(-190.0) == 170.0
+
+
+@given(st.lists(st.floats(-20.0, 20.0, allow_nan=False), min_size=1, max_size=40),
+       st.sampled_from([math.pi, 180.0]))
+def test_an_array_wraps_as_the_remainder_does_whether_or_not_it_is_inside_already(a, half_turn):
+    # the array path takes the remainder only of the angles outside: the result must be the
+    # remainder's formula bit for bit (sign of zero included) on any mix
+    a = np.asarray(a) * (half_turn / math.pi)
+    ref = np.mod(a + half_turn, 2 * half_turn) - half_turn
+    ref = np.where(ref == -half_turn, half_turn, ref)
+    got = wrap_angle(a, half_turn=half_turn)
+    assert np.array_equal(got, ref) and np.array_equal(np.signbit(got), np.signbit(ref))

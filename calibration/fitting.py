@@ -88,11 +88,16 @@ def covariance(J: np.ndarray, scale: float) -> np.ndarray:
     infinite variance (their rows and columns inf); the others keep their covariance on the
     determined directions (the pseudo-inverse), so one unidentified parameter leaves the rest's
     standard errors finite."""
-    norms = np.sqrt(np.einsum("ij,ij->j", J, J))
+    return gram_covariance(J.T @ J, max(J.shape), scale)
+
+
+def gram_covariance(gram: np.ndarray, size: int, scale: float) -> np.ndarray:
+    """``covariance`` from J^T J itself (``size``: the larger of J's two dimensions)."""
+    norms = np.sqrt(np.maximum(np.diag(gram), 0.0))
     d = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
-    A = (J.T @ J) * d[:, None] * d[None, :]
+    A = gram * d[:, None] * d[None, :]
     w, v = np.linalg.eigh(A)
-    tol = np.finfo(float).eps * max(J.shape) * max(float(w.max()) if w.size else 0.0, 0.0) * 10
+    tol = np.finfo(float).eps * size * max(float(w.max()) if w.size else 0.0, 0.0) * 10
     kept = w > tol
     cov = (v[:, kept] / w[kept]) @ v[:, kept].T
     cov = cov * d[:, None] * d[None, :] * scale
@@ -125,8 +130,7 @@ def fit_least_squares(model, y: np.ndarray, weight_sd: np.ndarray, x0=None, loss
     held = []    # one (N, P) buffer for every Jacobian: scipy keeps a reference to the first
     minus_w = -w[:, None]
 
-    def jac(th):
-        J = model.jacobian(th)
+    def weighted(J):
         if held and held[0].shape == J.shape:     # weighted and negated on its way in: one pass
             return np.divide(J, minus_w, out=held[0])
         np.divide(J, minus_w, out=J)            # in place: the Jacobian is the fit's largest array
@@ -134,7 +138,18 @@ def fit_least_squares(model, y: np.ndarray, weight_sd: np.ndarray, x0=None, loss
             held.append(J)
         return J
 
-    if (y.size * start.size >= LEAN_ELEMENTS if lean is None else lean) and loss in LOSSES:
+    is_lean = (y.size * start.size >= LEAN_ELEMENTS if lean is None else lean) and loss in LOSSES
+    # the lean solver takes the rows a group of entries shares once (``Grouped``)
+    by_groups = getattr(model, "grouped_jacobian", None) if is_lean else None
+    minus_inv_w = -1.0 / w
+
+    def jac(th):
+        if by_groups is None:
+            return weighted(model.jacobian(th))
+        G, inv = by_groups(th)
+        return weighted(G) if inv is None else Grouped(G, inv, minus_inv_w)
+
+    if is_lean:
         res = lean_least_squares(fun, jac, start, model.lower, model.upper, loss=loss,
                                  f_scale=f_scale, max_nfev=max_nfev, gain_tol=gain_tol)
     else:
@@ -145,9 +160,10 @@ def fit_least_squares(model, y: np.ndarray, weight_sd: np.ndarray, x0=None, loss
     lam = y - r * w
     chi2 = float(r @ r)
     dof = max(y.size - res.x.size - extra_params, 1)
-    # trf's jac is scaled by the robust loss; the lean solver's never is
-    J = res.jac if loss == "linear" or isinstance(res, LeanResult) else jac(res.x)
-    cov = covariance(J, chi2 / dof)
+    if isinstance(res, LeanResult):         # its J^T J is never scaled by the robust loss
+        cov = gram_covariance(res.gram, max(y.size, res.x.size), chi2 / dof)
+    else:                                   # trf's jac is, but for the linear loss
+        cov = covariance(res.jac if loss == "linear" else jac(res.x), chi2 / dof)
     with np.errstate(invalid="ignore"):
         se = np.sqrt(np.diag(cov))
     return FitResult(list(model.names), res.x, se, cov, int(y.size), chi2,
@@ -161,10 +177,31 @@ class LeanResult:
 
     x: np.ndarray
     fun: np.ndarray       # residuals at x
-    jac: np.ndarray       # their Jacobian at x (unweighted by the loss)
+    gram: np.ndarray      # J^T J of their Jacobian at x (unweighted by the loss)
     nfev: int
     success: bool
     message: str
+
+
+@dataclass
+class Grouped:
+    """A tall Jacobian (N, P) held by its groups of rows equal up to a factor: row e is
+    ``scale[e] * G[inv[e]]`` (a point's repeats share their geometry, so their rows of the
+    joint model's Jacobian). The normal equations are summed per group first, so they cost
+    what G's U rows do, not N."""
+
+    G: np.ndarray
+    inv: np.ndarray
+    scale: np.ndarray
+
+    def normal(self, d, r) -> tuple[np.ndarray, np.ndarray]:
+        """(J^T D J, J^T D r) for the loss's weights d (None: all 1) and residuals r (N,)."""
+        ds = self.scale if d is None else d * self.scale
+        U = self.G.shape[0]
+        a = np.bincount(self.inv, weights=ds * self.scale, minlength=U)
+        b = np.bincount(self.inv, weights=ds * r, minlength=U)
+        Gs = self.G * np.sqrt(a)[:, None]
+        return Gs.T @ Gs, self.G.T @ b
 
 
 def _loss_weights(r: np.ndarray, loss: str, f_scale: float):
@@ -187,9 +224,9 @@ def _loss_weights(r: np.ndarray, loss: str, f_scale: float):
 
 class _Tall:
     """One tall least-squares problem as the single row of ``analysis.lm.minimise``: residuals
-    ``fun(x)`` (N,), their Jacobian ``jac(x)`` (N, P), the robust loss's weights rho'
-    (iteratively reweighted: the fixed point is the robust minimum). The row's cost is twice
-    scipy's, f_scale^2 sum rho((r / f_scale)^2)."""
+    ``fun(x)`` (N,), their Jacobian ``jac(x)`` ((N, P), or ``Grouped``), the robust loss's
+    weights rho' (iteratively reweighted: the fixed point is the robust minimum). The row's cost
+    is twice scipy's, f_scale^2 sum rho((r / f_scale)^2)."""
 
     def __init__(self, fun, jac, loss: str, f_scale: float):
         self.fun, self.jac, self.loss, self.f_scale = fun, jac, loss, f_scale
@@ -202,6 +239,10 @@ class _Tall:
 
     def _linear(self, x, r, cost, d):
         J = self.jac(x)
+        if isinstance(J, Grouped):
+            A, Jr = J.normal(None if self.loss == "linear" else d, r)
+            self.x, self.r, self.J, self.sd = x, r, J, None
+            return Linear(np.array([cost]), A[None], -Jr[None])
         if self.loss == "linear":
             A, g, sd = J.T @ J, -(J.T @ r), None      # g: minus half the gradient of the cost
         else:
@@ -211,12 +252,15 @@ class _Tall:
         self.x, self.r, self.J, self.sd = x, r, J, sd
         return Linear(np.array([cost]), A[None], g[None])
 
-    def jacobian(self):
-        """The residuals' own Jacobian at the last linearisation (the loss's weights taken out)."""
+    def gram(self):
+        """J^T J of the residuals' own Jacobian at the last linearisation (the loss's weights
+        taken out)."""
+        if isinstance(self.J, Grouped):
+            return self.J.normal(None, self.r)[0]
         if self.sd is not None:
             self.J /= self.sd[:, None]
             self.sd = None
-        return self.J
+        return self.J.T @ self.J
 
     def _cost(self, r):
         cost, d = _loss_weights(r, self.loss, self.f_scale)
@@ -249,7 +293,7 @@ def lean_least_squares(fun, jac, x0, lower, upper, loss: str = "linear", f_scale
     reweighted: the fixed point is the robust minimum) and Nielsen's damping update; a step is
     projected onto the bounds, and a parameter on a bound whose gradient points out of the box
     is held there for the step. ``jac(x)`` may return the same array each call (it is scaled in
-    place). Stops when a step changes the cost by less than ``ftol`` relative or x by less than
+    place), or a ``Grouped`` Jacobian. Stops when a step changes the cost by less than ``ftol`` relative or x by less than
     ``xtol`` relative, or after ``max_nfev`` residual evaluations."""
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}")
@@ -272,4 +316,4 @@ def lean_least_squares(fun, jac, x0, lower, upper, loss: str = "linear", f_scale
         message = f"the number of residual evaluations reached {max_nfev}"
     else:
         message = "the normal equations are singular"
-    return LeanResult(x, row.r, row.jacobian(), nfev, status in (CONVERGED, STUCK), message)
+    return LeanResult(x, row.r, row.gram(), nfev, status in (CONVERGED, STUCK), message)

@@ -15,8 +15,10 @@ coefficients, so it costs a few factor evaluations, not a full model per column.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+import pandas as pd
 
 from analysis.platform import wrap_angle
 from calibration.families import Component
@@ -24,6 +26,9 @@ from calibration.samples import Samples
 
 OFFSET_GAUGES = ("mean-zero", "free")
 OFFSET_BOUND_RAD = 0.5
+#: Entries are grouped by pose (``JointModel.groups``) when there are at most this many groups
+#: an entry: below it the fit's Jacobian shrinks enough to pay for the grouping.
+GROUPED_SHARE = 0.8
 
 
 @dataclass
@@ -60,6 +65,7 @@ class JointModel:
         # the factors at the last parameter vector on the fitted samples: a solver asks for the
         # residuals and then the Jacobian at one point, and both start from these
         self._last: tuple[bytes, tuple] | None = None
+        self._powers_checked = False
 
     # -- parameter layout ---------------------------------------------------------------
 
@@ -125,15 +131,25 @@ class JointModel:
 
     def _factors(self, theta, s: Samples):
         """(S, E, A, alpha, beta, g h, S(alpha), E(beta), A(r)) of every entry of ``s`` at
-        ``theta`` (read-only: those of the fitted samples are kept for the next call)."""
-        if s is self.samples:
-            key = np.asarray(theta, dtype=float).tobytes()
-            if self._last is not None and self._last[0] == key:
-                return self._last[1]
-            out = self._factors_of(theta, s)
-            self._last = (key, out)
-            return out
-        return self._factors_of(theta, s)
+        ``theta`` (read-only)."""
+        if s is not self.samples:
+            return self._factors_of(theta, s)
+        S, E, A, *per = self._own_factors(theta)
+        if self.groups is None:
+            return (S, E, A, *per)
+        inv = self.groups[1]
+        return (S, E, A, *(x[inv] for x in per))
+
+    def _own_factors(self, theta):
+        """``_factors`` of the fitted samples, one entry of each group when they are grouped
+        (``groups``); kept for the next call (a solver asks for the residuals and then the
+        Jacobian at one point)."""
+        key = np.asarray(theta, dtype=float).tobytes()
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        out = self._factors_of(theta, self.samples if self.groups is None else self._rep_samples)
+        self._last = (key, out)
+        return out
 
     def _factors_of(self, theta, s: Samples):
         S, E, A = self.models(theta)
@@ -152,18 +168,56 @@ class JointModel:
     def predict(self, theta, samples: Samples | None = None) -> np.ndarray:
         """lambda (counts) of every entry of ``samples`` (default: the fitted ones)."""
         s = samples if samples is not None else self.samples
-        missing = set(np.unique(s.power).tolist()) - set(self.amplitudes)
-        if missing:
-            raise ValueError(f"no amplitude component for power(s) {sorted(missing)}")
+        if s is not self.samples or not self._powers_checked:
+            missing = set(np.unique(s.power).tolist()) - set(self.amplitudes)
+            if missing:
+                raise ValueError(f"no amplitude component for power(s) {sorted(missing)}")
+            self._powers_checked |= s is self.samples
+        if s is self.samples:
+            *_, gh, sv, ev, av = self._own_factors(theta)
+            lam = gh * sv * ev * av
+            return lam if self.groups is None else lam[self.groups[1]]
         *_, gh, sv, ev, av = self._factors(theta, s)
         return gh * sv * ev * av
+
+    @cached_property
+    def groups(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(rep, inv) when entries share their geometry (``Samples.pose``: a point's repeats):
+        entry e's row of the Jacobian is that of entry rep[inv[e]], one of its group. None when
+        the poses are unknown or the groups would save little (over GROUPED_SHARE of the
+        entries)."""
+        pose = self.samples.pose
+        if pose is None:
+            return None
+        inv, uniques = pd.factorize(pose)
+        if len(uniques) > GROUPED_SHARE * pose.size:
+            return None
+        rep = np.empty(len(uniques), dtype=np.intp)
+        rep[inv] = np.arange(pose.size)           # any member: all share their geometry
+        return rep, inv
+
+    @cached_property
+    def _rep_samples(self) -> Samples:
+        return self.samples.subset(self.groups[0])
+
+    def grouped_jacobian(self, theta, pad: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
+        """(G, inv): d lambda / d theta at one entry of each group (``groups``), (U + pad, P),
+        and the group of every entry (row e of ``jacobian`` is G[inv[e]]); (``jacobian``, None)
+        when the entries are not grouped. ``pad`` as for ``jacobian``."""
+        if self.groups is None:
+            return self.jacobian(theta, pad), None
+        th = np.asarray(theta, dtype=float)
+        return self._jacobian_at(th, self._rep_samples, self._own_factors(th), pad), self.groups[1]
 
     def jacobian(self, theta, pad: int = 0) -> np.ndarray:
         """d lambda / d theta, shape (N, P); ``pad`` rows more below, left for the caller to
         fill (a prior's pseudo-entries), so that the largest array of a fit is made once."""
         th = np.asarray(theta, dtype=float)
-        s = self.samples
-        S, E, A, alpha, beta, gh, sv, ev, av = self._factors(th, s)
+        return self._jacobian_at(th, self.samples, self._factors(th, self.samples), pad)
+
+    def _jacobian_at(self, th, s: Samples, factors, pad: int) -> np.ndarray:
+        """``jacobian``'s rows for the entries ``s`` at their ``factors`` (``_factors``)."""
+        S, E, A, alpha, beta, gh, sv, ev, av = factors
         lam = gh * sv * ev * av
         N = s.y.size
         J = np.empty((N + pad, th.size), order="F")

@@ -102,6 +102,16 @@ class ObservedModel:
         J[:lam.size] *= self.observation.moments(lam).mean_slope[:, None]
         return J
 
+    def grouped_jacobian(self, theta, pad: int = 0):
+        """``JointModel.grouped_jacobian`` through the observation model's slope (a group
+        shares lambda, so its slope too)."""
+        lam = self.joint.predict(theta)
+        G, inv = self.joint.grouped_jacobian(theta, pad)
+        if inv is not None:
+            lam = lam[self.joint.groups[0]]
+        G[:lam.size] *= self.observation.moments(lam).mean_slope[:, None]
+        return G, inv
+
     # the joint model's own views, for the code that reads factors and units off a fit
     def __getattr__(self, name):
         return getattr(self.joint, name)

@@ -32,7 +32,9 @@ class Samples:
 
     y: measured intensity (counts); alpha0, beta: rad (signed); r: cm; i: RX sensor;
     j: TX emitter; power: emitter power byte; row: index into ``rows`` (i, j, power int16,
-    row int32: a fit holds about a million entries).
+    row int32: a fit holds about a million entries). pose: a key per entry, equal for two
+    entries only where their geometry is (alpha0, beta, r, i, j and power bit for bit: the
+    same recorded pose, sensor and emitter, as a point's repeats are); None: not known.
     """
 
     platform: Platform
@@ -46,6 +48,7 @@ class Samples:
     row: np.ndarray
     rows: pd.DataFrame
     dropped: dict = field(default_factory=dict)
+    pose: np.ndarray | None = None
 
     @property
     def n_entries(self) -> int:
@@ -59,7 +62,7 @@ class Samples:
         """The entries where ``keep`` is true (rows table shared)."""
         return Samples(self.platform, self.y[keep], self.alpha0[keep], self.beta[keep], self.r[keep],
                        self.i[keep], self.j[keep], self.power[keep], self.row[keep], self.rows,
-                       self.dropped)
+                       self.dropped, None if self.pose is None else self.pose[keep])
 
 
 def _usable_rows(df: pd.DataFrame, where: str) -> tuple[pd.DataFrame, dict]:
@@ -134,9 +137,14 @@ def build_samples(frames: list[pd.DataFrame], platform: Platform | None = None) 
     totals["not_finite_entries"] = int((~finite).sum())
     # indices in the narrowest integer types that hold them: a million entries a fit
     small = np.int16 if n <= 32767 else np.int64
+    # a row's pose by the bits of what its geometry is computed from
+    bits = np.stack([R, th, ph, pw.astype(float)], axis=1).view(np.int64)
+    _, row_pose = np.unique(bits, axis=0, return_inverse=True)
+    pose = (row_pose.reshape(-1).astype(np.int64)[:, None] * (n * n)
+            + np.arange(n * n, dtype=np.int64)[None, :]).reshape(-1)
     s = Samples(platform, y, g.alpha.reshape(-1), g.beta.reshape(-1), g.r.reshape(-1),
                 np.tile(ii.reshape(-1).astype(small), m), np.tile(jj.reshape(-1).astype(small), m),
                 np.repeat(pw.astype(np.int16), n * n),
                 np.repeat(np.arange(m, dtype=np.int32 if m < 2 ** 31 else np.int64), n * n),
-                rows_df, totals)
+                rows_df, totals, pose)
     return s.subset(finite) if not finite.all() else s

@@ -114,7 +114,7 @@ def test_gain_tol_stops_once_a_step_would_gain_less():
     assert early.success and early.nfev < full.nfev
     chi2_full, chi2_early = float(full.fun @ full.fun), float(early.fun @ early.fun)
     assert chi2_full <= chi2_early <= chi2_full + 0.5
-    se = np.sqrt(np.diag(np.linalg.inv(full.jac.T @ full.jac)))
+    se = np.sqrt(np.diag(np.linalg.inv(full.gram)))
     assert np.all(np.abs(early.x - full.x) < 0.5 * se)
 
 
@@ -131,3 +131,38 @@ def test_covariance_is_infinite_only_for_the_parameters_a_singular_direction_mov
     full = fitting.covariance(np.stack([a, b], axis=-1), 2.0)
     np.testing.assert_allclose(full, 2.0 * np.linalg.inv(np.stack([a, b], -1).T @ np.stack([a, b], -1)),
                                rtol=1e-10)
+
+
+class GroupedDecay(Decay):
+    """Decay at x drawn from few distinct values (a point's repeats), its Jacobian by groups."""
+
+    def grouped_jacobian(self, th):
+        xs, inv = np.unique(self.x, return_inverse=True)
+        return Decay(xs).jacobian(th), inv.reshape(-1)
+
+
+@pytest.mark.parametrize("loss, f_scale", [("linear", 1.0), ("soft_l1", 5.0), ("huber", 3.0)])
+def test_a_jacobian_held_by_groups_fits_as_the_whole_one_does(loss, f_scale):
+    rng = np.random.default_rng(8)
+    x = np.repeat(rng.uniform(0, 30, 3000), rng.integers(1, 6, 3000))
+    y = 800.0 * np.exp(-x / 7.0) + 12.0 + rng.normal(0, 2.0, x.size)
+    y[rng.random(x.size) < 0.03] += 80.0
+    sd = rng.uniform(1.5, 2.5, x.size)                 # a weight of its own for every entry
+    whole = fit_least_squares(Decay(x), y, sd, loss=loss, f_scale=f_scale, lean=True)
+    grouped = fit_least_squares(GroupedDecay(x), y, sd, loss=loss, f_scale=f_scale, lean=True)
+    np.testing.assert_allclose(grouped.values, whole.values, rtol=1e-9)
+    np.testing.assert_allclose(grouped.stderr, whole.stderr, rtol=1e-9)
+    assert grouped.chi2 == pytest.approx(whole.chi2, rel=1e-12)
+
+
+def test_grouped_normal_equations_are_the_whole_jacobians():
+    rng = np.random.default_rng(9)
+    G, inv = rng.normal(size=(50, 4)), rng.integers(0, 50, 700)
+    scale, d, r = rng.uniform(-2, -0.5, 700), rng.uniform(0.1, 1, 700), rng.normal(size=700)
+    J = scale[:, None] * G[inv]
+    A, b = fitting.Grouped(G, inv, scale).normal(d, r)
+    np.testing.assert_allclose(A, J.T @ (d[:, None] * J), rtol=1e-12)
+    np.testing.assert_allclose(b, J.T @ (d * r), rtol=1e-12)
+    A1, b1 = fitting.Grouped(G, inv, scale).normal(None, r)
+    np.testing.assert_allclose(A1, J.T @ J, rtol=1e-12)
+    np.testing.assert_allclose(b1, J.T @ r, rtol=1e-12)

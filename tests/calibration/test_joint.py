@@ -1,0 +1,69 @@
+"""calibration.joint: the joint model's entries grouped by pose share their Jacobian rows."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from analysis.models import ModelSet
+from calibration.families import amplitude_component, emitter_component, sensor_component
+from calibration.joint import JointModel
+from calibration.samples import build_samples
+from calibration.synthetic import amplitude_poses, sensor_poses, simulate
+
+
+def _samples(repeats: int):
+    truth = ModelSet.published()
+    psi = np.degrees(truth.platform.angles)
+    rng = np.random.default_rng(3)
+    frames = [simulate(truth, sensor_poses(psi, step_deg=9.0), rng, repeats=repeats),
+              simulate(truth, amplitude_poses(psi, step_cm=1.0, pairs=[(0, 0), (2, 3)]), rng,
+                       repeats=repeats)]
+    return build_samples(frames)
+
+
+def _joint(samples):
+    return JointModel(samples, sensor_component(), emitter_component(),
+                      {255: amplitude_component(255)}, fit_units=True, offset_gauge="free")
+
+
+def _theta(joint):
+    rng = np.random.default_rng(4)
+    th = joint.x0.copy()
+    units = joint.slices["log_g"].start
+    th[units:] += rng.normal(0.0, 0.02, th.size - units)   # gains and offsets off their start
+    return th
+
+
+def test_repeats_share_their_pose_and_only_they_do():
+    s = _samples(3)
+    _, counts = np.unique(s.pose, return_counts=True)
+    assert set(counts.tolist()) == {3}
+    for key in np.unique(s.pose)[:50]:
+        e = np.flatnonzero(s.pose == key)
+        for field in (s.alpha0, s.beta, s.r, s.i, s.j, s.power):
+            assert np.all(field[e] == field[e[0]])
+
+
+def test_the_grouped_jacobian_is_the_whole_one_row_for_row():
+    joint = _joint(_samples(3))
+    rep, inv = joint.groups
+    assert rep.size * 3 == inv.size
+    th = _theta(joint)
+    G, g_inv = joint.grouped_jacobian(th, pad=2)
+    J = joint.jacobian(th)
+    assert G.shape == (rep.size + 2, th.size)
+    np.testing.assert_array_equal(G[:rep.size][g_inv], J)
+    # and the predictions through the groups are the entries' own, bit for bit
+    whole = _joint(_samples(3))
+    whole.groups = None
+    np.testing.assert_array_equal(joint.predict(th), whole.predict(th))
+    np.testing.assert_array_equal(whole.jacobian(th), J)
+
+
+def test_entries_measured_once_are_not_grouped():
+    joint = _joint(_samples(1))
+    assert joint.groups is None
+    th = _theta(joint)
+    G, inv = joint.grouped_jacobian(th)
+    assert inv is None
+    np.testing.assert_array_equal(G, joint.jacobian(th))

@@ -38,8 +38,10 @@ CHOICE_SE = 3.0
 FOLD_SEED = 25
 #: The full flexible fit's evaluations at most: from the family's solution it converges in 5-10
 #: where the curves fit; where they cannot follow a family's kink (the paper's S and E have
-#: one at their breakpoint) it crawls on for tens at no gain the held-out error would show.
-FLEX_MAX_NFEV = 20
+#: one at their breakpoint), or the family's weights are far from the entries' noise, it crawls
+#: on at gains the held-out error would not show. Where the curves win, the refit at their own
+#: noise (``refit_noise``) goes on from there.
+FLEX_MAX_NFEV = 12
 FOLD_MAX_NFEV = 12         # each fold starts at the full fit's solution: a few steps suffice
 #: The refit at the curves' own noise (``refit_noise``) stops at a step predicted to lower chi2
 #: (at unit reduced chi2) by less than this, a twentieth of the unit a standard error spans. It

@@ -15,10 +15,8 @@ coefficients, so it costs a few factor evaluations, not a full model per column.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 
 import numpy as np
-import pandas as pd
 
 from analysis.platform import wrap_angle
 from calibration.families import Component
@@ -26,9 +24,6 @@ from calibration.samples import Samples
 
 OFFSET_GAUGES = ("mean-zero", "free")
 OFFSET_BOUND_RAD = 0.5
-#: Entries are grouped by pose (``JointModel.groups``) when there are at most this many groups
-#: an entry: below it the fit's Jacobian shrinks enough to pay for the grouping.
-GROUPED_SHARE = 0.8
 
 
 @dataclass
@@ -147,7 +142,8 @@ class JointModel:
         key = np.asarray(theta, dtype=float).tobytes()
         if self._last is not None and self._last[0] == key:
             return self._last[1]
-        out = self._factors_of(theta, self.samples if self.groups is None else self._rep_samples)
+        s = self.samples if self.groups is None else self.samples.grouped
+        out = self._factors_of(theta, s)
         self._last = (key, out)
         return out
 
@@ -175,30 +171,19 @@ class JointModel:
             self._powers_checked |= s is self.samples
         if s is self.samples:
             *_, gh, sv, ev, av = self._own_factors(theta)
-            lam = gh * sv * ev * av
-            return lam if self.groups is None else lam[self.groups[1]]
-        *_, gh, sv, ev, av = self._factors(theta, s)
-        return gh * sv * ev * av
+        elif s.groups is not None:
+            *_, gh, sv, ev, av = self._factors_of(theta, s.grouped)
+        else:
+            *_, gh, sv, ev, av = self._factors_of(theta, s)
+            return gh * sv * ev * av
+        lam = gh * sv * ev * av
+        return lam if s.groups is None else lam[s.groups[1]]
 
-    @cached_property
+    @property
     def groups(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(rep, inv) when entries share their geometry (``Samples.pose``: a point's repeats):
-        entry e's row of the Jacobian is that of entry rep[inv[e]], one of its group. None when
-        the poses are unknown or the groups would save little (over GROUPED_SHARE of the
-        entries)."""
-        pose = self.samples.pose
-        if pose is None:
-            return None
-        inv, uniques = pd.factorize(pose)
-        if len(uniques) > GROUPED_SHARE * pose.size:
-            return None
-        rep = np.empty(len(uniques), dtype=np.intp)
-        rep[inv] = np.arange(pose.size)           # any member: all share their geometry
-        return rep, inv
-
-    @cached_property
-    def _rep_samples(self) -> Samples:
-        return self.samples.subset(self.groups[0])
+        """The fitted samples' groups (``Samples.groups``): entries of one group share their
+        factors, so their prediction and their row of the Jacobian."""
+        return self.samples.groups
 
     def grouped_jacobian(self, theta, pad: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
         """(G, inv): d lambda / d theta at one entry of each group (``groups``), (U + pad, P),
@@ -207,7 +192,8 @@ class JointModel:
         if self.groups is None:
             return self.jacobian(theta, pad), None
         th = np.asarray(theta, dtype=float)
-        return self._jacobian_at(th, self._rep_samples, self._own_factors(th), pad), self.groups[1]
+        G = self._jacobian_at(th, self.samples.grouped, self._own_factors(th), pad)
+        return G, self.groups[1]
 
     def jacobian(self, theta, pad: int = 0) -> np.ndarray:
         """d lambda / d theta, shape (N, P); ``pad`` rows more below, left for the caller to

@@ -52,12 +52,16 @@ NEAR_ZERO_ENTRIES = 10000    # the firmware passes use every k-th row's tiny ent
 #: A member whose first pass stopped unconverged goes on where its reduced chi-square is at most
 #: this (on a wrong model it is far above: 11-55 on the table worlds' families).
 FITS_TO_NOISE_CHI2 = 1.2
-                             # (its first pass every k-th row's entries, SUBSAMPLE_ENTRIES or fewer)
 #: The firmware passes stop after this many evaluations: on its own data the statistic converges
 #: in 4-10; where it is the wrong model (Gaussian readings) it would wander for hundreds. A first
 #: pass that stops unconverged ends the member there (no sigma refit, no second pass): its AIC
 #: at the stop is what the choice compares.
 FIRMWARE_MAX_NFEV = 20
+#: The second firmware pass also stops at a step predicted to lower chi2 by less than this (a
+#: twentieth of the unit a standard error spans): it runs only where the first found the
+#: statistic fits its entries, so its weights are the statistic's own sd. The first pass has no
+#: such stop: that it does not converge is how a wrong model shows.
+FIRMWARE_GAIN_TOL = 0.05
 FIRMWARE_FIRST_NFEV = 15     # the first pass (6-7 evaluations on the worlds measured)
 START_SD_COUNTS = 2.0        # the noise sd assumed for the saturation cut before any fit
 
@@ -120,6 +124,7 @@ class Pass:
     f_scale: float                  # robust scale, in whitened residuals
     mean: str = "lambda"            # "lambda" | "observation" (the state's observation model)
     max_nfev: int = 200             # residual evaluations at most
+    gain_tol: float = 0.0           # stop at a step predicted to lower chi2 by less
     before: Callable[[FitState], None] | None = None
     then: Callable[[FitState], None] | None = None
     when: Callable[[FitState], bool] | None = None   # fit only if true (``then`` runs either way)
@@ -192,7 +197,7 @@ def run_passes(state: FitState, passes) -> FitState:
             offset_gauge=state.offset_gauge, max_nfev=p.max_nfev,
             observation=state.observation if p.mean == "observation" else None,
             row_weight=None if p.weights == "unit" else state.heard, prior=state.prior,
-            lean=True if state.prior is not None else None)
+            lean=True if state.prior is not None else None, gain_tol=p.gain_tol)
         state.values = by_name(state.joint, state.result)
         if p.then is not None:
             p.then(state)
@@ -423,8 +428,8 @@ MEMBER_PASSES = {
              mean="observation", max_nfev=FIRMWARE_FIRST_NFEV, before=start_firmware,
              then=refit_firmware),
         Pass("firmware-final", entries="observed", weights="obs_sd", loss="linear", f_scale=1.0,
-             mean="observation", max_nfev=FIRMWARE_MAX_NFEV, then=finish_firmware,
-             when=_going_on),
+             mean="observation", max_nfev=FIRMWARE_MAX_NFEV, gain_tol=FIRMWARE_GAIN_TOL,
+             then=finish_firmware, when=_going_on),
     ),
 }
 

@@ -10,6 +10,7 @@ pose (``range_cm``, ``theta_deg``, ``phi_deg``) through eqs. 1-3
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import pandas as pd
@@ -24,6 +25,9 @@ ROW_COLUMNS = ("run", "sweep", "point", "repeat", "range_cm", "theta_deg", "phi_
                "aligned_sensor", "aligned_emitter")
 
 DEFAULT_POWER = 255
+#: Entries are grouped by pose (``Samples.groups``) when there are at most this many groups an
+#: entry: below it what is computed per group saves enough to pay for the grouping.
+GROUPED_SHARE = 0.8
 
 
 @dataclass
@@ -57,6 +61,25 @@ class Samples:
     @property
     def powers(self) -> list[int]:
         return sorted(int(p) for p in np.unique(self.power))
+
+    @cached_property
+    def groups(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(rep, inv) when entries share their geometry (``pose``: a point's repeats): entry e
+        is in group inv[e], whose geometry is that of entry rep[inv[e]]. None when the poses
+        are unknown or the groups would save little (over GROUPED_SHARE of the entries)."""
+        if self.pose is None:
+            return None
+        inv, uniques = pd.factorize(self.pose)
+        if len(uniques) > GROUPED_SHARE * self.pose.size:
+            return None
+        rep = np.empty(len(uniques), dtype=np.intp)
+        rep[inv] = np.arange(self.pose.size)       # any member: all share their geometry
+        return rep, inv
+
+    @cached_property
+    def grouped(self) -> "Samples":
+        """One entry of each group (``groups``)."""
+        return self.subset(self.groups[0])
 
     def subset(self, keep: np.ndarray) -> "Samples":
         """The entries where ``keep`` is true (rows table shared)."""

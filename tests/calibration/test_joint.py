@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from analysis.models import ModelSet
@@ -53,11 +55,17 @@ def test_the_grouped_jacobian_is_the_whole_one_row_for_row():
     J = joint.jacobian(th)
     assert G.shape == (rep.size + 2, th.size)
     np.testing.assert_array_equal(G[:rep.size][g_inv], J)
-    # and the predictions through the groups are the entries' own, bit for bit
-    whole = _joint(_samples(3))
-    whole.groups = None
+    # and the predictions through the groups are the entries' own, bit for bit, of the fitted
+    # samples and of others
+    s = _samples(3)
+    whole = _joint(dataclasses.replace(s, pose=None))
+    assert whole.groups is None
     np.testing.assert_array_equal(joint.predict(th), whole.predict(th))
     np.testing.assert_array_equal(whole.jacobian(th), J)
+    other = _samples(2)
+    assert other.groups is not None
+    np.testing.assert_array_equal(joint.predict(th, other),
+                                  whole.predict(th, dataclasses.replace(other, pose=None)))
 
 
 def test_entries_measured_once_are_not_grouped():

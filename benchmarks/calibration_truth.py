@@ -25,14 +25,44 @@ R_STEP_CM = 0.4
 REPEATS = 2
 
 
-def calibration_frames(world, truth, rng):
-    """The four calibration sweeps of ``truth`` through the world's pipeline (run frames)."""
-    from calibration.synthetic import amplitude_poses, emitter_poses, sensor_poses, simulate
+def _pipeline(world):
+    """The world's own noise pipeline on noise-free matrices L (M, n, n)."""
     from firmware_sim.sensing import measure_matrix
 
     def measure(L, rng):
         return np.stack([measure_matrix(world, rng, lam)[0] for lam in L])
+    return measure
 
+
+def protocol_frames(world, truth, rng):
+    """The four calibration sweeps of ``truth`` through the world's pipeline as ``reproduce``
+    plans them (``rig.plans``: every pose, 5 matrices a sensor or emitter pose, 3 an
+    amplitude pose): what ``fit`` is given after a reproduction."""
+    import pandas as pd
+
+    from calibration.synthetic import simulate
+    from rig.plans import make_plan
+
+    measure = _pipeline(world)
+    frames = []
+    for name in ("sensor", "emitter", "amplitude", "amplitude-low"):
+        points = list(make_plan(name))
+        poses = pd.DataFrame([{"sweep": p.metadata["sweep"], "range_cm": p.pose.range_cm,
+                               "theta_deg": np.degrees(p.pose.theta),
+                               "phi_deg": np.degrees(p.pose.phi), "power": p.power,
+                               **{k: v for k, v in p.metadata.items() if k != "sweep"}}
+                              for p in points])
+        f = simulate(truth, poses, rng, repeats=points[0].repeats, measure=measure)
+        f["run"] = name
+        frames.append(f)
+    return frames
+
+
+def calibration_frames(world, truth, rng):
+    """The four calibration sweeps of ``truth`` through the world's pipeline (run frames)."""
+    from calibration.synthetic import amplitude_poses, emitter_poses, sensor_poses, simulate
+
+    measure = _pipeline(world)
     psi = np.rad2deg(truth.platform.angles)
     poses = [("sensor", sensor_poses(psi, step_deg=ANGLE_STEP_DEG)),
              ("emitter", emitter_poses(psi, step_deg=ANGLE_STEP_DEG)),

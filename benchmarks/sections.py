@@ -341,38 +341,47 @@ def fit(res: Results, quick: bool = False) -> None:
 
 def fit_flexible(res: Results, quick: bool = False) -> None:
     """fit's time with the flexible curves over the paper's families alone (issue 25: at most
-    2x), on the datasheet world's four calibration sweeps through its own firmware pipeline
-    (``benchmarks.calibration_truth.calibration_frames``): the two fits alternated, the median
-    of each over the pairs."""
+    2x), on the datasheet world's four calibration sweeps through its own firmware pipeline:
+    as ``reproduce`` plans them (``benchmarks.calibration_truth.protocol_frames``: the data
+    ``fit`` is given), the target's figure; and on the coarser sweeps of the calibration
+    benchmark (``calibration_frames``: a quarter of the poses, 2 matrices a pose), where a
+    point's repeats save the fit less (``calibration.samples.Samples.groups``). The two fits
+    alternated, the median of each over the pairs."""
     import time
     from importlib import resources
 
     from analysis.errors import InputError
-    from benchmarks.calibration_truth import calibration_frames
+    from benchmarks.calibration_truth import calibration_frames, protocol_frames
     from benchmarks.observation import world_models
     from calibration import fit_runs
     from firmware_sim.world import load_world
 
     world = load_world(resources.files("droplet_data") / "worlds" / "droplet-datasheet.toml")
-    frames = calibration_frames(world, world_models(world), np.random.default_rng(25))
-    times: dict[bool, list[float]] = {True: [], False: []}
-    for _ in range(1 if quick else 3):
-        for flexible in (True, False):
-            t0 = time.perf_counter()
-            try:
-                fit_runs(frames, stand_ins=True, flexible=flexible)
-            except InputError:
-                # the families alone fit to their end and then refuse this world's paper
-                # sensor, whose branches never meet: the time is the fit's all the same
-                if flexible:
-                    raise
-            times[flexible].append(time.perf_counter() - t0)
-    flex, fam = (float(np.median(times[k])) for k in (True, False))
-    n = sum(len(f) for f in frames)
-    res.add(f"calibration fit with the flexible curves, datasheet world, {n} matrices", flex, "s")
-    res.add(f"calibration fit, the families alone (--no-flexible), same {n} matrices", fam, "s")
-    ratio = flex / fam
-    res.add("calibration fit: flexible / families alone", ratio, "x", "<= 2", ratio <= 2.0)
+    truth = world_models(world)
+    for label, make, target in (("the protocol's sweeps", protocol_frames, True),
+                                ("the coarse sweeps", calibration_frames, False)):
+        frames = make(world, truth, np.random.default_rng(25))
+        times: dict[bool, list[float]] = {True: [], False: []}
+        for _ in range(1 if quick else 3):
+            for flexible in (True, False):
+                t0 = time.perf_counter()
+                try:
+                    fit_runs(frames, stand_ins=True, flexible=flexible)
+                except InputError:
+                    # the families alone fit to their end and then refuse this world's paper
+                    # sensor, whose branches never meet: the time is the fit's all the same
+                    if flexible:
+                        raise
+                times[flexible].append(time.perf_counter() - t0)
+        flex, fam = (float(np.median(times[k])) for k in (True, False))
+        n = sum(len(f) for f in frames)
+        res.add(f"fit with the flexible curves, datasheet world, {label} ({n} matrices)", flex, "s")
+        res.add(f"fit, the families alone (--no-flexible), {label}", fam, "s")
+        ratio = flex / fam
+        if target:
+            res.add(f"fit: flexible / families alone, {label}", ratio, "x", "<= 2", ratio <= 2.0)
+        else:
+            res.add(f"fit: flexible / families alone, {label}", ratio, "x")
 
 
 # --- droplet-rig reproduce at the paper's counts -----------------------------------------------

@@ -43,6 +43,10 @@ FOLD_SEED = 25
 #: noise (``refit_noise``) goes on from there.
 FLEX_MAX_NFEV = 12
 FOLD_MAX_NFEV = 12         # each fold starts at the full fit's solution: a few steps suffice
+#: A fold also stops at a step predicted to lower chi2 by less than this, at the full fit's
+#: residual variance (its weights are the family's, whose misfit they carry): from the full
+#: fit's solution two or three steps gain all a fold's held-out error shows.
+FOLD_GAIN_TOL = 0.05
 #: The refit at the curves' own noise (``refit_noise``) stops at a step predicted to lower chi2
 #: (at unit reduced chi2) by less than this, a twentieth of the unit a standard error spans. It
 #: starts at the curves' solution under the family's weights and is there in a step or two;
@@ -252,14 +256,15 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
         if progress is not None:
             progress(msg)
 
-    def fit(comps, keep, start, max_nfev=200, mean=None):
+    def fit(comps, keep, start, max_nfev=200, mean=None, gain_tol=0.0):
         # the normal equations (lean) at every size: the curves' many columns make trf's SVD
         # of the Jacobian the cost of the whole comparison
         return fit_pass(samples=samples, keep=keep, comps=comps, sd=sd, start=start, loss="linear",
                         f_scale=1.0, fit_units=fit_units, fixed_units=None,
                         offset_gauge=offset_gauge,
                         observation=mean if mean is not None else observation,
-                        max_nfev=max_nfev, row_weight=row_weight, lean=True, prior=RoughnessPrior)
+                        max_nfev=max_nfev, row_weight=row_weight, lean=True, prior=RoughnessPrior,
+                        gain_tol=gain_tol)
 
     fam_comps = (family_joint.sensor, family_joint.emitter, family_joint.amplitudes)
     fam_values = by_name(family_joint, family_res)
@@ -280,12 +285,15 @@ def choose(*, samples, used, sd, observation, family_joint: JointModel, family_r
     stride = max(1, int(np.ceil(int(used.sum()) / CV_ENTRIES)))
     cv = used & (position % stride == 0) if stride > 1 else used
     z2 = {"family": np.full(samples.y.shape, np.nan), "flexible": np.full(samples.y.shape, np.nan)}
-    for name, comps, values in (("family", fam_comps, fam_values), ("flexible", flex_comps, flex_values)):
+    for name, comps, values, full in (("family", fam_comps, fam_values, family_res),
+                                      ("flexible", flex_comps, flex_values, flex_res)):
+        # a fold's chi2 is in the full fit's weights: its gain_tol at their residual variance
+        tol = FOLD_GAIN_TOL * full.reduced_chi2
         for k in range(FOLDS):
             test = cv & (fold == k)
             if not test.any():
                 continue
-            j, r = fit(comps, cv & (fold != k), values, FOLD_MAX_NFEV)
+            j, r = fit(comps, cv & (fold != k), values, FOLD_MAX_NFEV, gain_tol=tol)
             z2[name][test] = _z2(j, r, samples, test, sd, observation)
 
     labels = ["sensor", "emitter"] + [f"amplitude.{p}" for p in sorted(family_joint.amplitudes)]

@@ -253,9 +253,7 @@ class JointModel:
             # d lambda / d log g_k (log h_k): lambda itself, gauged (the gains' product is 1)
             gauged("log_g", lam, s.i, last_i)
             gauged("log_h", lam, s.j, last_j)
-            h = 1e-5
-            dS = (np.real(S(alpha + h)) - np.real(S(alpha - h))) / (2 * h)
-            dE = (np.real(E(beta + h)) - np.real(E(beta - h))) / (2 * h)
+            dS, dE = _slope(S, alpha), _slope(E, beta)
             # d lambda / d o_i (d e_j) for the entry's own sensor i (emitter j)
             for key, d_off, unit, last in (("offset", -gh * dS * ev * av, s.i, last_i),
                                            ("e_offset", -gh * sv * dE * av, s.j, last_j)):
@@ -266,3 +264,11 @@ class JointModel:
                     for k in range(self.n):
                         Jn[:, start + k] = d_off * (unit == k)
         return J
+
+
+def _slope(model, a):
+    """d model / d a at a (rad): a curve's own slope, a family's central difference."""
+    if hasattr(model, "value_and_slope"):
+        return model.value_and_slope(a)[1]
+    h = 1e-5
+    return (np.real(model(a + h)) - np.real(model(a - h))) / (2 * h)

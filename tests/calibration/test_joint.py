@@ -75,3 +75,26 @@ def test_entries_measured_once_are_not_grouped():
     G, inv = joint.grouped_jacobian(th)
     assert inv is None
     np.testing.assert_array_equal(G, joint.jacobian(th))
+
+
+def test_the_jacobian_of_curves_is_the_predictions_slope_offsets_and_gains_included():
+    from calibration.families import curve_component_like
+
+    s = _samples(1)
+    fam = _joint(s)
+    S0, E0, A0 = fam.models(fam.x0)
+    curves = JointModel(
+        s, curve_component_like(S0, "sensor", np.abs(s.alpha0)),
+        curve_component_like(E0, "emitter", np.abs(s.beta)),
+        {255: curve_component_like(A0[255], "amplitude", s.r, power=255)},
+        fit_units=True, offset_gauge="free")
+    th = _theta(curves)
+    J = curves.jacobian(th)
+    rng = np.random.default_rng(6)
+    for k in rng.choice(th.size, 12, replace=False).tolist() + list(range(th.size - 12, th.size)):
+        h = 1e-6 * max(1.0, abs(th[k]))
+        up, down = th.copy(), th.copy()
+        up[k] += h
+        down[k] -= h
+        numeric = (curves.predict(up) - curves.predict(down)) / (2 * h)
+        np.testing.assert_allclose(J[:, k], numeric, rtol=1e-4, atol=1e-6 * np.abs(numeric).max())

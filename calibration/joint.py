@@ -267,8 +267,10 @@ class JointModel:
 
 
 def _slope(model, a):
-    """d model / d a at a (rad): a curve's own slope, a family's central difference."""
-    if hasattr(model, "value_and_slope"):
+    """d model / d a at a (rad): a flexible curve's own slope (it is C1), a family's central
+    difference (the tolerant fit families are not: their branches may not meet, and the
+    difference across the gap is what steers a fit away from it)."""
+    if hasattr(model, "value_band"):
         return model.value_and_slope(a)[1]
     h = 1e-5
     return (np.real(model(a + h)) - np.real(model(a - h))) / (2 * h)

@@ -14,6 +14,7 @@ mean about the model's mean, the chosen member and the fit time.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -56,6 +57,24 @@ def protocol_frames(world, truth, rng):
         f["run"] = name
         frames.append(f)
     return frames
+
+
+def write_runs(frames, where) -> list:
+    """``frames`` (run frames, as ``protocol_frames`` makes them) written as run directories
+    under ``where`` (``rig.runstore``), named by their run; the paths, for ``droplet-rig fit``."""
+    from rig.runstore import BASE_COLUMNS, RunStore
+
+    paths = []
+    for f in frames:
+        name = str(f["run"].iloc[0])
+        store = RunStore.create(Path(where) / name, {"plan": {"name": name, "params": {}}})
+        for row in f.drop(columns=["run"]).to_dict("records"):
+            store.add({**{c: None for c in BASE_COLUMNS}, **row})
+        store.flush()
+        store.finish("complete", {"rows": len(f)})
+        store.close()
+        paths.append(Path(where) / name)
+    return paths
 
 
 def calibration_frames(world, truth, rng):

@@ -378,10 +378,44 @@ def fit_flexible(res: Results, quick: bool = False) -> None:
         res.add(f"fit with the flexible curves, datasheet world, {label} ({n} matrices)", flex, "s")
         res.add(f"fit, the families alone (--no-flexible), {label}", fam, "s")
         ratio = flex / fam
+        res.add(f"fit: flexible / families alone, {label}, in one process", ratio, "x")
         if target:
-            res.add(f"fit: flexible / families alone, {label}", ratio, "x", "<= 2", ratio <= 2.0)
-        else:
-            res.add(f"fit: flexible / families alone, {label}", ratio, "x")
+            _fit_commands(res, frames, label, 1 if quick else 3)
+
+
+def _fit_commands(res: Results, frames, label: str, pairs: int) -> None:
+    """``droplet-rig fit`` on ``frames`` written as run directories, with and without
+    --no-flexible, alternated: each command's whole time (start, reading the runs, the fit,
+    writing models.json), the median of each over the pairs."""
+    import subprocess
+    import sys
+    import tempfile
+    import time
+    from pathlib import Path
+
+    from benchmarks.calibration_truth import write_runs
+
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = [str(p) for p in write_runs(frames, tmp)]
+        times: dict[bool, list[float]] = {True: [], False: []}
+        for _ in range(pairs):
+            for flexible in (True, False):
+                cmd = [sys.executable, "-m", "lab.cli", "fit", *runs, "-o",
+                       str(Path(tmp) / "models.json"), "--force", "-q"]
+                t0 = time.perf_counter()
+                done = subprocess.run(cmd + ([] if flexible else ["--no-flexible"]),
+                                      capture_output=True, text=True)
+                times[flexible].append(time.perf_counter() - t0)
+                # the families alone refuse this world's paper sensor (its branches never
+                # meet) once fitted: exit 2, after the whole fit
+                if done.returncode not in ((0,) if flexible else (0, 2)):
+                    raise RuntimeError(f"{' '.join(cmd)}: {done.stderr.strip()}")
+    flex, fam = (float(np.median(times[k])) for k in (True, False))
+    res.add(f"droplet-rig fit, {label}, the command's whole time", flex, "s")
+    res.add(f"droplet-rig fit --no-flexible, {label}, the command's whole time", fam, "s")
+    ratio = flex / fam
+    res.add(f"droplet-rig fit: flexible / families alone, {label}", ratio, "x", "<= 2",
+            ratio <= 2.0)
 
 
 # --- droplet-rig reproduce at the paper's counts -----------------------------------------------

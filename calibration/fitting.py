@@ -10,8 +10,11 @@ tall ones (N * P >= LEAN_ELEMENTS: the joint fit's passes over every clean entry
 Levenberg-Marquardt (``analysis.lm``) run on the normal equations, holding one Jacobian:
 trf keeps about six N x P arrays at once (the first Jacobian, the current one, the augmented
 matrix, the SVD's copy, U and its work space), which made the fit the peak of
-``droplet-rig reproduce``'s memory (docs/performance.md). AIC and BIC count the noise scale
-as a parameter: AIC = N ln(chi2 / N) + 2 (p + 1), BIC = N ln(chi2 / N) + (p + 1) ln N.
+``droplet-rig reproduce``'s memory (docs/performance.md). A model that groups its rows
+(``grouped_jacobian``: entries that share their row of the Jacobian, a point's repeats) hands
+the lean solver that Jacobian by its groups (``Grouped``), and the normal equations are summed
+per group first. AIC and BIC count the noise scale as a parameter:
+AIC = N ln(chi2 / N) + 2 (p + 1), BIC = N ln(chi2 / N) + (p + 1) ln N.
 """
 
 from __future__ import annotations

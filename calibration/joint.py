@@ -10,6 +10,10 @@ offset is minus the sum), or all n offsets are free when it is "free" (S and E a
 even, so a common offset is seen in the data against the gantry's known angles). The Jacobian is
 analytic for the units and a one-sided difference of each factor alone for its
 coefficients, so it costs a few factor evaluations, not a full model per column.
+
+Entries that share their geometry (``Samples.groups``: a point's repeats) share their factors,
+so predictions and the Jacobian are computed a group at a time: ``grouped_jacobian`` gives the
+rows of one entry of each group, which the lean solver takes whole (``fitting.Grouped``).
 """
 
 from __future__ import annotations
@@ -171,11 +175,8 @@ class JointModel:
             self._powers_checked |= s is self.samples
         if s is self.samples:
             *_, gh, sv, ev, av = self._own_factors(theta)
-        elif s.groups is not None:
-            *_, gh, sv, ev, av = self._factors_of(theta, s.grouped)
         else:
-            *_, gh, sv, ev, av = self._factors_of(theta, s)
-            return gh * sv * ev * av
+            *_, gh, sv, ev, av = self._factors_of(theta, s if s.groups is None else s.grouped)
         lam = gh * sv * ev * av
         return lam if s.groups is None else lam[s.groups[1]]
 

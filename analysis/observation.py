@@ -82,6 +82,12 @@ class ObservationModel:
         """The sd (counts): the observation model as a noise-sigma function of lam."""
         return self.sd(lam)
 
+    def intensity(self, reading) -> np.ndarray:
+        """The noise-free intensity lam (counts) whose mean reading is ``reading``: the mean
+        inverted (0 at or below the mean at no light; the saturation's intensity above the
+        largest mean)."""
+        raise NotImplementedError
+
     def information(self, lam) -> np.ndarray:
         """Fisher information (1/counts^2) of one entry about lam."""
         raise NotImplementedError
@@ -127,6 +133,9 @@ class Gaussian(ObservationModel):
 
     def mean(self, lam) -> np.ndarray:
         return np.asarray(lam, dtype=float)
+
+    def intensity(self, reading) -> np.ndarray:
+        return np.asarray(reading, dtype=float)
 
     def information(self, lam) -> np.ndarray:
         """1/sd^2 + 2 (d sd/d lam)^2 / sd^2: a normal whose mean and sd both follow lam."""
@@ -245,6 +254,13 @@ class FirmwareStatistic(ObservationModel):
 
     def mean(self, lam) -> np.ndarray:
         return _interpolate(_table(self._key), lam, (0,), slopes=False)[0]
+
+    def intensity(self, reading) -> np.ndarray:
+        """The mean inverted on the table's nodes (linear between them; the mean rises with
+        lam, a node that would not is skipped)."""
+        t = _table(self._key)
+        rising = np.concatenate([[True], np.diff(np.maximum.accumulate(t.mean)) > 0])
+        return np.interp(np.asarray(reading, dtype=float), t.mean[rising], t.grid[rising])
 
     def sd(self, lam) -> np.ndarray:
         return _interpolate(_table(self._key), lam, (1,), slopes=False)[0]

@@ -1,6 +1,7 @@
 """The paper's estimator (eqs. 5-18, with the corrections in docs/architecture.md), vectorised over batches.
 
-1. Row sums S_i and column sums T_j of L (after dividing out per-unit gains).
+1. Row sums S_i and column sums T_j of L (per-unit gains taken out of each entry's light,
+   ``_calibrated``).
 2. theta = arg(sum_i S_i i-hat).
 3. phi = theta + pi - arg(sum_j T_j j-hat)   (eq. 10 with the firmware's sign).
 4. Far field (eqs. 13-16) for the pair (i, j) of the largest entry:
@@ -34,12 +35,21 @@ def bearing_and_heading(L: np.ndarray, platform, sensor_offset_rad=None, emitter
 
 
 def _calibrated(L, models):
+    """L as the robots would read it with unit gains: each entry's intensity (the observation
+    model's mean inverted) divided by its sensor's and its emitter's gains, then read through
+    the mean again. The background an entry reads at no light (2-5 counts under the 2013
+    firmware's statistic) is no unit's light: divided by the gains it would weigh the units'
+    row and column sums unevenly, where a uniform one cancels in eqs. 5-10."""
     sg, eg = getattr(models, "sensor_gain", None), getattr(models, "emitter_gain", None)
+    if sg is None and eg is None:
+        return L
+    obs = getattr(models, "noise", None)
+    lam = L if obs is None else obs.intensity(L)
     if sg is not None:
-        L = L / np.asarray(sg)[:, None]
+        lam = lam / np.asarray(sg)[:, None]
     if eg is not None:
-        L = L / np.asarray(eg)[None, :]
-    return L
+        lam = lam / np.asarray(eg)[None, :]
+    return lam if obs is None else obs.mean(lam)
 
 
 #: Matrices estimated together: large batches are cut into blocks whose temporaries stay

@@ -261,3 +261,12 @@ def test_integral_floats_are_integers_and_others_are_refused():
         FirmwareStatistic(ceiling=198.5)
     with pytest.raises(InputError, match="observation: sigma"):
         FirmwareStatistic(sigma=float("nan"))
+
+
+@pytest.mark.parametrize("model", [FirmwareStatistic(), FirmwareStatistic(sigma=0.8, ambient=5.5),
+                                   Gaussian(2.0, 0.3)])
+def test_intensity_inverts_the_mean(model):
+    lam = np.linspace(0.5, 150.0, 400)          # below the ceiling, where the mean still rises
+    np.testing.assert_allclose(model.intensity(model.mean(lam)), lam, atol=0.02)
+    below = float(model.mean(np.zeros(1))[0]) - 1.0
+    assert float(model.intensity(np.array([below]))[0]) == 0.0 or isinstance(model, Gaussian)

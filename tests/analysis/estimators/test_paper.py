@@ -214,3 +214,32 @@ def test_large_batches_are_estimated_in_blocks_with_the_same_result(published, m
     for f in ("range_cm", "bearing", "heading", "pair_sensor", "pair_emitter", "flag"):
         np.testing.assert_array_equal(getattr(blocks, f), getattr(whole, f))
     assert blocks.range_cm.shape == (5, 10) and int(blocks.flag[2, 3]) == Flag.NO_SIGNAL
+
+
+def test_per_unit_gains_come_out_of_the_light_not_out_of_the_background():
+    """Under the 2013 firmware's statistic a reading at no light is 2-5 counts. The gains are
+    divided out of each entry's intensity: the matrix becomes the mean reading of the same
+    pose with unit gains, background and all, so the units' row and column sums are not
+    weighed by their gains' inverses."""
+    from analysis.models import ModelSet
+    from analysis.observation import FirmwareStatistic
+
+    base = dataclasses.replace(ModelSet.published(), noise=FirmwareStatistic())
+    rng = np.random.default_rng(11)
+    sg, eg = np.exp(rng.normal(0, 0.2, 6)), np.exp(rng.normal(0, 0.2, 6))
+    gains = dataclasses.replace(base, sensor_gain=sg, emitter_gain=eg)
+    R, th, ph = rng.uniform(12, 30, 400), rng.uniform(-np.pi, np.pi, 400), rng.uniform(-np.pi, np.pi, 400)
+    # below saturation (a saturated entry's intensity is only bounded from below)
+    lit = (brightness(gains, R, th, ph).max(axis=(1, 2)) < 150) \
+        & (brightness(base, R, th, ph).max(axis=(1, 2)) < 150)
+    R, th, ph = R[lit], th[lit], ph[lit]
+    unit = base.noise.mean(brightness(base, R, th, ph))
+    read = base.noise.mean(brightness(gains, R, th, ph))
+    np.testing.assert_allclose(paper._calibrated(read, gains), unit, atol=0.05)
+    a, b = paper.estimate(read, gains), paper.estimate(unit, base)
+    np.testing.assert_allclose(a.range_cm, b.range_cm, rtol=2e-3)
+    assert np.max(np.abs(wrap_angle(a.bearing - b.bearing))) < np.radians(0.2)
+    # dividing the background too weighs the dim units up: the bearing moves
+    plain = read / sg[:, None] / eg[None, :]
+    assert np.max(np.abs(wrap_angle(paper.bearing_and_heading(plain, base.platform)[0]
+                                    - b.bearing))) > np.radians(1.0)

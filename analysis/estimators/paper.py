@@ -52,6 +52,18 @@ def _calibrated(L, models):
     return lam if obs is None else obs.mean(lam)
 
 
+def ring_rotation(offsets):
+    """A unit set's offsets (rad) as eqs. 5-18 take them: their mean, the whole ring's rotation,
+    for every unit. Eq. 5 sums the units' directions weighted by their light, and its error is
+    the sawtooth of a ring sampled at six directions; each unit at its own skewed direction
+    takes out the mean bias of that sawtooth but samples the ring unevenly, and the sawtooth
+    grows by more (docs/estimators.md). None stays None."""
+    if offsets is None:
+        return None
+    o = np.asarray(offsets, dtype=float)
+    return np.full(o.shape, float(o.mean()))
+
+
 #: Matrices estimated together: large batches are cut into blocks whose temporaries stay
 #: in cache (in one piece a 1e6 batch ran at 0.8e6/s against 1.4e6/s at 1e4).
 BLOCK = 1 << 13
@@ -83,8 +95,8 @@ def _estimate(L, models, power) -> Estimate:
     power = powers_for(power, batch)
     Lc = finite_or_zero(L, flag)
     Lc = _calibrated(Lc, models)
-    offset = getattr(models, "sensor_offset_rad", None)
-    eoffset = getattr(models, "emitter_offset_rad", None)
+    offset = ring_rotation(getattr(models, "sensor_offset_rad", None))
+    eoffset = ring_rotation(getattr(models, "emitter_offset_rad", None))
 
     theta, phi = bearing_and_heading(Lc, platform, offset, eoffset)
 

@@ -623,8 +623,9 @@ def test_a_lone_background_entry_is_judged_by_the_exact_distribution(monkeypatch
 def test_head_on_wrong_basins_near_contact_are_retried(monkeypatch):
     """At the range sweep's head-on poses (theta 0, phi 180 deg, low power) a second basin lies
     near contact, at a rotated heading, and a short start leads into it: the paper's, when the
-    per-unit gains are divided out of the readings' background too (as they were before
-    ``paper._calibrated`` kept it out; the paper's start no longer goes there). Fits nearer than
+    per-unit gains are divided out of the readings' background too and each unit's skew turns
+    its direction (as before ``paper._calibrated`` and ``paper.ring_rotation``; the paper's
+    start no longer goes there). Fits nearer than
     RETRY_NEAR_DIAMETERS are retried from the grid (whose ranges reach 1.6x the paper's): fewer
     fits end above the truth's cost by more than chance allows."""
     from analysis.estimators import paper
@@ -634,6 +635,7 @@ def test_head_on_wrong_basins_near_contact_are_retried(monkeypatch):
     def short(L, models):          # the gains divided out of the whole reading
         return L / np.asarray(models.sensor_gain)[:, None] / np.asarray(models.emitter_gain)[None, :]
     monkeypatch.setattr(paper, "_calibrated", short)
+    monkeypatch.setattr(paper, "ring_rotation", lambda offsets: offsets)
     world = load_world()
     models = world_models(world)
     rng = np.random.default_rng(67)

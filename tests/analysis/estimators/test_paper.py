@@ -243,3 +243,30 @@ def test_per_unit_gains_come_out_of_the_light_not_out_of_the_background():
     plain = read / sg[:, None] / eg[None, :]
     assert np.max(np.abs(wrap_angle(paper.bearing_and_heading(plain, base.platform)[0]
                                     - b.bearing))) > np.radians(1.0)
+
+
+def test_a_common_skew_turns_the_ring_and_the_units_own_skews_are_averaged():
+    """The sensors all turned by 3 deg turn the bearing's errors with them: with the offsets in
+    the models, the errors are those of the unturned ring. Each unit's own offset enters eqs.
+    5-18 as the set's mean (``paper.ring_rotation``)."""
+    from analysis.models import ModelSet
+
+    base = ModelSet.published()
+    rng = np.random.default_rng(12)
+    n = 4000
+    R, th, ph = rng.uniform(12, 30, n), rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
+    turned = dataclasses.replace(base, sensor_offset_rad=np.full(6, np.radians(3.0)))
+    L = brightness(turned, R, th, ph)
+    # the sawtooth's mean over these poses is known to about 0.2 deg: the turn is 3 deg
+    err_turned = np.degrees(np.mean(wrap_angle(paper.estimate(L, turned).bearing - th)))
+    err_base = np.degrees(np.mean(wrap_angle(paper.estimate(brightness(base, R, th, ph),
+                                                            base).bearing - th)))
+    plain = np.degrees(np.mean(wrap_angle(paper.estimate(L, base).bearing - th)))
+    assert abs(err_turned - err_base) < 0.5
+    assert 2.4 < abs(plain - err_base) < 3.6           # without the offsets, the turn is an error
+    own = np.radians([1.0, -2.0, 3.0, 0.5, -1.5, 2.0])
+    skewed = dataclasses.replace(base, sensor_offset_rad=own)
+    L = brightness(skewed, R, th, ph)
+    mean = dataclasses.replace(base, sensor_offset_rad=np.full(6, own.mean()))
+    np.testing.assert_array_equal(paper.estimate(L, skewed).bearing, paper.estimate(L, mean).bearing)
+    assert paper.ring_rotation(None) is None

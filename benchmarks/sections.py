@@ -408,7 +408,8 @@ def _fit_commands(res: Results, frames, label: str, pairs: int) -> None:
                 times[flexible].append(time.perf_counter() - t0)
                 # the families alone refuse this world's paper sensor (its branches never
                 # meet) once fitted: exit 2, after the whole fit
-                if done.returncode not in ((0,) if flexible else (0, 2)):
+                refused = not flexible and done.returncode == 2 and "never meet" in done.stderr
+                if done.returncode != 0 and not refused:
                     raise RuntimeError(f"{' '.join(cmd)}: {done.stderr.strip()}")
     flex, fam = (float(np.median(times[k])) for k in (True, False))
     res.add(f"droplet-rig fit, {label}, the command's whole time", flex, "s")

@@ -296,8 +296,8 @@ def lean_least_squares(fun, jac, x0, lower, upper, loss: str = "linear", f_scale
     reweighted: the fixed point is the robust minimum) and Nielsen's damping update; a step is
     projected onto the bounds, and a parameter on a bound whose gradient points out of the box
     is held there for the step. ``jac(x)`` may return the same array each call (it is scaled in
-    place), or a ``Grouped`` Jacobian. Stops when a step changes the cost by less than ``ftol`` relative or x by less than
-    ``xtol`` relative, or after ``max_nfev`` residual evaluations."""
+    place), or a ``Grouped`` Jacobian. Stops when a step changes the cost by less than ``ftol``
+    relative or x by less than ``xtol`` relative, or after ``max_nfev`` residual evaluations."""
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}")
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)

@@ -174,11 +174,17 @@ class JointModel:
                 raise ValueError(f"no amplitude component for power(s) {sorted(missing)}")
             self._powers_checked |= s is self.samples
         if s is self.samples:
-            *_, gh, sv, ev, av = self._own_factors(theta)
+            lam = self.group_predict(theta)
         else:
             *_, gh, sv, ev, av = self._factors_of(theta, s if s.groups is None else s.grouped)
-        lam = gh * sv * ev * av
+            lam = gh * sv * ev * av
         return lam if s.groups is None else lam[s.groups[1]]
+
+    def group_predict(self, theta) -> np.ndarray:
+        """lambda at one entry of each group of the fitted samples (``groups``; every entry's
+        when they are not grouped): what ``grouped_jacobian``'s rows are of."""
+        *_, gh, sv, ev, av = self._own_factors(theta)
+        return gh * sv * ev * av
 
     @property
     def groups(self) -> tuple[np.ndarray, np.ndarray] | None:

@@ -105,10 +105,8 @@ class ObservedModel:
     def grouped_jacobian(self, theta, pad: int = 0):
         """``JointModel.grouped_jacobian`` through the observation model's slope (a group
         shares lambda, so its slope too)."""
-        lam = self.joint.predict(theta)
         G, inv = self.joint.grouped_jacobian(theta, pad)
-        if inv is not None:
-            lam = lam[self.joint.groups[0]]
+        lam = self.joint.group_predict(theta)
         G[:lam.size] *= self.observation.moments(lam).mean_slope[:, None]
         return G, inv
 
